@@ -1,0 +1,105 @@
+//! What chooses actions: the [`Controller`] interface that evaluation runs, and the classical
+//! baseline that needs no learning.
+
+use serde::{Deserialize, Serialize};
+
+use crate::env::Env;
+use crate::kinematics::{jacobian, SECTIONS};
+
+/// Chooses an action for an environment's current state.
+pub trait Controller {
+    /// The action for `env`'s current state; `obs` is its current observation. Learned
+    /// policies read only `obs`; classical ones may read the state.
+    fn act(&mut self, env: &Env, obs: &[f32]) -> [f32; SECTIONS];
+}
+
+/// Parameters of [`JacobianBaseline`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BaselineConfig {
+    /// Largest commanded tip displacement per step toward the goal, metres.
+    pub step_length: f64,
+    /// Damping `lambda` of the least-squares inverse, m^2 (Jacobian entries are ~0.01-0.03 m^2).
+    pub damping: f64,
+    /// Distance from an obstacle centre inside which it repels, metres.
+    pub influence: f64,
+    /// Repulsive displacement at the collision distance, as a multiple of `step_length`.
+    pub repulsion: f64,
+    /// Share of the repulsion turned sideways (toward the goal's side), so the tip slides round an
+    /// obstacle instead of stalling in front of it.
+    pub swirl: f64,
+}
+
+impl Default for BaselineConfig {
+    fn default() -> Self {
+        Self { step_length: 0.002, damping: 0.003, influence: 0.06, repulsion: 3.0, swirl: 1.0 }
+    }
+}
+
+/// Damped least-squares inverse Jacobian toward the goal plus a repulsive field around obstacles
+/// (the inverse-Jacobian control motivated in the paper's section 2). No learning, no lookahead.
+#[derive(Debug, Clone, Default)]
+pub struct JacobianBaseline {
+    cfg: BaselineConfig,
+}
+
+impl JacobianBaseline {
+    /// A controller with these parameters.
+    pub fn new(cfg: BaselineConfig) -> Self {
+        Self { cfg }
+    }
+}
+
+impl Controller for JacobianBaseline {
+    fn act(&mut self, env: &Env, _obs: &[f32]) -> [f32; SECTIONS] {
+        let c = &self.cfg;
+        let tip = env.tip();
+        let goal = env.episode().goal;
+        let to_goal = [goal[0] - tip[0], goal[1] - tip[1]];
+        let e = to_goal[0].hypot(to_goal[1]);
+        let scale = if e > c.step_length { c.step_length / e } else { 1.0 };
+        let mut dx = [to_goal[0] * scale, to_goal[1] * scale];
+        let d_col = env.config().d_col();
+        for o in &env.episode().obstacles {
+            let away = [tip[0] - o[0], tip[1] - o[1]];
+            let d = away[0].hypot(away[1]);
+            if d >= c.influence || d == 0.0 {
+                continue;
+            }
+            let n = [away[0] / d, away[1] / d];
+            let mut t = [n[1], -n[0]];
+            if t[0] * to_goal[0] + t[1] * to_goal[1] < 0.0 {
+                t = [-t[0], -t[1]];
+            }
+            let strength = c.repulsion * c.step_length * ((c.influence - d) / (c.influence - d_col).max(1e-9)).clamp(0.0, 2.0);
+            dx[0] += strength * (n[0] + c.swirl * t[0]);
+            dx[1] += strength * (n[1] + c.swirl * t[1]);
+        }
+        // dq = J^T (J J^T + lambda^2 I)^-1 dx over the position rows.
+        let j = jacobian(env.q(), &env.config().robot.section_lengths);
+        let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
+        for k in 0..SECTIONS {
+            a += j[0][k] * j[0][k];
+            b += j[0][k] * j[1][k];
+            d += j[1][k] * j[1][k];
+        }
+        let l2 = c.damping * c.damping;
+        let (a, d) = (a + l2, d + l2);
+        let det = a * d - b * b;
+        let w = [(d * dx[0] - b * dx[1]) / det, (-b * dx[0] + a * dx[1]) / det];
+        let r = &env.config().robot;
+        let mut act = [0.0f32; SECTIONS];
+        let mut peak = 0.0f64;
+        let mut raw = [0.0f64; SECTIONS];
+        for k in 0..SECTIONS {
+            raw[k] = (j[0][k] * w[0] + j[1][k] * w[1]) / (r.kdot_max * r.dt);
+            peak = peak.max(raw[k].abs());
+        }
+        // Keep the direction when the rate limit binds.
+        let shrink = if peak > 1.0 { 1.0 / peak } else { 1.0 };
+        for k in 0..SECTIONS {
+            act[k] = (raw[k] * shrink) as f32;
+        }
+        act
+    }
+}

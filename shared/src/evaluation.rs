@@ -1,0 +1,245 @@
+//! The evaluation protocol (`environment.md` section 6): deterministic episodes on named seeds,
+//! success / collision / timeout rates with 95% Wilson intervals, the effectiveness score and the
+//! trajectory metrics.
+
+use std::fmt;
+use std::ops::Range;
+
+use serde::Serialize;
+
+use crate::config::EnvConfig;
+use crate::controller::Controller;
+use crate::env::{Env, Status};
+use crate::error::EnvError;
+use crate::geometry::distance;
+use crate::scenario::Scenario;
+
+/// Episodes the effectiveness score averages over (the authors' test script).
+pub const EFFECTIVENESS_EPISODES: usize = 10;
+
+/// Normal quantile of the 95% interval.
+const Z95: f64 = 1.959_963_984_540_054;
+
+/// What one evaluation episode did.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeRecord {
+    /// The episode seed.
+    pub seed: u64,
+    /// How it ended.
+    pub status: Status,
+    /// Steps taken.
+    pub steps: u32,
+    /// Undiscounted return.
+    pub episode_return: f64,
+    /// Distance travelled by the tip, metres.
+    pub path_length: f64,
+    /// Mean Euclidean norm of `a_t - a_{t-1}` over the episode's steps (the first step compares
+    /// with a zero action).
+    pub smoothness: f64,
+    /// Tip-goal distance at the end, metres.
+    pub final_error: f64,
+    /// Least distance from a checked point to an obstacle surface over the episode, metres
+    /// (`None` without obstacles).
+    pub min_clearance: Option<f64>,
+}
+
+/// A proportion with its 95% Wilson score interval.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Rate {
+    /// Episodes counted.
+    pub count: usize,
+    /// Episodes in all.
+    pub total: usize,
+    /// `count / total`.
+    pub rate: f64,
+    /// Lower end of the interval.
+    pub low: f64,
+    /// Upper end of the interval.
+    pub high: f64,
+}
+
+impl Rate {
+    /// `count` of `total` with the Wilson interval at 95%.
+    pub fn wilson(count: usize, total: usize) -> Self {
+        if total == 0 {
+            return Self { count, total, rate: 0.0, low: 0.0, high: 1.0 };
+        }
+        let n = total as f64;
+        let p = count as f64 / n;
+        let z2 = Z95 * Z95;
+        let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+        let half = Z95 * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt() / (1.0 + z2 / n);
+        Self { count, total, rate: p, low: (centre - half).max(0.0), high: (centre + half).min(1.0) }
+    }
+}
+
+impl fmt::Display for Rate {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{:5.1}% [{:5.1}, {:5.1}]", 100.0 * self.rate, 100.0 * self.low, 100.0 * self.high)
+    }
+}
+
+/// The metrics of spec section 6 over a set of episodes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Summary {
+    /// Scenario name.
+    pub scenario: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Reached the goal without collision.
+    pub success: Rate,
+    /// Ended in a collision.
+    pub collision: Rate,
+    /// Hit the step cap.
+    pub timeout: Rate,
+    /// Mean steps at episode end over the first 10 episodes, a failure counting `max_steps`;
+    /// lower is better.
+    pub effectiveness_score: f64,
+    /// Mean tip path length, metres.
+    pub mean_path_length: f64,
+    /// Mean of the per-episode smoothness.
+    pub mean_smoothness: f64,
+    /// Mean final tip-goal distance, metres.
+    pub mean_final_error: f64,
+    /// Mean of the per-episode least clearance, metres (`None` without obstacles).
+    pub mean_min_clearance: Option<f64>,
+    /// Mean undiscounted return.
+    pub mean_return: f64,
+}
+
+impl Summary {
+    /// Summarises records; `max_steps` is what a failed episode counts in the effectiveness score.
+    pub fn of(scenario: &str, records: &[EpisodeRecord], max_steps: u32) -> Self {
+        let n = records.len();
+        let count = |s: Status| records.iter().filter(|r| r.status == s).count();
+        let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| if n == 0 { 0.0 } else { records.iter().map(f).sum::<f64>() / n as f64 };
+        let eff: Vec<f64> = records
+            .iter()
+            .take(EFFECTIVENESS_EPISODES)
+            .map(|r| if r.status == Status::Success { r.steps as f64 } else { max_steps as f64 })
+            .collect();
+        let clearances: Vec<f64> = records.iter().filter_map(|r| r.min_clearance).collect();
+        Self {
+            scenario: scenario.to_string(),
+            episodes: n,
+            success: Rate::wilson(count(Status::Success), n),
+            collision: Rate::wilson(count(Status::Collision), n),
+            timeout: Rate::wilson(count(Status::Truncated), n),
+            effectiveness_score: if eff.is_empty() { 0.0 } else { eff.iter().sum::<f64>() / eff.len() as f64 },
+            mean_path_length: mean(&|r| r.path_length),
+            mean_smoothness: mean(&|r| r.smoothness),
+            mean_final_error: mean(&|r| r.final_error),
+            mean_min_clearance: (!clearances.is_empty()).then(|| clearances.iter().sum::<f64>() / clearances.len() as f64),
+            mean_return: mean(&|r| r.episode_return),
+        }
+    }
+
+    /// A fixed-width text table, one metric per line.
+    pub fn table(&self) -> String {
+        let mut s = String::new();
+        let clearance = self.mean_min_clearance.map_or("-".to_string(), |c| format!("{:.4} m", c));
+        let rows = [
+            ("scenario", self.scenario.clone()),
+            ("episodes", self.episodes.to_string()),
+            ("success [95% CI]", self.success.to_string()),
+            ("collision [95% CI]", self.collision.to_string()),
+            ("timeout [95% CI]", self.timeout.to_string()),
+            ("effectiveness score", format!("{:.1} steps", self.effectiveness_score)),
+            ("mean path length", format!("{:.4} m", self.mean_path_length)),
+            ("mean smoothness", format!("{:.4}", self.mean_smoothness)),
+            ("mean final error", format!("{:.4} m", self.mean_final_error)),
+            ("mean min clearance", clearance),
+            ("mean return", format!("{:.2}", self.mean_return)),
+        ];
+        for (k, v) in rows {
+            s.push_str(&format!("{k:<22}{v}\n"));
+        }
+        s
+    }
+}
+
+/// Runs the episode `env` is at to its end with `ctrl` and records it.
+pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRecord, EnvError> {
+    let has_obstacles = !env.episode().obstacles.is_empty();
+    let mut rec = EpisodeRecord {
+        seed: env.episode().seed,
+        status: Status::Running,
+        steps: 0,
+        episode_return: 0.0,
+        path_length: 0.0,
+        smoothness: 0.0,
+        final_error: env.error(),
+        min_clearance: has_obstacles.then(|| env.clearance()),
+    };
+    let mut obs = vec![0.0; env.obs_dim()];
+    let mut prev_action = [0.0f32; 3];
+    let mut action_change = 0.0;
+    while !rec.status.done() {
+        env.observe(&mut obs);
+        let action = ctrl.act(env, &obs);
+        let before = env.tip();
+        let out = env.step(&action)?;
+        let applied = env.last_action();
+        action_change += (0..3).map(|i| ((applied[i] - prev_action[i]) as f64).powi(2)).sum::<f64>().sqrt();
+        prev_action = applied;
+        rec.path_length += distance(&before, &env.tip());
+        rec.episode_return += out.reward;
+        rec.status = out.status;
+        if let Some(c) = rec.min_clearance.as_mut() {
+            *c = c.min(env.clearance());
+        }
+    }
+    rec.steps = env.steps();
+    rec.smoothness = action_change / rec.steps.max(1) as f64;
+    rec.final_error = env.error();
+    Ok(rec)
+}
+
+/// Evaluates `ctrl` on the episodes of `seeds` in `scenario`.
+pub fn evaluate(cfg: &EnvConfig, scenario: &Scenario, ctrl: &mut dyn Controller, seeds: Range<u64>) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
+    let mut records = Vec::with_capacity(seeds.clone().count());
+    let mut env: Option<Env> = None;
+    for seed in seeds {
+        match env.as_mut() {
+            Some(e) => e.reset(seed)?,
+            None => env = Some(Env::new(cfg.clone(), scenario.clone(), seed)?),
+        }
+        records.push(run_episode(env.as_mut().expect("set above"), ctrl)?);
+    }
+    Ok((Summary::of(&scenario.name, &records, cfg.max_steps), records))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_a_hand_computed_case() {
+        // 94 of 100: centre 0.9248, half-width 0.0506 (standard tables).
+        let r = Rate::wilson(94, 100);
+        assert!((r.low - 0.8752).abs() < 1e-3 && (r.high - 0.9722).abs() < 1e-3, "{r:?}");
+        let all = Rate::wilson(10, 10);
+        assert!(all.high > 1.0 - 1e-12 && (all.low - 10.0 / (10.0 + Z95 * Z95)).abs() < 1e-12, "{all:?}");
+    }
+
+    #[test]
+    fn effectiveness_counts_failures_as_max_steps_over_the_first_ten() {
+        let rec = |status, steps| EpisodeRecord {
+            seed: 0,
+            status,
+            steps,
+            episode_return: 0.0,
+            path_length: 0.0,
+            smoothness: 0.0,
+            final_error: 0.0,
+            min_clearance: None,
+        };
+        let mut v = vec![rec(Status::Success, 100); 9];
+        v.push(rec(Status::Collision, 20));
+        v.push(rec(Status::Success, 1)); // the 11th is not counted
+        let s = Summary::of("x", &v, 500);
+        assert!((s.effectiveness_score - (900.0 + 500.0) / 10.0).abs() < 1e-12);
+        assert_eq!(s.success.count, 10);
+        assert_eq!(s.collision.count, 1);
+    }
+}

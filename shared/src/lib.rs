@@ -1,0 +1,35 @@
+//! The simulated task of continuum-rl: a planar three-section constant-curvature robot among
+//! circular obstacles, exactly as `environment.md` specifies it.
+//!
+//! Owns: kinematics, episode generation, scenarios as data, the reward, observation layouts, the
+//! vectorised environment, evaluation metrics, and the classical baseline controller.
+//!
+//! Must not know: tokio, tonic, candle, files or the network. Configuration arrives parsed from
+//! strings; IO belongs to the binaries. That keeps this crate deterministic and cheap to test.
+//!
+//! Layout:
+//! - [`kinematics`]: forward kinematics (closed form and chained transforms), backbone, Jacobians.
+//! - [`config`]: every constant of the spec as a field with its default, and validation.
+//! - [`scenario`], [`episode`]: placement rules as data, and rejection-sampled episodes.
+//! - [`reward`], [`observation`]: pure functions of the state.
+//! - [`env`], [`vec_env`]: one instance, and many with automatic reset.
+//! - [`controller`], [`evaluation`]: what picks actions, and the evaluation protocol.
+
+pub mod config;
+pub mod controller;
+pub mod env;
+pub mod episode;
+pub mod error;
+pub mod evaluation;
+pub mod geometry;
+pub mod kinematics;
+pub mod observation;
+pub mod reward;
+pub mod scenario;
+pub mod seeds;
+pub mod vec_env;
+
+pub use config::{CollisionMode, EnvConfig, ObservationPreset, RewardConfig, RobotConfig};
+pub use env::{Env, Status, StepOutcome};
+pub use error::{ConfigError, EnvError};
+pub use scenario::{Scenario, ScenarioRegistry};

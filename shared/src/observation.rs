@@ -1,0 +1,141 @@
+//! Observation layouts (`environment.md` section 4). The layout is data ([`ObservationLayout`]):
+//! the actor's input size, and the field names and scales exported with a trained policy.
+
+use serde::Serialize;
+
+use crate::config::{EnvConfig, ObservationPreset};
+use crate::geometry::Point;
+use crate::kinematics::{Curvatures, SECTIONS};
+
+/// What an observation is made from.
+#[derive(Debug, Clone, Copy)]
+pub struct ObservationInputs<'a> {
+    /// Tip `[x, y]`, metres.
+    pub tip: Point,
+    /// Goal `[x, y]`, metres.
+    pub goal: Point,
+    /// Current curvatures, 1/m.
+    pub q: &'a Curvatures,
+    /// Obstacle centres, metres.
+    pub obstacles: &'a [Point],
+    /// Tip-to-centre distance of each obstacle, metres.
+    pub tip_distances: &'a [f64],
+}
+
+/// The layout of one observation vector: preset, obstacle count and scales.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ObservationLayout {
+    /// The preset.
+    pub preset: ObservationPreset,
+    /// Obstacles per episode.
+    pub obstacles: usize,
+    /// `rich`: positions and distances are divided by this (the robot's length, metres).
+    pub length_scale: f64,
+    /// `rich`: curvatures are mapped from `[k_min, k_max]` to `[-1, 1]`.
+    pub k_range: [f64; 2],
+    /// `rich`: clearances are reported as `(d_i - d_col) / length_scale`.
+    pub d_col: f64,
+}
+
+impl ObservationLayout {
+    /// The layout for `cfg` with `obstacles` obstacles.
+    pub fn new(cfg: &EnvConfig, obstacles: usize) -> Self {
+        Self {
+            preset: cfg.observation,
+            obstacles,
+            length_scale: cfg.robot.total_length(),
+            k_range: [cfg.robot.k_min, cfg.robot.k_max],
+            d_col: cfg.d_col(),
+        }
+    }
+
+    /// Length of the vector: `4 + N` (`paper`) or `7 + 3N` (`rich`).
+    pub fn dim(&self) -> usize {
+        match self.preset {
+            ObservationPreset::Paper => 4 + self.obstacles,
+            ObservationPreset::Rich => 4 + SECTIONS + 3 * self.obstacles,
+        }
+    }
+
+    /// Name of every component, in order (exported with a trained actor).
+    pub fn field_names(&self) -> Vec<String> {
+        let mut names: Vec<String> = Vec::with_capacity(self.dim());
+        match self.preset {
+            ObservationPreset::Paper => {
+                names.extend(["x", "y", "x_goal", "y_goal"].map(String::from));
+                names.extend((1..=self.obstacles).map(|i| format!("d_{i}")));
+            }
+            ObservationPreset::Rich => {
+                names.extend(["x/L", "y/L", "(x_goal-x)/L", "(y_goal-y)/L"].map(String::from));
+                names.extend((1..=SECTIONS).map(|i| format!("k{i}_scaled")));
+                for i in 1..=self.obstacles {
+                    names.extend([format!("(x_obs{i}-x)/L"), format!("(y_obs{i}-y)/L"), format!("(d_{i}-d_col)/L")]);
+                }
+            }
+        }
+        names
+    }
+
+    /// Writes the observation into `out`, which must be exactly [`Self::dim`] long.
+    pub fn write(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
+        debug_assert_eq!(out.len(), self.dim());
+        let [tx, ty] = x.tip;
+        match self.preset {
+            ObservationPreset::Paper => {
+                out[..4].copy_from_slice(&[tx as f32, ty as f32, x.goal[0] as f32, x.goal[1] as f32]);
+                for (o, d) in out[4..].iter_mut().zip(x.tip_distances) {
+                    *o = *d as f32;
+                }
+            }
+            ObservationPreset::Rich => {
+                let s = 1.0 / self.length_scale;
+                out[0] = (tx * s) as f32;
+                out[1] = (ty * s) as f32;
+                out[2] = ((x.goal[0] - tx) * s) as f32;
+                out[3] = ((x.goal[1] - ty) * s) as f32;
+                let [lo, hi] = self.k_range;
+                for i in 0..SECTIONS {
+                    out[4 + i] = (2.0 * (x.q[i] - lo) / (hi - lo) - 1.0) as f32;
+                }
+                let rest = &mut out[4 + SECTIONS..];
+                for (i, (c, d)) in x.obstacles.iter().zip(x.tip_distances).enumerate() {
+                    rest[3 * i] = ((c[0] - tx) * s) as f32;
+                    rest[3 * i + 1] = ((c[1] - ty) * s) as f32;
+                    rest[3 * i + 2] = ((d - self.d_col) * s) as f32;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_and_names_agree_for_both_presets() {
+        for preset in [ObservationPreset::Paper, ObservationPreset::Rich] {
+            for n in 0..4 {
+                let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
+                let l = ObservationLayout::new(&cfg, n);
+                assert_eq!(l.field_names().len(), l.dim());
+            }
+        }
+        let paper = ObservationLayout::new(&EnvConfig::paper(), 3);
+        assert_eq!(paper.dim(), 7, "4 + N, not the 6 + N of the paper's text");
+    }
+
+    #[test]
+    fn rich_observation_is_scaled_to_unit_ranges() {
+        let cfg = EnvConfig::default();
+        let l = ObservationLayout::new(&cfg, 1);
+        let q = [16.0, -4.0, 6.0];
+        let x = ObservationInputs { tip: [0.3, 0.0], goal: [0.0, 0.3], q: &q, obstacles: &[[0.3, 0.3]], tip_distances: &[0.3] };
+        let mut out = vec![0.0; l.dim()];
+        l.write(&x, &mut out);
+        let want = [1.0, 0.0, -1.0, 1.0, 1.0, -1.0, 0.0, 0.0, 1.0, (0.3 - 0.025) / 0.3];
+        for (a, b) in out.iter().zip(want) {
+            assert!((a - b as f32).abs() < 1e-6, "{out:?}");
+        }
+    }
+}
