@@ -227,9 +227,12 @@ mod tests {
     fn an_impossible_custom_scenario_fails_with_an_error_not_a_hang() {
         let mut reg = ScenarioRegistry::default();
         // An obstacle on the start tip can never keep its distance.
-        reg.load_toml_str("[[scenario]]\nname = \"on-start\"\n[scenario.placement]\nkind = \"near-path\"\nslots = [{ u = [0.0, 0.0], v = [0.0, 0.0] }]\n")
-            .unwrap();
-        let cfg = EnvConfig { generation: crate::config::GenerationConfig { start_tries: 3, ..Default::default() }, ..EnvConfig::default() };
+        reg.load_toml_str(
+            "[[scenario]]\nname = \"on-start\"\n[scenario.placement]\nkind = \"near-path\"\nslots = [{ u = [0.0, 0.0], v = [0.0, 0.0] }]\n",
+        )
+        .unwrap();
+        let cfg =
+            EnvConfig { generation: crate::config::GenerationConfig { start_tries: 3, ..Default::default() }, ..EnvConfig::default() };
         let err = generate(reg.get("on-start").unwrap(), &cfg, 7).unwrap_err();
         assert!(matches!(err, EnvError::GenerationFailed { .. }), "{err}");
     }

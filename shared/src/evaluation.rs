@@ -196,7 +196,12 @@ pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRe
 }
 
 /// Evaluates `ctrl` on the episodes of `seeds` in `scenario`.
-pub fn evaluate(cfg: &EnvConfig, scenario: &Scenario, ctrl: &mut dyn Controller, seeds: Range<u64>) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
+pub fn evaluate(
+    cfg: &EnvConfig,
+    scenario: &Scenario,
+    ctrl: &mut dyn Controller,
+    seeds: Range<u64>,
+) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
     let mut records = Vec::with_capacity(seeds.clone().count());
     let mut env: Option<Env> = None;
     for seed in seeds {

@@ -98,10 +98,8 @@ impl Scenario {
     /// The built-in scenarios: `easy`, `medium`, `hard`, their `-fixed` variants, and `free`.
     pub fn builtins() -> Vec<Scenario> {
         let slot = |u: [f64; 2], v: f64| PathSlot { u, v: [-v, v] };
-        let fixed = |name: &str, n: usize| Scenario {
-            name: name.into(),
-            placement: Placement::Fixed { centres: FIXED_CENTRES[..n].to_vec() },
-        };
+        let fixed =
+            |name: &str, n: usize| Scenario { name: name.into(), placement: Placement::Fixed { centres: FIXED_CENTRES[..n].to_vec() } };
         vec![
             Scenario { name: "easy".into(), placement: Placement::NearPath { slots: vec![slot([0.35, 0.65], 0.01)] } },
             Scenario {
@@ -126,8 +124,8 @@ impl Scenario {
 
     /// Checks names and ranges; `field` prefixes the error path (e.g. `scenario[2]`).
     pub fn validate(&self, field: &str) -> Result<(), ConfigError> {
-        let ok_name = !self.name.is_empty()
-            && self.name.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
+        let ok_name =
+            !self.name.is_empty() && self.name.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
         if !ok_name {
             return Err(ConfigError::invalid(
                 format!("{field}.name"),
@@ -229,10 +227,10 @@ impl ScenarioRegistry {
 
     /// The scenario of that name.
     pub fn get(&self, name: &str) -> Result<&Scenario, EnvError> {
-        self.scenarios.iter().find(|s| s.name == name).ok_or_else(|| EnvError::UnknownScenario {
-            name: name.to_string(),
-            known: self.names().join(", "),
-        })
+        self.scenarios
+            .iter()
+            .find(|s| s.name == name)
+            .ok_or_else(|| EnvError::UnknownScenario { name: name.to_string(), known: self.names().join(", ") })
     }
 
     /// All names, in registration order.
@@ -298,11 +296,17 @@ count = 4
     #[test]
     fn an_unknown_key_or_kind_is_a_parse_error_naming_it() {
         let mut reg = ScenarioRegistry::default();
-        let err = reg.load_toml_str("[[scenario]]\nname = \"x\"\n[scenario.placement]\nkind = \"near-goal\"\ncount = 3\nrh = [0.1, 0.2]\n").unwrap_err().to_string();
+        let err = reg
+            .load_toml_str("[[scenario]]\nname = \"x\"\n[scenario.placement]\nkind = \"near-goal\"\ncount = 3\nrh = [0.1, 0.2]\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("rh"), "{err}");
         let err = reg.load_toml_str("[[scenario]]\nname = \"x\"\n[scenario.placement]\nkind = \"spiral\"\n").unwrap_err().to_string();
         assert!(err.contains("spiral"), "{err}");
-        let err = reg.load_toml_str("[[scenario]]\nname = \"Bad Name\"\n[scenario.placement]\nkind = \"fixed\"\ncentres = []\n").unwrap_err().to_string();
+        let err = reg
+            .load_toml_str("[[scenario]]\nname = \"Bad Name\"\n[scenario.placement]\nkind = \"fixed\"\ncentres = []\n")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("scenario[0].name"), "{err}");
         assert_eq!(reg.names().len(), 7, "nothing was added by the failed loads");
     }

@@ -116,7 +116,8 @@ mod tests {
         let cfg = EnvConfig { max_steps: 7, ..EnvConfig::default() };
         let s = ScenarioRegistry::default().get("medium").unwrap().clone();
         let mut v = VecEnv::new(&cfg, &s, 4, 9, 100).unwrap();
-        let mut singles: Vec<Env> = (0..4).map(|i| Env::new(cfg.clone(), s.clone(), training_episode_seed(9, 100 + i, 0)).unwrap()).collect();
+        let mut singles: Vec<Env> =
+            (0..4).map(|i| Env::new(cfg.clone(), s.clone(), training_episode_seed(9, 100 + i, 0)).unwrap()).collect();
         let mut out = VecStep::default();
         let actions: Vec<f32> = (0..12).map(|i| (i as f32 / 6.0) - 1.0).collect();
         for t in 0..7 {

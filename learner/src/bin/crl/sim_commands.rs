@@ -1,0 +1,155 @@
+//! The simulator subcommands: `fk`, `episode`, `simulate`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use crl_shared::controller::{BaselineConfig, JacobianBaseline};
+use crl_shared::evaluation::evaluate;
+use crl_shared::kinematics::forward;
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::{EnvConfig, Scenario, ScenarioRegistry};
+use serde_json::json;
+
+/// Where the environment configuration and extra scenarios come from.
+#[derive(Debug, Args)]
+pub struct EnvSource {
+    /// Environment configuration (TOML, fields of `EnvConfig`; missing fields keep defaults).
+    #[arg(long, value_name = "FILE")]
+    pub env_config: Option<PathBuf>,
+    /// Extra scenarios (TOML `[[scenario]]` tables) added to the built-in ones.
+    #[arg(long, value_name = "FILE")]
+    pub scenarios: Option<PathBuf>,
+}
+
+impl EnvSource {
+    /// Reads and validates the configuration and the scenario registry.
+    pub fn load(&self) -> Result<(EnvConfig, ScenarioRegistry)> {
+        let cfg = match &self.env_config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+                EnvConfig::from_toml_str(&text).with_context(|| format!("in {}", p.display()))?
+            }
+            None => EnvConfig::default(),
+        };
+        let mut reg = ScenarioRegistry::default();
+        if let Some(p) = &self.scenarios {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            reg.load_toml_str(&text).with_context(|| format!("in {}", p.display()))?;
+        }
+        Ok((cfg, reg))
+    }
+
+    /// The configuration and the named scenario.
+    pub fn scenario(&self, name: &str) -> Result<(EnvConfig, Scenario)> {
+        let (cfg, reg) = self.load()?;
+        let s = reg.get(name)?.clone();
+        Ok((cfg, s))
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct FkArgs {
+    /// Curvatures in 1/m, comma-separated: K1,K2,K3.
+    #[arg(long, value_name = "K1,K2,K3", allow_hyphen_values = true)]
+    q: String,
+    #[command(flatten)]
+    env: EnvSource,
+}
+
+pub fn fk(a: FkArgs) -> Result<()> {
+    let (cfg, _) = a.env.load()?;
+    let parts: Vec<&str> = a.q.split(',').map(str::trim).collect();
+    if parts.len() != 3 {
+        bail!("--q needs three comma-separated curvatures, got {} in {:?}", parts.len(), a.q);
+    }
+    let mut q = [0.0; 3];
+    for (i, p) in parts.iter().enumerate() {
+        let v: f64 = p.parse().with_context(|| format!("--q component {} is {:?}, not a number", i + 1, p))?;
+        if !v.is_finite() {
+            bail!("--q component {} is {v}, expected a finite number", i + 1);
+        }
+        q[i] = v;
+    }
+    let pose = forward(&q, &cfg.robot.section_lengths);
+    println!("{}", json!({ "x": pose.x, "y": pose.y, "heading": pose.heading }));
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct EpisodeArgs {
+    /// Scenario name (built in: easy, medium, hard, easy-fixed, medium-fixed, hard-fixed, free).
+    #[arg(long)]
+    scenario: String,
+    /// Episode seed.
+    #[arg(long)]
+    seed: u64,
+    #[command(flatten)]
+    env: EnvSource,
+}
+
+pub fn episode(a: EpisodeArgs) -> Result<()> {
+    let (cfg, s) = a.env.scenario(&a.scenario)?;
+    let e = crl_shared::episode::generate(&s, &cfg, a.seed)?;
+    let out = json!({
+        "scenario": s.name,
+        "seed": e.seed,
+        "q0": e.q0,
+        "start": e.start,
+        "goal": e.goal,
+        "goal_q": e.goal_q,
+        "obstacles": e.obstacles,
+        "r_obs": cfg.r_obs,
+        "margin": cfg.margin,
+        "d_col": cfg.d_col(),
+        "d_safe": cfg.d_safe(),
+        "goal_tolerance": cfg.goal_tolerance,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(())
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum PolicyKind {
+    /// Damped least-squares inverse Jacobian with a repulsive field (no learning).
+    Baseline,
+}
+
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Scenario name.
+    #[arg(long, default_value = "easy")]
+    scenario: String,
+    /// Which controller acts.
+    #[arg(long, value_enum, default_value = "baseline")]
+    policy: PolicyKind,
+    /// Evaluation episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: u64,
+    /// First episode seed; episodes use seeds S, S+1, ...
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Print JSON (summary and per-episode records) instead of a table.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    env: EnvSource,
+}
+
+pub fn simulate(a: SimulateArgs) -> Result<()> {
+    let (cfg, s) = a.env.scenario(&a.scenario)?;
+    let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let mut ctrl = match a.policy {
+        PolicyKind::Baseline => JacobianBaseline::new(BaselineConfig::default()),
+    };
+    let (summary, records) = evaluate(&cfg, &s, &mut ctrl, seeds)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records }))?);
+    } else {
+        print!("{}", summary.table());
+    }
+    Ok(())
+}

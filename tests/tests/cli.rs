@@ -1,0 +1,81 @@
+//! The `crl` simulator commands, run as a user runs them.
+
+use crl_tests::crl;
+use serde_json::Value;
+
+fn json(out: &std::process::Output) -> Value {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("stdout is JSON")
+}
+
+#[test]
+fn fk_prints_the_spec_reference_tip() {
+    let v = json(&crl(&["fk", "--q", "10,0,0"]));
+    assert!((v["x"].as_f64().unwrap() - 0.214264).abs() < 1e-6);
+    assert!((v["y"].as_f64().unwrap() - 0.192208).abs() < 1e-6);
+    assert!((v["heading"].as_f64().unwrap() - 1.0).abs() < 1e-12);
+    let v = json(&crl(&["fk", "--q", "-4,0,16"]));
+    assert!(v["x"].as_f64().is_some());
+}
+
+#[test]
+fn episode_prints_start_goal_obstacles_and_radii() {
+    let v = json(&crl(&["episode", "--scenario", "medium", "--seed", "5"]));
+    assert_eq!(v["obstacles"].as_array().unwrap().len(), 2);
+    assert_eq!(v["q0"].as_array().unwrap().len(), 3);
+    assert_eq!(v["d_col"].as_f64().unwrap(), 0.025);
+    assert_eq!(v, json(&crl(&["episode", "--scenario", "medium", "--seed", "5"])), "same seed, same episode");
+}
+
+#[test]
+fn simulate_baseline_reports_the_metrics_as_json() {
+    let v = json(&crl(&["simulate", "--scenario", "easy-fixed", "--policy", "baseline", "--episodes", "12", "--seed", "3", "--json"]));
+    let s = &v["summary"];
+    assert_eq!(s["episodes"], 12);
+    let rates: f64 = ["success", "collision", "timeout"].iter().map(|k| s[k]["rate"].as_f64().unwrap()).sum();
+    assert!((rates - 1.0).abs() < 1e-12);
+    assert!(s["success"]["low"].as_f64().unwrap() <= s["success"]["rate"].as_f64().unwrap());
+    assert_eq!(v["episodes"].as_array().unwrap().len(), 12);
+}
+
+#[test]
+fn bad_input_gets_a_clear_error_and_exit_code_2() {
+    let out = crl(&["episode", "--scenario", "nope", "--seed", "1"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("unknown scenario `nope`") && err.contains("easy"), "{err}");
+
+    let out = crl(&["fk", "--q", "1,2"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("three"));
+
+    let out = crl(&["fk", "--q", "1,nan,2"]);
+    assert_eq!(out.status.code(), Some(2));
+
+    let dir = std::env::temp_dir().join(format!("crl-cli-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("scenarios.toml");
+    std::fs::write(&bad, "[[scenario]]\nname = \"x\"\n[scenario.placement]\nkind = \"near-goal\"\ncount = 0\n").unwrap();
+    let out = crl(&["episode", "--scenario", "x", "--seed", "1", "--scenarios", bad.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("scenario[0].placement.count") && err.contains("scenarios.toml"), "{err}");
+
+    let cfg = dir.join("env.toml");
+    std::fs::write(&cfg, "[robot]\nkdot_max = 0\n").unwrap();
+    let out = crl(&["simulate", "--episodes", "1", "--env-config", cfg.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("robot.kdot_max"));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_scenario_file_adds_a_usable_scenario() {
+    let dir = std::env::temp_dir().join(format!("crl-cli-scen-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("s.toml");
+    std::fs::write(&f, "[[scenario]]\nname = \"cluster-4\"\n[scenario.placement]\nkind = \"near-goal\"\ncount = 4\n").unwrap();
+    let v = json(&crl(&["episode", "--scenario", "cluster-4", "--seed", "2", "--scenarios", f.to_str().unwrap()]));
+    assert_eq!(v["obstacles"].as_array().unwrap().len(), 4);
+    std::fs::remove_dir_all(&dir).ok();
+}
