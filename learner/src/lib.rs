@@ -1,1 +1,16 @@
+//! The learner core of continuum-rl: the replay buffer, DDPG on candle, the local trainer, and
+//! checkpoints. It takes transitions and returns actor weights.
+//!
+//! Must not know: gRPC or sockets (the services wrap this core), or how workers run their
+//! environments beyond the transitions they send.
 
+pub mod checkpoint;
+pub mod config;
+pub mod ddpg;
+pub mod optim;
+pub mod replay;
+pub mod run_dir;
+pub mod trainer;
+
+pub use config::TrainConfig;
+pub use trainer::{Progress, TrainObserver, Trainer};

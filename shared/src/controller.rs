@@ -6,11 +6,12 @@ use serde::{Deserialize, Serialize};
 use crate::env::Env;
 use crate::kinematics::{jacobian, SECTIONS};
 
-/// Chooses an action for an environment's current state.
+/// Chooses actions for environments' current states.
 pub trait Controller {
-    /// The action for `env`'s current state; `obs` is its current observation. Learned
-    /// policies read only `obs`; classical ones may read the state.
-    fn act(&mut self, env: &Env, obs: &[f32]) -> [f32; SECTIONS];
+    /// Writes the action for each of `envs` into `actions` (`(envs.len(), 3)` row-major); `obs`
+    /// holds their current observations (`(envs.len(), obs_dim)`). Learned policies read only
+    /// `obs`, in one batched forward pass; classical ones may read the state.
+    fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]);
 }
 
 /// Parameters of [`JacobianBaseline`].
@@ -51,7 +52,16 @@ impl JacobianBaseline {
 }
 
 impl Controller for JacobianBaseline {
-    fn act(&mut self, env: &Env, _obs: &[f32]) -> [f32; SECTIONS] {
+    fn act_batch(&mut self, envs: &[&Env], _obs: &[f32], actions: &mut [f32]) {
+        for (env, out) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)) {
+            out.copy_from_slice(&self.act(env));
+        }
+    }
+}
+
+impl JacobianBaseline {
+    /// The action for one environment's current state.
+    pub fn act(&self, env: &Env) -> [f32; SECTIONS] {
         let c = &self.cfg;
         let tip = env.tip();
         let goal = env.episode().goal;

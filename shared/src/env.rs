@@ -15,7 +15,7 @@ use crate::reward::{step_reward, RewardInputs};
 use crate::scenario::Scenario;
 
 /// How a step left the episode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Status {
     /// The episode goes on.
@@ -50,6 +50,21 @@ pub struct StepOutcome {
     pub reward: f64,
     /// How the step left the episode.
     pub status: Status,
+}
+
+/// The mutable state of an [`Env`], for checkpoints; everything else is derived from it.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvState {
+    /// The episode being run.
+    pub episode: Episode,
+    /// Current curvatures.
+    pub q: Curvatures,
+    /// Steps taken.
+    pub steps: u32,
+    /// Status after the last step.
+    pub status: Status,
+    /// Clipped action of the last step.
+    pub last_action: [f32; SECTIONS],
 }
 
 /// A single simulated robot among the obstacles of one scenario.
@@ -129,6 +144,34 @@ impl Env {
         self.status = Status::Running;
         self.last_action = [0.0; SECTIONS];
         self.update_distances();
+    }
+
+    /// The state to checkpoint.
+    pub fn state(&self) -> EnvState {
+        EnvState { episode: self.episode.clone(), q: self.q, steps: self.steps, status: self.status, last_action: self.last_action }
+    }
+
+    /// Resumes from a checkpointed state; it must belong to this scenario (same obstacle count).
+    pub fn restore(&mut self, s: EnvState) -> Result<(), EnvError> {
+        if s.episode.obstacles.len() != self.scenario.obstacle_count() {
+            return Err(EnvError::InvalidConfig(format!(
+                "checkpointed episode has {} obstacles, scenario `{}` has {}",
+                s.episode.obstacles.len(),
+                self.scenario.name,
+                self.scenario.obstacle_count()
+            )));
+        }
+        let initial_error = distance(&s.episode.start, &s.episode.goal);
+        self.reset_to(s.episode);
+        self.initial_error = initial_error;
+        self.q = s.q;
+        self.tip = forward(&self.q, &self.cfg.robot.section_lengths).point();
+        self.error = distance(&self.tip, &self.episode.goal);
+        self.steps = s.steps;
+        self.status = s.status;
+        self.last_action = s.last_action;
+        self.update_distances();
+        Ok(())
     }
 
     /// Applies one action (three curvature-rate commands in `[-1, 1]`; finite values outside are

@@ -15,7 +15,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::{CollisionMode, EnvConfig};
 use crate::error::EnvError;
@@ -24,7 +24,7 @@ use crate::kinematics::{backbone, forward, Curvatures};
 use crate::scenario::{Placement, Scenario};
 
 /// Everything that defines one episode.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Episode {
     /// The seed it was generated from.
     pub seed: u64,

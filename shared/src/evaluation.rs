@@ -158,59 +158,108 @@ impl Summary {
     }
 }
 
-/// Runs the episode `env` is at to its end with `ctrl` and records it.
-pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRecord, EnvError> {
-    let has_obstacles = !env.episode().obstacles.is_empty();
-    let mut rec = EpisodeRecord {
-        seed: env.episode().seed,
-        status: Status::Running,
-        steps: 0,
-        episode_return: 0.0,
-        path_length: 0.0,
-        smoothness: 0.0,
-        final_error: env.error(),
-        min_clearance: has_obstacles.then(|| env.clearance()),
-    };
-    let mut obs = vec![0.0; env.obs_dim()];
-    let mut prev_action = [0.0f32; 3];
-    let mut action_change = 0.0;
-    while !rec.status.done() {
-        env.observe(&mut obs);
-        let action = ctrl.act(env, &obs);
-        let before = env.tip();
-        let out = env.step(&action)?;
-        let applied = env.last_action();
-        action_change += (0..3).map(|i| ((applied[i] - prev_action[i]) as f64).powi(2)).sum::<f64>().sqrt();
-        prev_action = applied;
-        rec.path_length += distance(&before, &env.tip());
-        rec.episode_return += out.reward;
-        rec.status = out.status;
-        if let Some(c) = rec.min_clearance.as_mut() {
-            *c = c.min(env.clearance());
-        }
-    }
-    rec.steps = env.steps();
-    rec.smoothness = action_change / rec.steps.max(1) as f64;
-    rec.final_error = env.error();
-    Ok(rec)
+/// Accumulates one episode's metrics step by step.
+#[derive(Debug, Clone)]
+pub struct EpisodeTracker {
+    rec: EpisodeRecord,
+    prev_action: [f32; 3],
+    action_change: f64,
 }
 
-/// Evaluates `ctrl` on the episodes of `seeds` in `scenario`.
+impl EpisodeTracker {
+    /// Starts tracking the episode `env` has just been reset to.
+    pub fn start(env: &Env) -> Self {
+        let has_obstacles = !env.episode().obstacles.is_empty();
+        let rec = EpisodeRecord {
+            seed: env.episode().seed,
+            status: Status::Running,
+            steps: 0,
+            episode_return: 0.0,
+            path_length: 0.0,
+            smoothness: 0.0,
+            final_error: env.error(),
+            min_clearance: has_obstacles.then(|| env.clearance()),
+        };
+        Self { rec, prev_action: [0.0; 3], action_change: 0.0 }
+    }
+
+    /// Steps `env` with `action` and records the step.
+    pub fn step(&mut self, env: &mut Env, action: &[f32]) -> Result<Status, EnvError> {
+        let before = env.tip();
+        let out = env.step(action)?;
+        let applied = env.last_action();
+        self.action_change += (0..3).map(|i| ((applied[i] - self.prev_action[i]) as f64).powi(2)).sum::<f64>().sqrt();
+        self.prev_action = applied;
+        let r = &mut self.rec;
+        r.path_length += distance(&before, &env.tip());
+        r.episode_return += out.reward;
+        r.status = out.status;
+        r.steps = env.steps();
+        r.final_error = env.error();
+        if let Some(c) = r.min_clearance.as_mut() {
+            *c = c.min(env.clearance());
+        }
+        Ok(out.status)
+    }
+
+    /// The record so far (complete once the status is done).
+    pub fn finish(mut self) -> EpisodeRecord {
+        self.rec.smoothness = self.action_change / self.rec.steps.max(1) as f64;
+        self.rec
+    }
+}
+
+/// Runs the episode `env` is at to its end with `ctrl` and records it.
+pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRecord, EnvError> {
+    let mut tracker = EpisodeTracker::start(env);
+    let mut obs = vec![0.0; env.obs_dim()];
+    let mut action = [0.0f32; 3];
+    loop {
+        env.observe(&mut obs);
+        ctrl.act_batch(&[&*env], &obs, &mut action);
+        if tracker.step(env, &action)?.done() {
+            return Ok(tracker.finish());
+        }
+    }
+}
+
+/// Evaluates `ctrl` on the episodes of `seeds` in `scenario`. All episodes run in lockstep, so a
+/// learned policy acts on every running episode with one batched forward pass.
 pub fn evaluate(
     cfg: &EnvConfig,
     scenario: &Scenario,
     ctrl: &mut dyn Controller,
     seeds: Range<u64>,
 ) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
-    let mut records = Vec::with_capacity(seeds.clone().count());
-    let mut env: Option<Env> = None;
+    let mut envs = Vec::new();
     for seed in seeds {
-        match env.as_mut() {
-            Some(e) => e.reset(seed)?,
-            None => env = Some(Env::new(cfg.clone(), scenario.clone(), seed)?),
-        }
-        records.push(run_episode(env.as_mut().expect("set above"), ctrl)?);
+        envs.push(Env::new(cfg.clone(), scenario.clone(), seed)?);
     }
+    let mut trackers: Vec<Option<EpisodeTracker>> = envs.iter().map(|e| Some(EpisodeTracker::start(e))).collect();
+    let mut records: Vec<Option<EpisodeRecord>> = vec![None; envs.len()];
+    let dim = envs.first().map_or(0, Env::obs_dim);
+    let mut running: Vec<usize> = (0..envs.len()).collect();
+    let (mut obs, mut actions) = (Vec::new(), Vec::new());
+    while !running.is_empty() {
+        obs.resize(running.len() * dim, 0.0);
+        actions.resize(running.len() * 3, 0.0);
+        for (row, &i) in running.iter().enumerate() {
+            envs[i].observe(&mut obs[row * dim..(row + 1) * dim]);
+        }
+        let batch: Vec<&Env> = running.iter().map(|&i| &envs[i]).collect();
+        ctrl.act_batch(&batch, &obs, &mut actions);
+        let mut still = Vec::with_capacity(running.len());
+        for (row, &i) in running.iter().enumerate() {
+            let tracker = trackers[i].as_mut().expect("running episodes have trackers");
+            if tracker.step(&mut envs[i], &actions[row * 3..row * 3 + 3])?.done() {
+                records[i] = trackers[i].take().map(EpisodeTracker::finish);
+            } else {
+                still.push(i);
+            }
+        }
+        running = still;
+    }
+    let records: Vec<EpisodeRecord> = records.into_iter().map(|r| r.expect("every episode finished")).collect();
     Ok((Summary::of(&scenario.name, &records, cfg.max_steps), records))
 }
 

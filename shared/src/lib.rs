@@ -4,7 +4,8 @@
 //! Owns: kinematics, episode generation, scenarios as data, the reward, observation layouts, the
 //! vectorised environment, evaluation metrics, and the classical baseline controller.
 //!
-//! Must not know: tokio, tonic, candle, files or the network. Configuration arrives parsed from
+//! Must not know: tokio, tonic, files or the network. candle is its tensor layer only for the
+//! network definitions both the learner and the workers run (`network`). Configuration arrives parsed from
 //! strings; IO belongs to the binaries. That keeps this crate deterministic and cheap to test.
 //!
 //! Layout:
@@ -14,6 +15,7 @@
 //! - [`reward`], [`observation`]: pure functions of the state.
 //! - [`env`], [`vec_env`]: one instance, and many with automatic reset.
 //! - [`controller`], [`evaluation`]: what picks actions, and the evaluation protocol.
+//! - [`network`]: the actor and critic MLPs (candle), their weights as plain data.
 
 pub mod config;
 pub mod controller;
@@ -21,8 +23,10 @@ pub mod env;
 pub mod episode;
 pub mod error;
 pub mod evaluation;
+pub mod export;
 pub mod geometry;
 pub mod kinematics;
+pub mod network;
 pub mod observation;
 pub mod reward;
 pub mod scenario;

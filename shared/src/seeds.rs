@@ -2,6 +2,34 @@
 //! 2^63); training episodes use mixed seeds with the top bit set, so the two sets are disjoint by
 //! construction, not by luck.
 
+/// The position of a ChaCha8 stream, so a checkpoint can resume it exactly.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    /// The 32-byte key.
+    pub seed: [u8; 32],
+    /// Stream id.
+    pub stream: u64,
+    /// Word position, as a decimal string (a u128).
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// The state of `rng`.
+    pub fn of(rng: &rand_chacha::ChaCha8Rng) -> Self {
+        Self { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos().to_string() }
+    }
+
+    /// A generator at exactly this state.
+    pub fn restore(&self) -> Result<rand_chacha::ChaCha8Rng, String> {
+        use rand::SeedableRng;
+        let pos: u128 = self.word_pos.parse().map_err(|e| format!("rng word position {:?}: {e}", self.word_pos))?;
+        let mut rng = rand_chacha::ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(pos);
+        Ok(rng)
+    }
+}
+
 /// Set in every training episode seed and in no evaluation seed.
 pub const TRAINING_SEED_BIT: u64 = 1 << 63;
 
@@ -37,6 +65,16 @@ mod tests {
         }
         assert!(evaluation_seeds(u64::MAX - 5, 3).is_err());
         assert_eq!(evaluation_seeds(10, 3).unwrap(), 10..13);
+    }
+
+    #[test]
+    fn an_rng_state_resumes_the_stream_exactly() {
+        use rand::{Rng, SeedableRng};
+        let mut a = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let _: Vec<u32> = (0..13).map(|_| a.random()).collect();
+        let mut b = RngState::of(&a).restore().unwrap();
+        let (x, y): (Vec<u64>, Vec<u64>) = ((0..20).map(|_| a.random()).collect(), (0..20).map(|_| b.random()).collect());
+        assert_eq!(x, y);
     }
 
     #[test]

@@ -23,6 +23,15 @@ pub struct VecStep {
     pub statuses: Vec<Status>,
 }
 
+/// The mutable state of a [`VecEnv`], for checkpoints.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct VecEnvState {
+    /// Each instance.
+    pub envs: Vec<crate::env::EnvState>,
+    /// Episodes started per instance.
+    pub episodes: Vec<u64>,
+}
+
 /// A batch of environments with automatic reset.
 #[derive(Debug, Clone)]
 pub struct VecEnv {
@@ -71,6 +80,28 @@ impl VecEnv {
     /// The instances (read-only: for metrics and plots).
     pub fn envs(&self) -> &[Env] {
         &self.envs
+    }
+
+    /// The state to checkpoint.
+    pub fn state(&self) -> VecEnvState {
+        VecEnvState { envs: self.envs.iter().map(Env::state).collect(), episodes: self.episodes.clone() }
+    }
+
+    /// Resumes from a checkpointed state of the same size.
+    pub fn restore(&mut self, s: VecEnvState) -> Result<(), EnvError> {
+        if s.envs.len() != self.envs.len() || s.episodes.len() != self.envs.len() {
+            return Err(EnvError::InvalidConfig(format!(
+                "checkpoint has {} environment instances, this worker runs {}",
+                s.envs.len(),
+                self.envs.len()
+            )));
+        }
+        for (i, (env, st)) in self.envs.iter_mut().zip(s.envs).enumerate() {
+            env.restore(st)?;
+            env.observe(&mut self.obs[i * self.obs_dim..(i + 1) * self.obs_dim]);
+        }
+        self.episodes = s.episodes;
+        Ok(())
     }
 
     /// Steps every instance with its three action components from `actions` (`(len, 3)`

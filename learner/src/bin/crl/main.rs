@@ -5,6 +5,7 @@
 //! scenario). Errors print once, on one line, prefixed `crl: error:`.
 
 mod sim_commands;
+mod train_commands;
 
 use std::process::ExitCode;
 
@@ -26,14 +27,25 @@ enum Command {
     Episode(sim_commands::EpisodeArgs),
     /// Run a controller over evaluation episodes and print the metrics.
     Simulate(sim_commands::SimulateArgs),
+    /// Train a policy in local single-node mode; ends with an evaluation.
+    Train(train_commands::TrainArgs),
+    /// Evaluate an exported actor by the evaluation protocol.
+    Eval(train_commands::EvalArgs),
 }
 
 fn main() -> ExitCode {
+    // candle's matrix products are slower on two threads than on one for these small matrices
+    // (`../shared/spec/anchors.md`); one thread is also what makes runs reproducible.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Fk(a) => sim_commands::fk(a),
         Command::Episode(a) => sim_commands::episode(a),
         Command::Simulate(a) => sim_commands::simulate(a),
+        Command::Train(a) => train_commands::train(a),
+        Command::Eval(a) => train_commands::eval(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,60 @@
+//! Learner speed: one full DDPG update (target, critic step, actor step, soft update) with the
+//! paper's networks at batch 128, actor inference at batch 1 and 64, and env steps/s.
+//! Prints medians and p90 over timed repetitions.
+//!
+//! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run).
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use crl_learner::ddpg::{Ddpg, DdpgConfig};
+use crl_learner::replay::Batch;
+use crl_shared::network::act_batch;
+
+fn percentiles(mut v: Vec<f64>) -> (f64, f64) {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    (v[v.len() / 2], v[(v.len() * 9) / 10])
+}
+
+fn time_each(reps: usize, mut f: impl FnMut()) -> Vec<f64> {
+    for _ in 0..reps.min(20) {
+        f();
+    }
+    (0..reps)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .collect()
+}
+
+fn main() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    let quick = std::env::args().any(|a| a == "--quick");
+    let reps = if quick { 50 } else { 300 };
+    let (obs_dim, act_dim, n) = (10, 3, 128);
+    let batch = Batch {
+        len: n,
+        obs: (0..n * obs_dim).map(|i| (i as f32 * 0.37).sin()).collect(),
+        actions: (0..n * act_dim).map(|i| (i as f32 * 0.11).cos()).collect(),
+        rewards: (0..n).map(|i| -(i as f32) / n as f32).collect(),
+        next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.41).sin()).collect(),
+        terminal: (0..n).map(|i| (i % 50 == 0) as u8 as f32).collect(),
+    };
+    let mut agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
+    let (med, p90) = percentiles(time_each(reps, || {
+        black_box(agent.update(&batch).unwrap());
+    }));
+    println!("threads                     {}", std::env::var("RAYON_NUM_THREADS").unwrap());
+    println!("update (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)", med * 1e3, p90 * 1e3, 1.0 / med);
+    for b in [1usize, 64] {
+        let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
+        let (med, p90) = percentiles(time_each(reps * 10, || {
+            black_box(act_batch(agent.actor(), &obs, b).unwrap());
+        }));
+        println!("actor inference, batch {b:<3}  median {:.1} us  p90 {:.1} us", med * 1e6, p90 * 1e6);
+    }
+}

@@ -1,0 +1,243 @@
+//! `crl train` and `crl eval`.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use crl_learner::run_dir::{utc_stamp, RunDir};
+use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
+use crl_rollout_worker::EpisodeSummary;
+use crl_shared::evaluation::{evaluate, Summary};
+use crl_shared::export::ExportedActor;
+use crl_shared::network::{ActorPolicy, Mlp};
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::{ScenarioRegistry, Status};
+use serde_json::json;
+
+use crate::sim_commands::EnvSource;
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Scenario (overrides the config file's `scenario`).
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Training configuration (TOML; any subset of `TrainConfig`).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Run seed (overrides the config file).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Env-step budget (overrides `schedule.total_env_steps`).
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Wall-time budget in seconds (overrides `schedule.time_budget_s`).
+    #[arg(long)]
+    time_budget: Option<f64>,
+    /// Experiment name, part of the run directory's name.
+    #[arg(long, default_value = "ddpg")]
+    name: String,
+    /// Where run directories go.
+    #[arg(long, default_value = "runs")]
+    runs_dir: PathBuf,
+    /// Extra scenarios (TOML `[[scenario]]` tables).
+    #[arg(long, value_name = "FILE")]
+    scenarios: Option<PathBuf>,
+    /// Also copy the trained actor to this path.
+    #[arg(long, value_name = "FILE")]
+    export: Option<PathBuf>,
+}
+
+/// Live progress on stderr: one rewritten line on a terminal, a line every 10 s otherwise.
+struct ProgressBar {
+    start: Instant,
+    last: f64,
+    tty: bool,
+    recent: std::collections::VecDeque<bool>,
+    last_eval: Option<f64>,
+    total_steps: u64,
+}
+
+impl ProgressBar {
+    fn print(&mut self, t: &Progress, force: bool) {
+        let now = self.start.elapsed().as_secs_f64();
+        let every = if self.tty { 0.5 } else { 10.0 };
+        if !force && now - self.last < every {
+            return;
+        }
+        let rate = |n: u64| if now > 0.0 { n as f64 / now } else { 0.0 };
+        let train =
+            if self.recent.is_empty() { 0.0 } else { 100.0 * self.recent.iter().filter(|s| **s).count() as f64 / self.recent.len() as f64 };
+        let eval = self.last_eval.map_or("-".into(), |e| format!("{:.0}%", 100.0 * e));
+        let line = format!(
+            "[{:>6.0}s] steps {}/{} ({:.0}/s) updates {} ({:.0}/s) episodes {} train-success(last 100) {:.0}% eval {}",
+            now,
+            t.env_steps,
+            self.total_steps,
+            rate(t.env_steps),
+            t.updates,
+            rate(t.updates),
+            t.episodes,
+            train,
+            eval
+        );
+        if self.tty {
+            eprint!("\r{line}\x1b[K");
+        } else {
+            eprintln!("{line}");
+        }
+        self.last = now;
+    }
+}
+
+struct Observers<'a> {
+    run: &'a mut RunDir,
+    bar: ProgressBar,
+}
+
+impl TrainObserver for Observers<'_> {
+    fn episode(&mut self, t: &Progress, e: &EpisodeSummary) {
+        self.run.episode(t, e);
+        self.bar.recent.push_back(e.status == Status::Success);
+        if self.bar.recent.len() > 100 {
+            self.bar.recent.pop_front();
+        }
+        self.bar.print(t, false);
+    }
+    fn update(&mut self, t: &Progress, s: &crl_learner::ddpg::UpdateStats) {
+        self.run.update(t, s);
+        self.bar.print(t, false);
+    }
+    fn evaluation(&mut self, t: &Progress, s: &Summary) {
+        self.run.evaluation(t, s);
+        self.bar.last_eval = Some(s.success.rate);
+        self.bar.print(t, true);
+    }
+}
+
+fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let mut cfg = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(s) = &a.scenario {
+        cfg.scenario = s.clone();
+    }
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    if let Some(s) = a.steps {
+        cfg.schedule.total_env_steps = s;
+    }
+    if let Some(t) = a.time_budget {
+        cfg.schedule.time_budget_s = t;
+    }
+    cfg.validate().map_err(anyhow::Error::msg)?;
+    Ok(cfg)
+}
+
+pub fn train(a: TrainArgs) -> Result<()> {
+    let cfg = load_config(&a)?;
+    let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
+    let scenario = reg.get(&cfg.scenario)?.clone();
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let run_path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
+    let mut run = RunDir::open(&run_path, false)?;
+    std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
+    eprintln!("crl: training {} for {} env steps into {}", cfg.scenario, cfg.schedule.total_env_steps, run_path.display());
+    let mut trainer = Trainer::new(cfg.clone(), scenario)?;
+    let bar = ProgressBar {
+        start: Instant::now(),
+        last: 0.0,
+        tty: std::io::stderr().is_terminal(),
+        recent: Default::default(),
+        last_eval: None,
+        total_steps: cfg.schedule.total_env_steps,
+    };
+    let mut obs = Observers { run: &mut run, bar };
+    let summary = trainer.run(&mut obs)?;
+    obs.bar.print(&trainer.progress, true);
+    if obs.bar.tty {
+        eprintln!();
+    }
+    run.flush()?;
+    let actor = ExportedActor {
+        weights: trainer.agent.actor().to_weights()?,
+        env: cfg.env.clone(),
+        scenario: cfg.scenario.clone(),
+        version: trainer.progress.updates,
+    };
+    let bytes = actor.to_bytes().map_err(anyhow::Error::msg)?;
+    std::fs::write(run_path.join("actor.safetensors"), &bytes)?;
+    if let Some(p) = &a.export {
+        std::fs::write(p, &bytes).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    let report = json!({ "progress": trainer.progress, "final_evaluation": summary });
+    std::fs::write(run_path.join("final_eval.json"), serde_json::to_string_pretty(&report)?)?;
+    print!("{}", summary.table());
+    println!(
+        "{:<22}{:.1} s ({} env steps, {} updates)",
+        "training wall time", trainer.progress.wall_s, trainer.progress.env_steps, trainer.progress.updates
+    );
+    println!("{:<22}{}", "run directory", run_path.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Exported actor (`actor.safetensors` of a run, or a file under policies/).
+    #[arg(long, value_name = "FILE")]
+    policy: PathBuf,
+    /// Scenario; defaults to the one the actor was trained on.
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Evaluation episodes.
+    #[arg(long, default_value_t = 100)]
+    episodes: u64,
+    /// First episode seed.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Extra scenarios (TOML `[[scenario]]` tables).
+    #[arg(long, value_name = "FILE")]
+    scenarios: Option<PathBuf>,
+}
+
+/// Loads an exported actor file with a message that names it.
+pub fn load_actor(path: &Path) -> Result<ExportedActor> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read policy {}", path.display()))?;
+    ExportedActor::from_bytes(&bytes)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("policy {} is not a usable actor", path.display()))
+}
+
+pub fn eval(a: EvalArgs) -> Result<()> {
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let actor = load_actor(&a.policy)?;
+    let mut reg = ScenarioRegistry::default();
+    if let Some(p) = &a.scenarios {
+        reg.load_toml_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)?;
+    }
+    let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
+    let needed = actor.obstacles().map_err(anyhow::Error::msg)?;
+    if scenario.obstacle_count() != needed {
+        bail!("policy expects {needed} obstacles but scenario `{}` has {}", scenario.name, scenario.obstacle_count());
+    }
+    let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
+    let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+    let (summary, records) = evaluate(&actor.env, &scenario, &mut ActorPolicy::new(net), seeds)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?);
+    } else {
+        print!("{}", summary.table());
+    }
+    Ok(())
+}

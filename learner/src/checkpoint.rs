@@ -1,0 +1,218 @@
+//! Checkpoints: the whole state of a local run in one safetensors file, so `crl train --resume`
+//! continues exactly where a run stopped (bit for bit in the deterministic local mode).
+//!
+//! Tensors: `actor.*`, `critic.*`, `actor_target.*`, `critic_target.*`, `worker_actor.*` (the
+//! network the worker was acting with), `actor_opt.{m,v}.*` and `critic_opt.{m,v}.*` (Adam
+//! moments), `replay.{obs,actions,rewards,next_obs,terminal}` (the filled part of the replay).
+//! Metadata (JSON strings): `format`, `config`, `scenario`, `progress`, `sample_rng`,
+//! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`.
+//!
+//! Files are written to a temporary name, flushed and renamed, so a crash mid-write leaves the
+//! previous checkpoint intact.
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{anyhow, Context, Result};
+use candle_core::{Device, Tensor};
+use crl_rollout_worker::WorkerState;
+use crl_shared::export::{from_safetensors, to_safetensors, NamedTensor};
+use crl_shared::network::Mlp;
+use crl_shared::seeds::RngState;
+use crl_shared::Scenario;
+
+use crate::config::TrainConfig;
+use crate::ddpg::{network_specs, Ddpg};
+use crate::optim::AdamState;
+use crate::trainer::{Progress, Trainer};
+
+/// Format tag of a checkpoint.
+pub const CHECKPOINT_FORMAT: &str = "continuum-rl.checkpoint.v1";
+
+fn net_tensors(prefix: &str, net: &Mlp) -> Result<Vec<NamedTensor>> {
+    Ok(net.to_weights()?.tensors.into_iter().map(|(n, s, v)| (format!("{prefix}.{n}"), s, v)).collect())
+}
+
+fn adam_tensors(prefix: &str, net: &Mlp, st: &AdamState) -> Vec<NamedTensor> {
+    let mut out = Vec::new();
+    for (i, (name, var)) in net.named_vars().into_iter().enumerate() {
+        out.push((format!("{prefix}.m.{name}"), var.dims().to_vec(), st.m[i].clone()));
+        out.push((format!("{prefix}.v.{name}"), var.dims().to_vec(), st.v[i].clone()));
+    }
+    out
+}
+
+/// Serialises the trainer's whole state.
+pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
+    let a = &t.agent;
+    let (at, ct) = a.targets();
+    let (aopt, copt) = a.optimiser_states();
+    let mut tensors = Vec::new();
+    tensors.extend(net_tensors("actor", a.actor())?);
+    tensors.extend(net_tensors("critic", a.critic())?);
+    tensors.extend(net_tensors("actor_target", at)?);
+    tensors.extend(net_tensors("critic_target", ct)?);
+    tensors.extend(net_tensors("worker_actor", t.worker.actor())?);
+    tensors.extend(adam_tensors("actor_opt", a.actor(), &aopt));
+    tensors.extend(adam_tensors("critic_opt", a.critic(), &copt));
+    let (replay, inserts) = t.replay.snapshot();
+    tensors.extend(replay);
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), CHECKPOINT_FORMAT.to_string());
+    meta.insert("config".into(), serde_json::to_string(&t.cfg)?);
+    meta.insert("scenario".into(), serde_json::to_string(t.scenario())?);
+    meta.insert("progress".into(), serde_json::to_string(&t.progress)?);
+    meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&t.sample_rng))?);
+    meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
+    meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
+    meta.insert("actor_opt_t".into(), aopt.t.to_string());
+    meta.insert("critic_opt_t".into(), copt.t.to_string());
+    meta.insert("replay_inserts".into(), inserts.to_string());
+    to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
+}
+
+/// Rebuilds a trainer from checkpoint bytes, validating every part.
+pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
+    let (tensors, meta) = from_safetensors(bytes).map_err(|e| anyhow!(e))?;
+    let get = |k: &str| meta.get(k).ok_or_else(|| anyhow!("checkpoint metadata `{k}` is missing"));
+    if get("format")? != CHECKPOINT_FORMAT {
+        return Err(anyhow!("checkpoint format is {:?}, expected {CHECKPOINT_FORMAT:?}", get("format")?));
+    }
+    let cfg: TrainConfig = serde_json::from_str(get("config")?).context("checkpoint `config`")?;
+    let scenario: Scenario = serde_json::from_str(get("scenario")?).context("checkpoint `scenario`")?;
+    let by_name: HashMap<&str, &NamedTensor> = tensors.iter().map(|t| (t.0.as_str(), t)).collect();
+    let lookup = |name: &str| by_name.get(name).map(|t| (t.1.clone(), t.2.clone()));
+    let mut trainer = Trainer::new(cfg.clone(), scenario)?;
+    let (actor_spec, critic_spec) = network_specs(&cfg.ddpg, trainer.replay.obs_dim(), trainer.replay.act_dim());
+    let net = |prefix: &str, spec: &crl_shared::network::MlpSpec| -> Result<Mlp> {
+        Mlp::from_tensors(spec.clone(), &format!("{prefix}."), |n| {
+            lookup(n).and_then(|(s, v)| Tensor::from_vec(v, s.as_slice(), &Device::Cpu).ok())
+        })
+        .map_err(|e| anyhow!("checkpoint: {e}"))
+    };
+    let actor = net("actor", &actor_spec)?;
+    let critic = net("critic", &critic_spec)?;
+    let targets = (net("actor_target", &actor_spec)?, net("critic_target", &critic_spec)?);
+    let worker_actor = net("worker_actor", &actor_spec)?;
+    let adam = |prefix: &str, net: &Mlp, t: u64| -> Result<AdamState> {
+        let mut st = AdamState { m: vec![], v: vec![], t };
+        for (name, _) in net.named_vars() {
+            for (which, dst) in [("m", &mut st.m), ("v", &mut st.v)] {
+                let key = format!("{prefix}.{which}.{name}");
+                dst.push(lookup(&key).ok_or_else(|| anyhow!("checkpoint tensor `{key}` is missing"))?.1);
+            }
+        }
+        Ok(st)
+    };
+    let parse_u64 = |k: &str| -> Result<u64> { get(k)?.parse().with_context(|| format!("checkpoint `{k}`")) };
+    let aopt = adam("actor_opt", &actor, parse_u64("actor_opt_t")?)?;
+    let copt = adam("critic_opt", &critic, parse_u64("critic_opt_t")?)?;
+    let progress: Progress = serde_json::from_str(get("progress")?).context("checkpoint `progress`")?;
+    let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
+    agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.agent = agent;
+    trainer.replay.restore(parse_u64("replay_inserts")?, lookup).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    let ws: WorkerState = serde_json::from_str(get("worker_state")?).context("checkpoint `worker_state`")?;
+    trainer.worker.restore(ws, worker_actor).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    let rng: RngState = serde_json::from_str(get("sample_rng")?).context("checkpoint `sample_rng`")?;
+    trainer.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
+    trainer.progress = progress;
+    Ok(trainer)
+}
+
+/// Writes a checkpoint atomically: temporary file, flush and sync, rename.
+pub fn save(t: &Trainer, path: &Path) -> Result<()> {
+    let bytes = to_bytes(t)?;
+    let tmp = path.with_extension("tmp");
+    {
+        let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        f.write_all(&bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot move checkpoint into {}", path.display()))?;
+    Ok(())
+}
+
+/// Reads a checkpoint file.
+pub fn load(path: &Path) -> Result<Trainer> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
+    from_bytes(&bytes).with_context(|| format!("checkpoint {} is not usable", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ddpg::DdpgConfig;
+    use crate::trainer::TrainObserver;
+    use crl_shared::network::Architecture;
+    use crl_shared::ScenarioRegistry;
+
+    struct Quiet;
+    impl TrainObserver for Quiet {}
+
+    pub(crate) fn tiny_config() -> TrainConfig {
+        let mut cfg = TrainConfig {
+            scenario: "medium".into(),
+            seed: 3,
+            ddpg: DdpgConfig {
+                actor_architecture: Architecture::A1,
+                critic_architecture: Architecture::A1,
+                batch_size: 16,
+                ..DdpgConfig::default()
+            },
+            ..TrainConfig::default()
+        };
+        cfg.worker.num_envs = 2;
+        cfg.schedule.min_replay = 40;
+        cfg.schedule.replay_capacity = 64; // small, so the ring wraps before the checkpoint
+        cfg.schedule.publish_every = 3;
+        cfg.env.max_steps = 30;
+        cfg
+    }
+
+    fn actor_values(t: &Trainer) -> Vec<f32> {
+        t.agent.actor().to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
+    }
+
+    #[test]
+    fn resuming_a_checkpoint_gives_the_same_next_updates_as_an_uninterrupted_run() {
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
+        for _ in 0..45 {
+            a.step(&mut Quiet).unwrap();
+        }
+        assert!(a.progress.updates > 0 && a.replay.inserts() > a.replay.capacity() as u64);
+        let bytes = to_bytes(&a).unwrap();
+        let mut b = from_bytes(&bytes).unwrap();
+        assert_eq!(actor_values(&a), actor_values(&b));
+        for _ in 0..5 {
+            a.step(&mut Quiet).unwrap();
+            b.step(&mut Quiet).unwrap();
+        }
+        assert_eq!(a.progress, b.progress);
+        assert_eq!(actor_values(&a), actor_values(&b), "bit-identical actors after resuming");
+        let (ca, cb) = (a.agent.critic().to_weights().unwrap(), b.agent.critic().to_weights().unwrap());
+        assert_eq!(ca, cb);
+    }
+
+    #[test]
+    fn a_corrupt_or_foreign_checkpoint_is_refused_with_a_reason() {
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
+        for _ in 0..25 {
+            a.step(&mut Quiet).unwrap();
+        }
+        let bytes = to_bytes(&a).unwrap();
+        let err = from_bytes(&bytes[..bytes.len() / 2]).err().unwrap().to_string();
+        assert!(err.contains("safetensors"), "{err}");
+        let (mut tensors, mut meta) = from_safetensors(&bytes).unwrap();
+        meta.insert("format".into(), "something-else".into());
+        assert!(from_bytes(&to_safetensors(&tensors, meta.clone()).unwrap()).err().unwrap().to_string().contains("format"));
+        meta.insert("format".into(), CHECKPOINT_FORMAT.into());
+        tensors.retain(|t| t.0 != "critic.l1.bias");
+        let err = from_bytes(&to_safetensors(&tensors, meta).unwrap()).err().unwrap().to_string();
+        assert!(err.contains("critic.l1.bias"), "{err}");
+    }
+}

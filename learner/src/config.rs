@@ -1,0 +1,140 @@
+//! The training configuration: one tree whose `Default` is the project's default run, with the
+//! paper's DDPG hyperparameters inside. Files give any subset; `validate` names a bad field.
+
+use crl_rollout_worker::WorkerConfig;
+use crl_shared::EnvConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::ddpg::DdpgConfig;
+
+/// How training interleaves acting and learning.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScheduleConfig {
+    /// Stop after this many env steps (summed over instances).
+    pub total_env_steps: u64,
+    /// Stop after this much wall time in seconds (0: no limit).
+    pub time_budget_s: f64,
+    /// Updates start once the replay holds this many transitions.
+    pub min_replay: usize,
+    /// Gradient updates per env step (the replay ratio; the paper: 1).
+    pub updates_per_env_step: f64,
+    /// Replay capacity in transitions (the paper: 1e6).
+    pub replay_capacity: usize,
+    /// Workers get the new actor every this many updates.
+    pub publish_every: u64,
+    /// Evaluate the deterministic actor every this many env steps (0: only at the end).
+    pub eval_every_env_steps: u64,
+    /// Episodes per periodic evaluation.
+    pub eval_episodes: u64,
+    /// Episodes of the final evaluation.
+    pub final_eval_episodes: u64,
+    /// First seed of every evaluation (below 2^63, disjoint from training seeds).
+    pub eval_seed: u64,
+    /// Write a checkpoint every this many updates (0: only at the end).
+    pub checkpoint_every: u64,
+}
+
+impl Default for ScheduleConfig {
+    fn default() -> Self {
+        Self {
+            total_env_steps: 100_000,
+            time_budget_s: 0.0,
+            min_replay: 1_000,
+            updates_per_env_step: 1.0,
+            replay_capacity: 1_000_000,
+            publish_every: 1,
+            eval_every_env_steps: 10_000,
+            eval_episodes: 50,
+            final_eval_episodes: 100,
+            eval_seed: 1_000_000,
+            checkpoint_every: 0,
+        }
+    }
+}
+
+/// Everything a training run needs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Scenario name.
+    pub scenario: String,
+    /// Run seed: networks, noise, replay sampling and training episodes derive from it.
+    pub seed: u64,
+    /// The environment.
+    pub env: EnvConfig,
+    /// The learner's algorithm.
+    pub ddpg: DdpgConfig,
+    /// How the (local) worker acts.
+    pub worker: WorkerConfig,
+    /// Acting/learning interleaving and budgets.
+    pub schedule: ScheduleConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            scenario: "easy".into(),
+            seed: 0,
+            env: EnvConfig::default(),
+            ddpg: DdpgConfig::default(),
+            worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
+            schedule: ScheduleConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses TOML (any subset of fields) and validates.
+    pub fn from_toml_str(text: &str) -> Result<Self, String> {
+        let cfg: Self = toml::from_str(text).map_err(|e| format!("cannot parse training configuration: {e}"))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks ranges; the message names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        self.env.validate().map_err(|e| match e {
+            crl_shared::ConfigError::Invalid { field, reason } => format!("invalid configuration field `env.{field}`: {reason}"),
+            other => other.to_string(),
+        })?;
+        let d = &self.ddpg;
+        let bad = |f: &str, why: String| Err(format!("invalid configuration field `{f}`: {why}"));
+        if !(0.0..1.0).contains(&d.gamma) {
+            return bad("ddpg.gamma", format!("must lie in [0, 1), got {}", d.gamma));
+        }
+        if !(d.tau > 0.0 && d.tau <= 1.0) {
+            return bad("ddpg.tau", format!("must lie in (0, 1], got {}", d.tau));
+        }
+        if d.batch_size == 0 {
+            return bad("ddpg.batch_size", "must be at least 1, got 0".into());
+        }
+        for (f, o) in [("ddpg.actor_optim", &d.actor_optim), ("ddpg.critic_optim", &d.critic_optim)] {
+            if !(o.lr.is_finite() && o.lr > 0.0) {
+                return bad(&format!("{f}.lr"), format!("must be a positive number, got {}", o.lr));
+            }
+        }
+        if self.worker.num_envs == 0 {
+            return bad("worker.num_envs", "must be at least 1, got 0".into());
+        }
+        let s = &self.schedule;
+        if s.replay_capacity == 0 {
+            return bad("schedule.replay_capacity", "must be at least 1, got 0".into());
+        }
+        if !(s.updates_per_env_step.is_finite() && s.updates_per_env_step >= 0.0) {
+            return bad("schedule.updates_per_env_step", format!("must be 0 or more, got {}", s.updates_per_env_step));
+        }
+        if s.publish_every == 0 {
+            return bad("schedule.publish_every", "must be at least 1, got 0".into());
+        }
+        if s.min_replay > s.replay_capacity {
+            return bad(
+                "schedule.min_replay",
+                format!("{} exceeds schedule.replay_capacity {}, so updates would never start", s.min_replay, s.replay_capacity),
+            );
+        }
+        crl_shared::seeds::evaluation_seeds(s.eval_seed, s.eval_episodes.max(s.final_eval_episodes))
+            .map_err(|e| format!("schedule.eval_seed: {e}"))?;
+        Ok(())
+    }
+}

@@ -1,0 +1,268 @@
+//! Adam and the soft target update as in-place kernels on candle's CPU storage.
+//!
+//! candle-nn's `AdamW` builds a new tensor for every elementwise operation (about 1.7 ms per
+//! paper-sized network per step) and keeps its moments private, so they cannot be checkpointed.
+//! [`Adam`] keeps the moments as plain `f32` vectors it owns and updates each parameter in one
+//! pass through an [`InplaceOp2`]; `tests::matches_candle_adamw_without_weight_decay` pins it to
+//! the plain candle optimiser.
+//!
+//! Update (Kingma & Ba; `torch.optim.Adam` with no weight decay):
+//! `m = b1 m + (1-b1) g`, `v = b2 v + (1-b2) g^2`, `p -= lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)`.
+
+use std::cell::RefCell;
+
+use candle_core::backprop::GradStore;
+use candle_core::{bail, CpuStorage, InplaceOp2, Layout, Result, Var};
+use serde::{Deserialize, Serialize};
+
+/// Adam's hyperparameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdamConfig {
+    /// Learning rate (the paper's Table 3: 1e-3).
+    pub lr: f64,
+    /// First-moment decay.
+    pub beta1: f64,
+    /// Second-moment decay.
+    pub beta2: f64,
+    /// Denominator guard.
+    pub eps: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+}
+
+/// Adam over a fixed list of parameters, with moments it owns (and checkpoints).
+#[derive(Debug, Clone)]
+pub struct Adam {
+    cfg: AdamConfig,
+    params: Vec<Var>,
+    /// First moments, one vector per parameter, same length as the parameter.
+    m: Vec<Vec<f32>>,
+    /// Second moments.
+    v: Vec<Vec<f32>>,
+    /// Steps taken.
+    t: u64,
+}
+
+/// Adam's resumable state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AdamState {
+    /// First moments per parameter.
+    pub m: Vec<Vec<f32>>,
+    /// Second moments per parameter.
+    pub v: Vec<Vec<f32>>,
+    /// Steps taken.
+    pub t: u64,
+}
+
+impl Adam {
+    /// Adam over `params`, moments at zero.
+    pub fn new(params: Vec<Var>, cfg: AdamConfig) -> Self {
+        let m: Vec<Vec<f32>> = params.iter().map(|p| vec![0.0; p.elem_count()]).collect();
+        Self { cfg, v: m.clone(), m, params, t: 0 }
+    }
+
+    /// One step on the gradients of `grads`; a parameter without a gradient is left alone.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.t += 1;
+        let c = &self.cfg;
+        let t = self.t as i32;
+        let kernel_base =
+            (c.lr as f32, c.beta1 as f32, c.beta2 as f32, c.eps as f32, 1.0 - c.beta1.powi(t) as f32, 1.0 - c.beta2.powi(t) as f32);
+        for (i, p) in self.params.iter().enumerate() {
+            let Some(g) = grads.get(p.as_tensor()) else { continue };
+            let (lr, b1, b2, eps, bc1, bc2) = kernel_base;
+            let op = AdamKernel { m: RefCell::new(&mut self.m[i]), v: RefCell::new(&mut self.v[i]), lr, b1, b2, eps, bc1, bc2 };
+            p.as_tensor().inplace_op2(g, &op)?;
+        }
+        Ok(())
+    }
+
+    /// The moments and step count, for a checkpoint.
+    pub fn state(&self) -> AdamState {
+        AdamState { m: self.m.clone(), v: self.v.clone(), t: self.t }
+    }
+
+    /// Restores moments and step count; shapes must match the parameters.
+    pub fn restore(&mut self, s: AdamState) -> std::result::Result<(), String> {
+        if s.m.len() != self.params.len() || s.v.len() != self.params.len() {
+            return Err(format!("optimiser state has {} moment tensors, expected {}", s.m.len(), self.params.len()));
+        }
+        for (i, p) in self.params.iter().enumerate() {
+            if s.m[i].len() != p.elem_count() || s.v[i].len() != p.elem_count() {
+                return Err(format!("optimiser moment {i} has {} values, expected {}", s.m[i].len(), p.elem_count()));
+            }
+        }
+        self.m = s.m;
+        self.v = s.v;
+        self.t = s.t;
+        Ok(())
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.t
+    }
+}
+
+fn contiguous<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+        _ => bail!("{what}: expected a contiguous f32 tensor"),
+    }
+}
+
+fn contiguous_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+        _ => bail!("{what}: expected a contiguous f32 tensor"),
+    }
+}
+
+struct AdamKernel<'a> {
+    m: RefCell<&'a mut [f32]>,
+    v: RefCell<&'a mut [f32]>,
+    lr: f32,
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    bc1: f32,
+    bc2: f32,
+}
+
+impl InplaceOp2 for AdamKernel<'_> {
+    fn name(&self) -> &'static str {
+        "adam-step"
+    }
+
+    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, src: &CpuStorage, src_l: &Layout) -> Result<()> {
+        let p = contiguous_mut(dst, dst_l, "adam parameter")?;
+        let g = contiguous(src, src_l, "adam gradient")?;
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        if g.len() != p.len() || m.len() != p.len() {
+            bail!("adam: parameter, gradient and moment sizes differ");
+        }
+        let (b1, b2, lr, eps) = (self.b1, self.b2, self.lr, self.eps);
+        let (inv_bc1, inv_bc2) = (1.0 / self.bc1, 1.0 / self.bc2);
+        for i in 0..p.len() {
+            let gi = g[i];
+            let mi = b1 * m[i] + (1.0 - b1) * gi;
+            let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
+            m[i] = mi;
+            v[i] = vi;
+            p[i] -= lr * (mi * inv_bc1) / ((vi * inv_bc2).sqrt() + eps);
+        }
+        Ok(())
+    }
+}
+
+struct SoftUpdateKernel {
+    tau: f32,
+}
+
+impl InplaceOp2 for SoftUpdateKernel {
+    fn name(&self) -> &'static str {
+        "soft-update"
+    }
+
+    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, src: &CpuStorage, src_l: &Layout) -> Result<()> {
+        let target = contiguous_mut(dst, dst_l, "target parameter")?;
+        let online = contiguous(src, src_l, "online parameter")?;
+        if target.len() != online.len() {
+            bail!("soft update: target and online sizes differ");
+        }
+        let tau = self.tau;
+        for (t, o) in target.iter_mut().zip(online) {
+            *t += tau * (o - *t);
+        }
+        Ok(())
+    }
+}
+
+/// `target <- tau online + (1 - tau) target` for each pair of parameters (paper eq. 22).
+pub fn soft_update(target: &[Var], online: &[Var], tau: f64) -> Result<()> {
+    let op = SoftUpdateKernel { tau: tau as f32 };
+    for (t, o) in target.iter().zip(online) {
+        t.as_tensor().inplace_op2(o.as_tensor(), &op)?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Tensor};
+    use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+
+    fn quadratic_loss(vars: &[Var], target: &Tensor) -> Result<Tensor> {
+        // Sum of squared distances of a matrix and a bias to fixed values, plus a product term
+        // so the gradients differ between entries.
+        let w = vars[0].as_tensor();
+        let b = vars[1].as_tensor();
+        let y = w.matmul(&b.unsqueeze(1)?)?.squeeze(1)?;
+        (y - target)?.sqr()?.sum_all()? + (w.sqr()?.sum_all()? * 0.1)?
+    }
+
+    fn fresh() -> Vec<Var> {
+        let w = Tensor::from_vec((0..12).map(|i| (i as f32 * 0.7).sin()).collect::<Vec<_>>(), (3, 4), &Device::Cpu).unwrap();
+        let b = Tensor::from_vec(vec![0.5f32, -0.25, 1.0, 0.1], 4, &Device::Cpu).unwrap();
+        vec![Var::from_tensor(&w).unwrap(), Var::from_tensor(&b).unwrap()]
+    }
+
+    #[test]
+    fn matches_candle_adamw_without_weight_decay() {
+        let target = Tensor::new(&[1.0f32, -2.0, 0.5], &Device::Cpu).unwrap();
+        let ours = fresh();
+        let theirs = fresh();
+        let cfg = AdamConfig::default();
+        let mut adam = Adam::new(ours.clone(), cfg);
+        let params = ParamsAdamW { lr: cfg.lr, beta1: cfg.beta1, beta2: cfg.beta2, eps: cfg.eps, weight_decay: 0.0 };
+        let mut reference = AdamW::new(theirs.clone(), params).unwrap();
+        for _ in 0..50 {
+            adam.step(&quadratic_loss(&ours, &target).unwrap().backward().unwrap()).unwrap();
+            reference.backward_step(&quadratic_loss(&theirs, &target).unwrap()).unwrap();
+        }
+        for (a, b) in ours.iter().zip(&theirs) {
+            let (a, b) = (
+                a.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                b.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            );
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+            }
+        }
+        assert_eq!(adam.steps(), 50);
+    }
+
+    #[test]
+    fn soft_update_moves_targets_by_tau_and_matches_plain_tensor_ops() {
+        let online = fresh();
+        let target: Vec<Var> = fresh().iter().map(|v| Var::from_tensor(&(v.as_tensor() * 2.0).unwrap()).unwrap()).collect();
+        let expected: Vec<Vec<f32>> = target
+            .iter()
+            .zip(&online)
+            .map(|(t, o)| {
+                ((o.as_tensor() * 0.01).unwrap() + (t.as_tensor() * 0.99).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+            })
+            .collect();
+        soft_update(&target, &online, 0.01).unwrap();
+        for (t, e) in target.iter().zip(&expected) {
+            let got: Vec<f32> = t.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            for (g, w) in got.iter().zip(e) {
+                assert!((g - w).abs() < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn restore_refuses_moments_of_the_wrong_shape() {
+        let mut adam = Adam::new(fresh(), AdamConfig::default());
+        let mut s = adam.state();
+        s.m[0].pop();
+        assert!(adam.restore(s).unwrap_err().contains("moment 0"));
+    }
+}

@@ -1,0 +1,186 @@
+//! The local single-node trainer: one [`RolloutWorker`] and the learner core in one thread, with
+//! a fixed interleaving (one env step of every instance, then the updates it has earned), so a
+//! run is reproduced bit for bit from its seed.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
+use crl_shared::evaluation::{evaluate, Summary};
+use crl_shared::kinematics::SECTIONS;
+use crl_shared::network::ActorPolicy;
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::{Scenario, Status};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::TrainConfig;
+use crate::ddpg::{Ddpg, UpdateStats};
+use crate::replay::{Batch, ReplayBuffer, Transition};
+
+/// Something that watches training: the run directory, a progress bar, a test.
+pub trait TrainObserver {
+    /// A training episode ended.
+    fn episode(&mut self, _t: &Progress, _e: &EpisodeSummary) {}
+    /// An update ran (called every `log_every` updates with that update's stats).
+    fn update(&mut self, _t: &Progress, _s: &UpdateStats) {}
+    /// A periodic or final evaluation finished.
+    fn evaluation(&mut self, _t: &Progress, _s: &Summary) {}
+    /// Asked after each env step; `true` stops training (e.g. Ctrl-C).
+    fn should_stop(&mut self) -> bool {
+        false
+    }
+}
+
+/// Counters of a run.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Progress {
+    /// Env steps, summed over instances.
+    pub env_steps: u64,
+    /// Gradient updates.
+    pub updates: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Training episodes that succeeded.
+    pub successes: u64,
+    /// Wall time of this process's part of the run, seconds.
+    pub wall_s: f64,
+    /// Policy version the worker acts with.
+    pub policy_version: u64,
+}
+
+/// The whole state of a local run: what a checkpoint saves.
+pub struct Trainer {
+    /// The configuration.
+    pub cfg: TrainConfig,
+    /// The learner's algorithm state.
+    pub agent: Ddpg,
+    /// Replay.
+    pub replay: ReplayBuffer,
+    /// The worker.
+    pub worker: RolloutWorker,
+    /// Counters.
+    pub progress: Progress,
+    /// Replay sampling RNG.
+    pub sample_rng: ChaCha8Rng,
+    /// Updates earned but not yet run (fractional replay ratios).
+    pub update_credit: f64,
+    scenario: Scenario,
+    block: TransitionBlock,
+    batch: Batch,
+    episodes: Vec<EpisodeSummary>,
+}
+
+/// Updates between observer `update` calls.
+const LOG_EVERY: u64 = 100;
+
+impl Trainer {
+    /// A fresh run.
+    pub fn new(cfg: TrainConfig, scenario: Scenario) -> Result<Self> {
+        cfg.validate().map_err(anyhow::Error::msg)?;
+        let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
+        let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
+        let actor = agent.actor().deep_clone()?;
+        let worker = RolloutWorker::new(0, &cfg.env, &scenario, cfg.worker.clone(), actor, cfg.seed)?;
+        let replay = ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS);
+        let sample_rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(cfg.seed ^ 0x5A3F1E));
+        Ok(Self {
+            cfg,
+            agent,
+            replay,
+            worker,
+            progress: Progress::default(),
+            sample_rng,
+            update_credit: 0.0,
+            scenario,
+            block: TransitionBlock::default(),
+            batch: Batch::default(),
+            episodes: Vec::new(),
+        })
+    }
+
+    /// The scenario trained on.
+    pub fn scenario(&self) -> &Scenario {
+        &self.scenario
+    }
+
+    /// One env step of every instance, then the updates it earned. Returns whether any update ran.
+    pub fn step(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
+        self.worker.step(&mut self.block, &mut self.episodes)?;
+        let b = &self.block;
+        let (d, n) = (self.replay.obs_dim(), b.len());
+        for i in 0..n {
+            self.replay.push(Transition {
+                obs: &b.obs[i * d..(i + 1) * d],
+                action: &b.actions[i * SECTIONS..(i + 1) * SECTIONS],
+                reward: b.rewards[i],
+                next_obs: &b.next_obs[i * d..(i + 1) * d],
+                terminal: b.terminal[i],
+            });
+        }
+        self.progress.env_steps += n as u64;
+        for e in self.episodes.drain(..) {
+            self.progress.episodes += 1;
+            self.progress.successes += (e.status == Status::Success) as u64;
+            obs.episode(&self.progress, &e);
+        }
+        if self.replay.len() < self.cfg.schedule.min_replay {
+            return Ok(());
+        }
+        self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
+        while self.update_credit >= 1.0 {
+            self.update_credit -= 1.0;
+            self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
+            let stats = self.agent.update(&self.batch)?;
+            self.progress.updates += 1;
+            if self.progress.updates % self.cfg.schedule.publish_every == 0 {
+                self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates);
+                self.progress.policy_version = self.progress.updates;
+            }
+            if self.progress.updates % LOG_EVERY == 0 {
+                obs.update(&self.progress, &stats);
+            }
+        }
+        Ok(())
+    }
+
+    /// Evaluates the current deterministic actor on `episodes` evaluation episodes.
+    pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
+        let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
+        let mut policy = ActorPolicy::new(self.agent.actor().clone());
+        let (summary, _) = evaluate(&self.cfg.env, &self.scenario, &mut policy, seeds).context("evaluation")?;
+        Ok(summary)
+    }
+
+    /// Trains until the step or time budget, evaluating periodically and at the end. Returns the
+    /// final evaluation.
+    pub fn run(&mut self, obs: &mut dyn TrainObserver) -> Result<Summary> {
+        let start = Instant::now();
+        let wall0 = self.progress.wall_s;
+        let s = self.cfg.schedule.clone();
+        let mut next_eval = if s.eval_every_env_steps > 0 {
+            (self.progress.env_steps / s.eval_every_env_steps + 1) * s.eval_every_env_steps
+        } else {
+            u64::MAX
+        };
+        while self.progress.env_steps < s.total_env_steps {
+            if s.time_budget_s > 0.0 && start.elapsed().as_secs_f64() >= s.time_budget_s {
+                break;
+            }
+            self.step(obs)?;
+            self.progress.wall_s = wall0 + start.elapsed().as_secs_f64();
+            if self.progress.env_steps >= next_eval {
+                next_eval += s.eval_every_env_steps;
+                let summary = self.evaluate(s.eval_episodes)?;
+                obs.evaluation(&self.progress, &summary);
+            }
+            if obs.should_stop() {
+                break;
+            }
+        }
+        let summary = self.evaluate(s.final_eval_episodes)?;
+        self.progress.wall_s = wall0 + start.elapsed().as_secs_f64();
+        obs.evaluation(&self.progress, &summary);
+        Ok(summary)
+    }
+}

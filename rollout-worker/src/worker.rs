@@ -1,0 +1,299 @@
+//! The worker core: a [`VecEnv`] driven by a local copy of the actor (one batched forward for
+//! all instances) plus per-instance exploration noise, producing blocks of transitions stamped
+//! with the policy version that chose them.
+
+use candle_core::Result as CandleResult;
+use crl_shared::env::Status;
+use crl_shared::kinematics::SECTIONS;
+use crl_shared::network::{act_batch, Mlp, MlpWeights};
+use crl_shared::vec_env::{VecEnv, VecStep};
+use crl_shared::{EnvConfig, EnvError, Scenario};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::noise::{ActionNoise, NoiseConfig};
+
+/// How a worker acts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorkerConfig {
+    /// Environment instances this worker steps together.
+    pub num_envs: usize,
+    /// Exploration noise.
+    pub noise: NoiseConfig,
+    /// Env steps (summed over instances) with uniform random actions before the actor acts
+    /// (the warm-up of SB3's `learning_starts` / TD3's start steps).
+    pub random_steps: u64,
+}
+
+impl Default for WorkerConfig {
+    fn default() -> Self {
+        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0 }
+    }
+}
+
+/// A block of transitions from one step of every instance, row-major per field.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TransitionBlock {
+    /// Worker that produced it.
+    pub worker_id: u64,
+    /// Policy version that chose these actions (0 = random warm-up or the initial actor).
+    pub policy_version: u64,
+    /// Episode id (per worker) of each row.
+    pub episode_ids: Vec<u64>,
+    /// `(n, obs_dim)`.
+    pub obs: Vec<f32>,
+    /// `(n, 3)`, after noise and clipping: what the environment executed.
+    pub actions: Vec<f32>,
+    /// `(n,)`.
+    pub rewards: Vec<f32>,
+    /// `(n, obs_dim)`.
+    pub next_obs: Vec<f32>,
+    /// `(n,)`: the successor is terminal (success or collision).
+    pub terminal: Vec<bool>,
+    /// `(n,)`: the episode was cut by the step cap.
+    pub truncated: Vec<bool>,
+}
+
+impl TransitionBlock {
+    /// Rows in the block.
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+}
+
+/// A finished training episode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EpisodeSummary {
+    /// Worker that ran it.
+    pub worker_id: u64,
+    /// Episode id within the worker.
+    pub episode_id: u64,
+    /// Undiscounted return.
+    pub episode_return: f64,
+    /// Steps.
+    pub length: u32,
+    /// How it ended.
+    pub status: Status,
+}
+
+/// The mutable state of a [`RolloutWorker`] other than its actor weights, for checkpoints.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct WorkerState {
+    /// The environments.
+    pub envs: crl_shared::vec_env::VecEnvState,
+    /// Noise process state per instance.
+    pub noise: Vec<Vec<f64>>,
+    /// Action RNG.
+    pub rng: crl_shared::seeds::RngState,
+    /// Env steps taken.
+    pub env_steps: u64,
+    /// Next episode id to hand out.
+    pub next_episode_id: u64,
+    /// Episode id per instance.
+    pub episode_ids: Vec<u64>,
+    /// Return so far per instance.
+    pub returns: Vec<f64>,
+    /// Length so far per instance.
+    pub lengths: Vec<u32>,
+    /// Policy version acting.
+    pub version: u64,
+}
+
+/// Runs environment instances with the newest policy it has been given.
+pub struct RolloutWorker {
+    id: u64,
+    cfg: WorkerConfig,
+    envs: VecEnv,
+    actor: Mlp,
+    version: u64,
+    noise: Vec<ActionNoise>,
+    rng: ChaCha8Rng,
+    env_steps: u64,
+    next_episode_id: u64,
+    episode_ids: Vec<u64>,
+    returns: Vec<f64>,
+    lengths: Vec<u32>,
+    actions: Vec<f32>,
+    step_out: VecStep,
+}
+
+impl RolloutWorker {
+    /// A worker with `cfg.num_envs` instances seeded from `(run_seed, id)`, acting with `actor`
+    /// (version 0) until a newer policy arrives.
+    pub fn new(
+        id: u64,
+        env: &EnvConfig,
+        scenario: &Scenario,
+        cfg: WorkerConfig,
+        actor: Mlp,
+        run_seed: u64,
+    ) -> std::result::Result<Self, EnvError> {
+        let n = cfg.num_envs;
+        let envs = VecEnv::new(env, scenario, n, run_seed, id << 32)?;
+        let noise = (0..n).map(|_| ActionNoise::new(cfg.noise, SECTIONS)).collect();
+        let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(run_seed ^ crl_shared::seeds::mix(id ^ 0x5eed)));
+        Ok(Self {
+            id,
+            cfg,
+            envs,
+            actor,
+            version: 0,
+            noise,
+            rng,
+            env_steps: 0,
+            next_episode_id: n as u64,
+            episode_ids: (0..n as u64).collect(),
+            returns: vec![0.0; n],
+            lengths: vec![0; n],
+            actions: vec![0.0; n * SECTIONS],
+            step_out: VecStep::default(),
+        })
+    }
+
+    /// Switches to a newer policy; an older or equal version is ignored.
+    pub fn set_policy(&mut self, weights: &MlpWeights, version: u64) -> std::result::Result<bool, String> {
+        if version <= self.version {
+            return Ok(false);
+        }
+        if weights.spec != *self.actor.spec() {
+            return Err(format!("policy version {version} has a different network shape than this worker's actor"));
+        }
+        self.actor = Mlp::from_weights(weights)?;
+        self.version = version;
+        Ok(true)
+    }
+
+    /// Switches to a newer actor network handed over in-process (local mode); an older or equal
+    /// version is ignored.
+    pub fn set_actor(&mut self, actor: Mlp, version: u64) {
+        if version > self.version && actor.spec() == self.actor.spec() {
+            self.actor = actor;
+            self.version = version;
+        }
+    }
+
+    /// The state to checkpoint (the actor is saved separately, as tensors).
+    pub fn state(&self) -> WorkerState {
+        WorkerState {
+            envs: self.envs.state(),
+            noise: self.noise.iter().map(|n| n.state().to_vec()).collect(),
+            rng: crl_shared::seeds::RngState::of(&self.rng),
+            env_steps: self.env_steps,
+            next_episode_id: self.next_episode_id,
+            episode_ids: self.episode_ids.clone(),
+            returns: self.returns.clone(),
+            lengths: self.lengths.clone(),
+            version: self.version,
+        }
+    }
+
+    /// Resumes from a checkpoint with the actor that was acting then.
+    pub fn restore(&mut self, s: WorkerState, actor: Mlp) -> std::result::Result<(), String> {
+        let n = self.envs.len();
+        if s.noise.len() != n || s.episode_ids.len() != n || s.returns.len() != n || s.lengths.len() != n {
+            return Err(format!("checkpointed worker state is for a different number of instances than {n}"));
+        }
+        if actor.spec() != self.actor.spec() {
+            return Err("checkpointed worker actor has a different network shape".into());
+        }
+        self.envs.restore(s.envs).map_err(|e| e.to_string())?;
+        for (noise, st) in self.noise.iter_mut().zip(&s.noise) {
+            noise.set_state(st)?;
+        }
+        self.rng = s.rng.restore()?;
+        self.env_steps = s.env_steps;
+        self.next_episode_id = s.next_episode_id;
+        self.episode_ids = s.episode_ids;
+        self.returns = s.returns;
+        self.lengths = s.lengths;
+        self.version = s.version;
+        self.actor = actor;
+        Ok(())
+    }
+
+    /// The actor acting now.
+    pub fn actor(&self) -> &Mlp {
+        &self.actor
+    }
+
+    /// The policy version acting now.
+    pub fn policy_version(&self) -> u64 {
+        self.version
+    }
+    /// Env steps taken, summed over instances.
+    pub fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+    /// Observation length.
+    pub fn obs_dim(&self) -> usize {
+        self.envs.obs_dim()
+    }
+    /// Number of instances.
+    pub fn num_envs(&self) -> usize {
+        self.envs.len()
+    }
+
+    /// Steps every instance once: fills `out` with one transition per instance (replacing its
+    /// contents) and appends finished episodes to `episodes`.
+    pub fn step(&mut self, out: &mut TransitionBlock, episodes: &mut Vec<EpisodeSummary>) -> CandleResult<()> {
+        let n = self.envs.len();
+        let d = self.envs.obs_dim();
+        out.worker_id = self.id;
+        out.policy_version = self.version;
+        out.obs.clear();
+        out.obs.extend_from_slice(self.envs.obs());
+        if self.env_steps < self.cfg.random_steps {
+            for a in self.actions.iter_mut() {
+                *a = self.rng.random_range(-1.0f32..=1.0);
+            }
+        } else {
+            self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
+            for (i, noise) in self.noise.iter_mut().enumerate() {
+                noise.perturb(&mut self.rng, &mut self.actions[i * SECTIONS..(i + 1) * SECTIONS], 1.0);
+            }
+        }
+        for a in self.actions.iter_mut() {
+            *a = a.clamp(-1.0, 1.0);
+        }
+        self.envs.step(&self.actions, &mut self.step_out).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        self.env_steps += n as u64;
+        out.actions.clear();
+        out.actions.extend_from_slice(&self.actions);
+        out.rewards.clear();
+        out.rewards.extend_from_slice(&self.step_out.rewards);
+        out.next_obs.clear();
+        out.next_obs.extend_from_slice(&self.step_out.next_obs[..n * d]);
+        out.terminal.clear();
+        out.truncated.clear();
+        out.episode_ids.clear();
+        for i in 0..n {
+            let status = self.step_out.statuses[i];
+            out.terminal.push(status.terminated());
+            out.truncated.push(status.truncated());
+            out.episode_ids.push(self.episode_ids[i]);
+            self.returns[i] += self.step_out.rewards[i] as f64;
+            self.lengths[i] += 1;
+            if status.done() {
+                episodes.push(EpisodeSummary {
+                    worker_id: self.id,
+                    episode_id: self.episode_ids[i],
+                    episode_return: self.returns[i],
+                    length: self.lengths[i],
+                    status,
+                });
+                self.returns[i] = 0.0;
+                self.lengths[i] = 0;
+                self.episode_ids[i] = self.next_episode_id;
+                self.next_episode_id += 1;
+                self.noise[i].reset();
+            }
+        }
+        Ok(())
+    }
+}
