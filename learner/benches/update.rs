@@ -7,7 +7,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use crl_learner::ddpg::{Ddpg, DdpgConfig};
+use crl_learner::ddpg::{Ddpg, DdpgConfig, UpdateKernel};
 use crl_learner::replay::Batch;
 use crl_shared::network::act_batch;
 
@@ -44,12 +44,23 @@ fn main() {
         next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.41).sin()).collect(),
         terminal: (0..n).map(|i| (i % 50 == 0) as u8 as f32).collect(),
     };
-    let mut agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
-    let (med, p90) = percentiles(time_each(reps, || {
-        black_box(agent.update(&batch).unwrap());
-    }));
-    println!("threads                     {}", std::env::var("RAYON_NUM_THREADS").unwrap());
-    println!("update (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)", med * 1e3, p90 * 1e3, 1.0 / med);
+    let mut medians = Vec::new();
+    for kernel in [UpdateKernel::Candle, UpdateKernel::Fused] {
+        let cfg = DdpgConfig { kernel, ..DdpgConfig::default() };
+        let mut agent = Ddpg::new(cfg, obs_dim, act_dim, 0).unwrap();
+        let (med, p90) = percentiles(time_each(reps, || {
+            black_box(agent.step(&batch).unwrap());
+        }));
+        medians.push(med);
+        println!(
+            "update {kernel:?}, 1 thread (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)",
+            med * 1e3,
+            p90 * 1e3,
+            1.0 / med
+        );
+    }
+    println!("fused/candle speed-up (1 thread, same run): {:.2}x", medians[0] / medians[1]);
+    let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
     for b in [1usize, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
         let (med, p90) = percentiles(time_each(reps * 10, || {

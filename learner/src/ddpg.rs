@@ -28,6 +28,8 @@ pub struct DdpgConfig {
     pub tau: f64,
     /// Minibatch size (128).
     pub batch_size: usize,
+    /// Update implementation.
+    pub kernel: UpdateKernel,
 }
 
 impl Default for DdpgConfig {
@@ -41,6 +43,7 @@ impl Default for DdpgConfig {
             gamma: 0.99,
             tau: 0.001,
             batch_size: 128,
+            kernel: UpdateKernel::Fused,
         }
     }
 }
@@ -56,17 +59,30 @@ pub struct UpdateStats {
     pub q_mean: f32,
 }
 
+/// Which implementation runs an update. Both compute the same equations; a test pins them
+/// together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum UpdateKernel {
+    /// Hand-written forward/backward passes on candle's CPU storage (`fused`).
+    #[default]
+    Fused,
+    /// candle's autograd, the reference.
+    Candle,
+}
+
 /// The four networks and two optimisers.
 pub struct Ddpg {
-    cfg: DdpgConfig,
-    actor: Mlp,
-    critic: Mlp,
-    actor_target: Mlp,
-    critic_target: Mlp,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    updates: u64,
+    pub(crate) cfg: DdpgConfig,
+    pub(crate) actor: Mlp,
+    pub(crate) critic: Mlp,
+    pub(crate) actor_target: Mlp,
+    pub(crate) critic_target: Mlp,
+    pub(crate) actor_opt: Adam,
+    pub(crate) critic_opt: Adam,
+    pub(crate) updates: u64,
     device: Device,
+    scratch: crate::fused::FusedScratch,
 }
 
 /// Network shapes for an observation and action size.
@@ -97,7 +113,31 @@ impl Ddpg {
         };
         let actor_opt = Adam::new(actor.vars(), cfg.actor_optim);
         let critic_opt = Adam::new(critic.vars(), cfg.critic_optim);
-        Ok(Self { cfg, actor, critic, actor_target, critic_target, actor_opt, critic_opt, updates: 0, device: Device::Cpu })
+        Ok(Self {
+            cfg,
+            actor,
+            critic,
+            actor_target,
+            critic_target,
+            actor_opt,
+            critic_opt,
+            updates: 0,
+            device: Device::Cpu,
+            scratch: Default::default(),
+        })
+    }
+
+    /// One update with the configured kernel and thread count.
+    pub fn step(&mut self, b: &Batch) -> Result<UpdateStats> {
+        match self.cfg.kernel {
+            UpdateKernel::Candle => self.update(b),
+            UpdateKernel::Fused => {
+                let mut scratch = std::mem::take(&mut self.scratch);
+                let out = self.update_fused(b, &mut scratch, crate::sgemm::best_kernel());
+                self.scratch = scratch;
+                out
+            }
+        }
     }
 
     /// One DDPG update on `b`: target (eq. 21), critic step (eq. 20), actor step (eq. 19), soft

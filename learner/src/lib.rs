@@ -7,9 +7,11 @@
 pub mod checkpoint;
 pub mod config;
 pub mod ddpg;
+pub mod fused;
 pub mod optim;
 pub mod replay;
 pub mod run_dir;
+pub mod sgemm;
 pub mod trainer;
 
 pub use config::TrainConfig;

@@ -82,6 +82,30 @@ impl Adam {
         Ok(())
     }
 
+    /// One step with gradients given as plain buffers, one per parameter in order.
+    pub fn step_with_grads(&mut self, grads: &[Vec<f32>]) -> Result<()> {
+        if grads.len() != self.params.len() {
+            bail!("adam: {} gradients for {} parameters", grads.len(), self.params.len());
+        }
+        self.t += 1;
+        let c = &self.cfg;
+        let t = self.t as i32;
+        for (i, p) in self.params.iter().enumerate() {
+            let adam = AdamKernel {
+                m: RefCell::new(&mut self.m[i]),
+                v: RefCell::new(&mut self.v[i]),
+                lr: c.lr as f32,
+                b1: c.beta1 as f32,
+                b2: c.beta2 as f32,
+                eps: c.eps as f32,
+                bc1: 1.0 - c.beta1.powi(t) as f32,
+                bc2: 1.0 - c.beta2.powi(t) as f32,
+            };
+            p.as_tensor().inplace_op1(&AdamBufferKernel { adam, grad: &grads[i] })?;
+        }
+        Ok(())
+    }
+
     /// The moments and step count, for a checkpoint.
     pub fn state(&self) -> AdamState {
         AdamState { m: self.m.clone(), v: self.v.clone(), t: self.t }
@@ -142,6 +166,13 @@ impl InplaceOp2 for AdamKernel<'_> {
     fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout, src: &CpuStorage, src_l: &Layout) -> Result<()> {
         let p = contiguous_mut(dst, dst_l, "adam parameter")?;
         let g = contiguous(src, src_l, "adam gradient")?;
+        self.apply(p, g)
+    }
+}
+
+impl AdamKernel<'_> {
+    /// The Adam update of one parameter from its gradient, in one pass.
+    fn apply(&self, p: &mut [f32], g: &[f32]) -> Result<()> {
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
         if g.len() != p.len() || m.len() != p.len() {
             bail!("adam: parameter, gradient and moment sizes differ");
@@ -157,6 +188,23 @@ impl InplaceOp2 for AdamKernel<'_> {
             p[i] -= lr * (mi * inv_bc1) / ((vi * inv_bc2).sqrt() + eps);
         }
         Ok(())
+    }
+}
+
+/// [`AdamKernel`] with the gradient in a plain buffer (the fused update's backward pass).
+struct AdamBufferKernel<'a, 'g> {
+    adam: AdamKernel<'a>,
+    grad: &'g [f32],
+}
+
+impl candle_core::InplaceOp1 for AdamBufferKernel<'_, '_> {
+    fn name(&self) -> &'static str {
+        "adam-step-buffer"
+    }
+
+    fn cpu_fwd(&self, dst: &mut CpuStorage, dst_l: &Layout) -> Result<()> {
+        let p = contiguous_mut(dst, dst_l, "adam parameter")?;
+        self.adam.apply(p, self.grad)
     }
 }
 

@@ -116,7 +116,7 @@ impl ReplayBuffer {
     }
 
     /// The filled part as `(name, shape, values)` tensors plus the insert count, for a checkpoint.
-    pub fn snapshot(&self) -> (Vec<(String, Vec<usize>, Vec<f32>)>, u64) {
+    pub fn snapshot(&self) -> (Vec<crl_shared::export::NamedTensor>, u64) {
         let (n, d, a) = (self.len, self.obs_dim, self.act_dim);
         let t = |name: &str, shape: Vec<usize>, v: &[f32]| (format!("replay.{name}"), shape, v.to_vec());
         (
@@ -190,7 +190,7 @@ mod tests {
             action: &[mark],
             reward: mark,
             next_obs: &[mark + 0.5, mark + 0.5],
-            terminal: mark as u32 % 2 == 0,
+            terminal: (mark as u32).is_multiple_of(2),
         });
     }
 
@@ -222,7 +222,7 @@ mod tests {
             assert_eq!(b.obs[2 * row], m);
             assert_eq!(b.next_obs[2 * row + 1], m + 0.5);
             assert_eq!(b.actions[row], m);
-            assert_eq!(b.terminal[row], if m as u32 % 2 == 0 { 1.0 } else { 0.0 });
+            assert_eq!(b.terminal[row], if (m as u32).is_multiple_of(2) { 1.0 } else { 0.0 });
         }
         let distinct: std::collections::BTreeSet<u32> = b.rewards.iter().map(|v| *v as u32).collect();
         assert_eq!(distinct.len(), 7, "every filled slot gets sampled");

@@ -131,13 +131,13 @@ impl Trainer {
         while self.update_credit >= 1.0 {
             self.update_credit -= 1.0;
             self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
-            let stats = self.agent.update(&self.batch)?;
+            let stats = self.agent.step(&self.batch)?;
             self.progress.updates += 1;
-            if self.progress.updates % self.cfg.schedule.publish_every == 0 {
+            if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
                 self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates);
                 self.progress.policy_version = self.progress.updates;
             }
-            if self.progress.updates % LOG_EVERY == 0 {
+            if self.progress.updates.is_multiple_of(LOG_EVERY) {
                 obs.update(&self.progress, &stats);
             }
         }
@@ -158,11 +158,8 @@ impl Trainer {
         let start = Instant::now();
         let wall0 = self.progress.wall_s;
         let s = self.cfg.schedule.clone();
-        let mut next_eval = if s.eval_every_env_steps > 0 {
-            (self.progress.env_steps / s.eval_every_env_steps + 1) * s.eval_every_env_steps
-        } else {
-            u64::MAX
-        };
+        let mut next_eval =
+            self.progress.env_steps.checked_div(s.eval_every_env_steps).map_or(u64::MAX, |k| (k + 1) * s.eval_every_env_steps);
         while self.progress.env_steps < s.total_env_steps {
             if s.time_budget_s > 0.0 && start.elapsed().as_secs_f64() >= s.time_budget_s {
                 break;

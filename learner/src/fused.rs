@@ -1,0 +1,368 @@
+//! The fused DDPG update: the same update as [`Ddpg::update`], computed with hand-written forward
+//! and backward passes over the networks' candle CPU storage.
+//!
+//! Why: candle's generic path allocates a tensor per operation, computes weight gradients of the
+//! critic during the actor step only to throw them away, and runs the transposed matrix products
+//! through generic strided code. Here every product is one call of `gemm` (the kernel candle
+//! itself uses) on the parameters in place, the activations live in reused buffers, and the
+//! actor step backpropagates through the critic to its action input only.
+//!
+//! Per layer with `Z = H W^T + b`, `H' = act(Z)`: the backward pass computes
+//! `dZ = dH' * act'(H')`, `dW = dZ^T H`, `db = colsum(dZ)` and `dH = dZ W`.
+//! `tests::fused_update_matches_the_candle_autograd_update` pins it to the plain path.
+
+use candle_core::{bail, CpuStorage, Result, Storage, StorageRef, Var};
+use crl_shared::network::{Activation, Mlp, OutputActivation};
+
+use crate::ddpg::{Ddpg, UpdateStats};
+use crate::optim::soft_update;
+use crate::replay::Batch;
+use crate::sgemm::{matmul, Kernel, Operand, PackBuffer};
+
+/// Sets flush-to-zero and denormals-are-zero for this thread's SSE/AVX arithmetic.
+///
+/// Late in training many gradients and Adam second moments fall below f32's normal range
+/// (about 1e-38); arithmetic on such denormal numbers takes a slow microcode path, which made
+/// the Adam pass 20x slower (76% of a profiled run). Treating them as zero is what the common
+/// frameworks offer (`torch.set_flush_denormal`) and changes results only below 1e-38.
+pub fn flush_denormals() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let mut csr: u32 = 0;
+        // SAFETY: stmxcsr/ldmxcsr read and write only the MXCSR control register through a
+        // valid pointer to a local; setting FTZ (bit 15) and DAZ (bit 6) is always allowed.
+        unsafe {
+            std::arch::asm!("stmxcsr [{}]", in(reg) &mut csr, options(nostack));
+            csr |= (1 << 15) | (1 << 6);
+            std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
+        }
+    }
+}
+
+/// The matrix kernel and its packing buffer, passed down every pass.
+struct Mm<'a> {
+    kernel: Kernel,
+    pack: &'a mut PackBuffer,
+}
+
+impl Mm<'_> {
+    fn run(&mut self, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
+        matmul(self.kernel, dst, a, b, accumulate, self.pack);
+    }
+}
+
+/// Read access to a network's parameters for the duration of a pass.
+struct Params<'a> {
+    guards: Vec<StorageRef<'a>>,
+    offsets: Vec<(usize, usize)>,
+}
+
+impl<'a> Params<'a> {
+    fn lock(vars: &'a [Var]) -> Result<Self> {
+        let mut guards = Vec::with_capacity(vars.len());
+        let mut offsets = Vec::with_capacity(vars.len());
+        for v in vars {
+            let (g, l) = v.storage_and_layout();
+            let Some(range) = l.contiguous_offsets() else { bail!("fused update: parameter is not contiguous") };
+            if !matches!(&*g, Storage::Cpu(CpuStorage::F32(_))) {
+                bail!("fused update: parameters must be f32 on the CPU");
+            }
+            offsets.push(range);
+            guards.push(g);
+        }
+        Ok(Self { guards, offsets })
+    }
+
+    fn get(&self, i: usize) -> &[f32] {
+        match &*self.guards[i] {
+            Storage::Cpu(CpuStorage::F32(v)) => &v[self.offsets[i].0..self.offsets[i].1],
+            _ => unreachable!("checked in lock"),
+        }
+    }
+    fn weight(&self, layer: usize) -> &[f32] {
+        self.get(2 * layer)
+    }
+    fn bias(&self, layer: usize) -> &[f32] {
+        self.get(2 * layer + 1)
+    }
+}
+
+/// Post-activation outputs of every layer of one forward pass, reused across updates.
+#[derive(Default)]
+struct Activations {
+    layers: Vec<Vec<f32>>,
+}
+
+fn forward(net: &Mlp, p: &Params<'_>, x: &[f32], n: usize, acts: &mut Activations, mm: &mut Mm<'_>) {
+    let dims = net.spec().layer_dims();
+    acts.layers.resize_with(dims.len(), Vec::new);
+    let last = dims.len() - 1;
+    for (l, &(inp, out)) in dims.iter().enumerate() {
+        let (before, rest) = acts.layers.split_at_mut(l);
+        let h = &mut rest[0];
+        h.resize(n * out, 0.0);
+        let input = if l == 0 { x } else { &before[l - 1][..] };
+        let bias = p.bias(l);
+        for row in h.chunks_exact_mut(out) {
+            row.copy_from_slice(bias);
+        }
+        mm.run(h, Operand::row_major(input, n, inp), Operand::row_major(p.weight(l), out, inp).t(), true);
+        let act = if l < last {
+            Some(net.spec().activation)
+        } else {
+            match net.spec().output {
+                OutputActivation::Tanh => Some(Activation::Tanh),
+                OutputActivation::Linear => None,
+            }
+        };
+        match act {
+            Some(Activation::Relu) => h.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Some(Activation::LeakyRelu) => h.iter_mut().for_each(|v| *v = if *v > 0.0 { *v } else { 0.01 * *v }),
+            Some(Activation::Tanh) => h.iter_mut().for_each(|v| *v = v.tanh()),
+            None => {}
+        }
+    }
+}
+
+/// Multiplies `d` by the activation's derivative, expressed through its output `h`.
+fn activation_backward(act: Option<Activation>, h: &[f32], d: &mut [f32]) {
+    match act {
+        Some(Activation::Relu) => d.iter_mut().zip(h).for_each(|(d, h)| {
+            if *h <= 0.0 {
+                *d = 0.0
+            }
+        }),
+        Some(Activation::LeakyRelu) => d.iter_mut().zip(h).for_each(|(d, h)| {
+            if *h <= 0.0 {
+                *d *= 0.01
+            }
+        }),
+        Some(Activation::Tanh) => d.iter_mut().zip(h).for_each(|(d, h)| *d *= 1.0 - h * h),
+        None => {}
+    }
+}
+
+/// Scratch for the backward pass.
+#[derive(Default)]
+struct BackwardScratch {
+    d_cur: Vec<f32>,
+    d_prev: Vec<f32>,
+}
+
+/// Backpropagates `d_out` (gradient of the loss w.r.t. the network's output) through `net`.
+/// Writes parameter gradients into `grads` (weight, bias per layer) when given, and the gradient
+/// w.r.t. the input into `d_input` when given; skips the work neither needs.
+#[allow(clippy::too_many_arguments)]
+fn backward(
+    net: &Mlp,
+    p: &Params<'_>,
+    x: &[f32],
+    n: usize,
+    acts: &Activations,
+    d_out: &[f32],
+    mut grads: Option<&mut [Vec<f32>]>,
+    d_input: Option<&mut Vec<f32>>,
+    s: &mut BackwardScratch,
+    mm: &mut Mm<'_>,
+) {
+    let dims = net.spec().layer_dims();
+    let last = dims.len() - 1;
+    s.d_cur.clear();
+    s.d_cur.extend_from_slice(d_out);
+    let out_act = match net.spec().output {
+        OutputActivation::Tanh => Some(Activation::Tanh),
+        OutputActivation::Linear => None,
+    };
+    activation_backward(out_act, &acts.layers[last], &mut s.d_cur);
+    let mut d_input = d_input;
+    for l in (0..dims.len()).rev() {
+        let (inp, out) = dims[l];
+        let input = if l == 0 { x } else { &acts.layers[l - 1][..] };
+        if let Some(g) = grads.as_deref_mut() {
+            let (gw, gb) = g.split_at_mut(2 * l + 1);
+            let (gw, gb) = (&mut gw[2 * l], &mut gb[0]);
+            gw.resize(out * inp, 0.0);
+            mm.run(gw, Operand::row_major(&s.d_cur, n, out).t(), Operand::row_major(input, n, inp), false);
+            gb.clear();
+            gb.resize(out, 0.0);
+            for row in s.d_cur.chunks_exact(out) {
+                gb.iter_mut().zip(row).for_each(|(b, d)| *b += d);
+            }
+        }
+        let need_input_grad = l > 0 || d_input.is_some();
+        if !need_input_grad {
+            break;
+        }
+        s.d_prev.resize(n * inp, 0.0);
+        mm.run(&mut s.d_prev, Operand::row_major(&s.d_cur, n, out), Operand::row_major(p.weight(l), out, inp), false);
+        if l > 0 {
+            activation_backward(Some(net.spec().activation), &acts.layers[l - 1], &mut s.d_prev);
+            std::mem::swap(&mut s.d_cur, &mut s.d_prev);
+        } else if let Some(d) = d_input.as_deref_mut() {
+            std::mem::swap(d, &mut s.d_prev);
+        }
+    }
+}
+
+/// Reused buffers of the fused update.
+#[derive(Default)]
+pub struct FusedScratch {
+    sa: Vec<f32>,
+    actor_acts: Activations,
+    critic_acts: Activations,
+    target_actor_acts: Activations,
+    target_critic_acts: Activations,
+    y: Vec<f32>,
+    d_q: Vec<f32>,
+    d_input: Vec<f32>,
+    d_mu: Vec<f32>,
+    critic_grads: Vec<Vec<f32>>,
+    actor_grads: Vec<Vec<f32>>,
+    back: BackwardScratch,
+    pack: PackBuffer,
+}
+
+/// Writes rows `[obs | act]` into `out`.
+fn concat_rows(obs: &[f32], act: &[f32], n: usize, d: usize, a: usize, out: &mut Vec<f32>) {
+    out.clear();
+    out.reserve(n * (d + a));
+    for i in 0..n {
+        out.extend_from_slice(&obs[i * d..(i + 1) * d]);
+        out.extend_from_slice(&act[i * a..(i + 1) * a]);
+    }
+}
+
+impl Ddpg {
+    /// One DDPG update with the fused kernels: the same equations in the same order as
+    /// [`Ddpg::update`] (target eq. 21, critic eq. 20, actor eq. 19 through the updated critic,
+    /// soft update eq. 22).
+    pub fn update_fused(&mut self, b: &Batch, s: &mut FusedScratch, kernel: Kernel) -> Result<UpdateStats> {
+        let n = b.len;
+        let d = self.actor.spec().in_dim;
+        let a = self.actor.spec().out_dim;
+        let gamma = self.cfg.gamma as f32;
+        flush_denormals();
+        let mut pack = std::mem::take(&mut s.pack);
+        let mm = &mut Mm { kernel, pack: &mut pack };
+
+        // Eq. 21: y = r + gamma (1 - terminal) Q'(s', mu'(s')).
+        {
+            let (at_vars, ct_vars) = (self.actor_target.vars(), self.critic_target.vars());
+            let (at, ct) = (Params::lock(&at_vars)?, Params::lock(&ct_vars)?);
+            forward(&self.actor_target, &at, &b.next_obs, n, &mut s.target_actor_acts, mm);
+            let next_mu = s.target_actor_acts.layers.last().expect("layers");
+            concat_rows(&b.next_obs, next_mu, n, d, a, &mut s.sa);
+            forward(&self.critic_target, &ct, &s.sa, n, &mut s.target_critic_acts, mm);
+            let q_next = s.target_critic_acts.layers.last().expect("layers");
+            s.y.clear();
+            s.y.extend((0..n).map(|i| b.rewards[i] + gamma * (1.0 - b.terminal[i]) * q_next[i]));
+        }
+
+        // Eq. 20: critic loss mean((Q - y)^2), gradient 2 (Q - y) / n.
+        let (critic_loss, q_mean) = {
+            let c_vars = self.critic.vars();
+            let c = Params::lock(&c_vars)?;
+            concat_rows(&b.obs, &b.actions, n, d, a, &mut s.sa);
+            forward(&self.critic, &c, &s.sa, n, &mut s.critic_acts, mm);
+            let q = s.critic_acts.layers.last().expect("layers");
+            let loss = q.iter().zip(&s.y).map(|(q, y)| (q - y) * (q - y)).sum::<f32>() / n as f32;
+            let q_mean = q.iter().sum::<f32>() / n as f32;
+            s.d_q.clear();
+            s.d_q.extend(q.iter().zip(&s.y).map(|(q, y)| 2.0 * (q - y) / n as f32));
+            s.critic_grads.resize_with(c_vars.len(), Vec::new);
+            backward(&self.critic, &c, &s.sa, n, &s.critic_acts, &s.d_q, Some(&mut s.critic_grads), None, &mut s.back, mm);
+            (loss, q_mean)
+        };
+        self.critic_opt.step_with_grads(&s.critic_grads)?;
+
+        // Eq. 18-19: actor loss -mean Q(s, mu(s)); backpropagate through the critic to its action
+        // input only, then through the actor.
+        let actor_loss = {
+            let (a_vars, c_vars) = (self.actor.vars(), self.critic.vars());
+            let (ap, cp) = (Params::lock(&a_vars)?, Params::lock(&c_vars)?);
+            forward(&self.actor, &ap, &b.obs, n, &mut s.actor_acts, mm);
+            let mu = s.actor_acts.layers.last().expect("layers");
+            concat_rows(&b.obs, mu, n, d, a, &mut s.sa);
+            forward(&self.critic, &cp, &s.sa, n, &mut s.critic_acts, mm);
+            let q = s.critic_acts.layers.last().expect("layers");
+            let loss = -q.iter().sum::<f32>() / n as f32;
+            s.d_q.clear();
+            s.d_q.resize(n, -1.0 / n as f32);
+            backward(&self.critic, &cp, &s.sa, n, &s.critic_acts, &s.d_q, None, Some(&mut s.d_input), &mut s.back, mm);
+            s.d_mu.clear();
+            for i in 0..n {
+                s.d_mu.extend_from_slice(&s.d_input[i * (d + a) + d..(i + 1) * (d + a)]);
+            }
+            s.actor_grads.resize_with(a_vars.len(), Vec::new);
+            backward(&self.actor, &ap, &b.obs, n, &s.actor_acts, &s.d_mu, Some(&mut s.actor_grads), None, &mut s.back, mm);
+            loss
+        };
+        self.actor_opt.step_with_grads(&s.actor_grads)?;
+        s.pack = pack;
+
+        // Eq. 22.
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
+        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
+        self.updates += 1;
+        Ok(UpdateStats { critic_loss, actor_loss, q_mean })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ddpg::DdpgConfig;
+    use crl_shared::network::Architecture;
+
+    fn batch(n: usize, d: usize, salt: f32) -> Batch {
+        Batch {
+            len: n,
+            obs: (0..n * d).map(|i| (i as f32 * 0.37 + salt).sin()).collect(),
+            actions: (0..n * 3).map(|i| (i as f32 * 0.11 + salt).cos()).collect(),
+            rewards: (0..n).map(|i| (i as f32 * 0.7 + salt).sin() - 0.5).collect(),
+            next_obs: (0..n * d).map(|i| (i as f32 * 0.41 + salt).cos()).collect(),
+            terminal: (0..n).map(|i| (i % 5 == 0) as u8 as f32).collect(),
+        }
+    }
+
+    fn params(agent: &Ddpg) -> Vec<f32> {
+        let (at, ct) = agent.targets();
+        [agent.actor(), agent.critic(), at, ct]
+            .iter()
+            .flat_map(|m| m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v))
+            .collect()
+    }
+
+    fn check(arch: Architecture, kernel: Kernel) {
+        let cfg = DdpgConfig { actor_architecture: arch, critic_architecture: arch, tau: 0.05, ..DdpgConfig::default() };
+        let mut plain = Ddpg::new(cfg.clone(), 9, 3, 11).unwrap();
+        let mut fused = Ddpg::new(cfg, 9, 3, 11).unwrap();
+        let mut scratch = FusedScratch::default();
+        for k in 0..8 {
+            let b = batch(32, 9, k as f32);
+            let p = plain.update(&b).unwrap();
+            let f = fused.update_fused(&b, &mut scratch, kernel).unwrap();
+            let close = |x: f32, y: f32| (x - y).abs() <= 1e-4 * (1.0 + x.abs().max(y.abs()));
+            assert!(
+                close(p.critic_loss, f.critic_loss) && close(p.actor_loss, f.actor_loss) && close(p.q_mean, f.q_mean),
+                "{arch:?} step {k}: {p:?} vs {f:?}"
+            );
+        }
+        let (pp, fp) = (params(&plain), params(&fused));
+        let worst = pp.iter().zip(&fp).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{arch:?}: largest parameter difference {worst}");
+        assert_eq!(plain.optimiser_states().0.t, fused.optimiser_states().0.t);
+    }
+
+    #[test]
+    fn fused_update_matches_the_candle_autograd_update() {
+        for arch in [Architecture::A1, Architecture::A2, Architecture::A3, Architecture::A4] {
+            check(arch, crate::sgemm::best_kernel());
+        }
+    }
+
+    #[test]
+    fn fused_update_with_the_gemm_crate_kernel_matches_too() {
+        check(Architecture::A2, Kernel::Gemm);
+    }
+}
