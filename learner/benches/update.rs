@@ -42,7 +42,7 @@ fn main() {
         actions: (0..n * act_dim).map(|i| (i as f32 * 0.11).cos()).collect(),
         rewards: (0..n).map(|i| -(i as f32) / n as f32).collect(),
         next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.41).sin()).collect(),
-        terminal: (0..n).map(|i| (i % 50 == 0) as u8 as f32).collect(),
+        discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
     };
     let mut medians = Vec::new();
     for kernel in [UpdateKernel::Candle, UpdateKernel::Fused] {

@@ -3,9 +3,10 @@
 //!
 //! Tensors: `actor.*`, `critic.*`, `actor_target.*`, `critic_target.*`, `worker_actor.*` (the
 //! network the worker was acting with), `actor_opt.{m,v}.*` and `critic_opt.{m,v}.*` (Adam
-//! moments), `replay.{obs,actions,rewards,next_obs,terminal}` (the filled part of the replay).
+//! moments), `replay.{obs,actions,rewards,next_obs,discount}` (the filled part of the replay).
 //! Metadata (JSON strings): `format`, `config`, `scenario`, `progress`, `sample_rng`,
-//! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`.
+//! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`,
+//! `nstep_pending` (steps held back for n-step targets).
 //!
 //! Files are written to a temporary name, flushed and renamed, so a crash mid-write leaves the
 //! previous checkpoint intact.
@@ -69,6 +70,7 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     meta.insert("actor_opt_t".into(), aopt.t.to_string());
     meta.insert("critic_opt_t".into(), copt.t.to_string());
     meta.insert("replay_inserts".into(), inserts.to_string());
+    meta.insert("nstep_pending".into(), t.nstep.state_json());
     to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
 }
 
@@ -118,6 +120,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let rng: RngState = serde_json::from_str(get("sample_rng")?).context("checkpoint `sample_rng`")?;
     trainer.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
+    trainer.nstep.restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.progress = progress;
     Ok(trainer)
 }

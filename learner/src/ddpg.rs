@@ -28,6 +28,9 @@ pub struct DdpgConfig {
     pub tau: f64,
     /// Minibatch size (128).
     pub batch_size: usize,
+    /// Steps per stored transition: the target sums `n_step` rewards before bootstrapping
+    /// (1: the paper's one-step target).
+    pub n_step: usize,
     /// Update implementation.
     pub kernel: UpdateKernel,
 }
@@ -43,6 +46,7 @@ impl Default for DdpgConfig {
             gamma: 0.99,
             tau: 0.001,
             batch_size: 128,
+            n_step: 1,
             kernel: UpdateKernel::Fused,
         }
     }
@@ -150,13 +154,14 @@ impl Ddpg {
         let actions = Tensor::from_slice(&b.actions, (n, act_dim), &self.device)?;
         let rewards = Tensor::from_slice(&b.rewards, (n, 1), &self.device)?;
         let next_obs = Tensor::from_slice(&b.next_obs, (n, obs_dim), &self.device)?;
-        let not_terminal = (1.0 - Tensor::from_slice(&b.terminal, (n, 1), &self.device)?)?;
+        let discount = Tensor::from_slice(&b.discount, (n, 1), &self.device)?;
 
-        // Eq. 21: y = r + gamma (1 - terminal) Q'(s', mu'(s')). Only terminal states mask the
-        // bootstrap; a truncated episode's last transition bootstraps like any other.
+        // Eq. 21: y = r + gamma^k (1 - terminal) Q'(s', mu'(s')), the discount stored per
+        // transition (k = 1 in the paper). Only terminal states mask the bootstrap; a truncated
+        // episode's last transition bootstraps like any other.
         let next_actions = self.actor_target.forward(&next_obs)?;
         let q_next = self.critic_target.forward(&Tensor::cat(&[&next_obs, &next_actions], 1)?)?;
-        let y = (rewards + (not_terminal * q_next)?.affine(self.cfg.gamma, 0.0)?)?.detach();
+        let y = (rewards + (discount * q_next)?)?.detach();
 
         // Eq. 20: critic regression onto y.
         let q = self.critic.forward(&Tensor::cat(&[&obs, &actions], 1)?)?;
@@ -218,14 +223,14 @@ impl Ddpg {
 mod tests {
     use super::*;
 
-    fn batch(n: usize, obs_dim: usize, terminal: f32, reward: f32) -> Batch {
+    fn batch(n: usize, obs_dim: usize, discount: f32, reward: f32) -> Batch {
         Batch {
             len: n,
             obs: (0..n * obs_dim).map(|i| (i as f32 * 0.13).sin()).collect(),
             actions: (0..n * 3).map(|i| (i as f32 * 0.29).cos()).collect(),
             rewards: vec![reward; n],
             next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.17).cos()).collect(),
-            terminal: vec![terminal; n],
+            discount: vec![discount; n],
         }
     }
 
@@ -238,7 +243,7 @@ mod tests {
     #[test]
     fn terminal_transitions_do_not_bootstrap() {
         let mut agent = Ddpg::new(DdpgConfig { critic_optim: AdamConfig { lr: 3e-3, ..Default::default() }, ..small() }, 5, 3, 0).unwrap();
-        let b = batch(32, 5, 1.0, 2.0);
+        let b = batch(32, 5, 0.0, 2.0);
         for _ in 0..300 {
             agent.update(&b).unwrap();
         }
@@ -252,7 +257,7 @@ mod tests {
     fn non_terminal_transitions_bootstrap() {
         let cfg = DdpgConfig { tau: 0.05, critic_optim: AdamConfig { lr: 3e-3, ..Default::default() }, ..small() };
         let mut agent = Ddpg::new(cfg, 5, 3, 0).unwrap();
-        let b = batch(32, 5, 0.0, 1.0);
+        let b = batch(32, 5, 0.99, 1.0);
         for _ in 0..400 {
             agent.update(&b).unwrap();
         }
@@ -262,7 +267,7 @@ mod tests {
 
     #[test]
     fn the_same_seed_and_batches_give_bit_identical_updates() {
-        let b = batch(16, 7, 0.0, -0.5);
+        let b = batch(16, 7, 0.99, -0.5);
         let run = || {
             let mut a = Ddpg::new(small(), 7, 3, 9).unwrap();
             (0..5).map(|_| a.update(&b).unwrap()).collect::<Vec<_>>()

@@ -240,12 +240,11 @@ impl Ddpg {
         let n = b.len;
         let d = self.actor.spec().in_dim;
         let a = self.actor.spec().out_dim;
-        let gamma = self.cfg.gamma as f32;
         flush_denormals();
         let mut pack = std::mem::take(&mut s.pack);
         let mm = &mut Mm { kernel, pack: &mut pack };
 
-        // Eq. 21: y = r + gamma (1 - terminal) Q'(s', mu'(s')).
+        // Eq. 21: y = r + discount Q'(s', mu'(s')), discount = gamma^k (1 - terminal).
         {
             let (at_vars, ct_vars) = (self.actor_target.vars(), self.critic_target.vars());
             let (at, ct) = (Params::lock(&at_vars)?, Params::lock(&ct_vars)?);
@@ -255,7 +254,7 @@ impl Ddpg {
             forward(&self.critic_target, &ct, &s.sa, n, &mut s.target_critic_acts, mm);
             let q_next = s.target_critic_acts.layers.last().expect("layers");
             s.y.clear();
-            s.y.extend((0..n).map(|i| b.rewards[i] + gamma * (1.0 - b.terminal[i]) * q_next[i]));
+            s.y.extend((0..n).map(|i| b.rewards[i] + b.discount[i] * q_next[i]));
         }
 
         // Eq. 20: critic loss mean((Q - y)^2), gradient 2 (Q - y) / n.
@@ -321,7 +320,7 @@ mod tests {
             actions: (0..n * 3).map(|i| (i as f32 * 0.11 + salt).cos()).collect(),
             rewards: (0..n).map(|i| (i as f32 * 0.7 + salt).sin() - 0.5).collect(),
             next_obs: (0..n * d).map(|i| (i as f32 * 0.41 + salt).cos()).collect(),
-            terminal: (0..n).map(|i| (i % 5 == 0) as u8 as f32).collect(),
+            discount: (0..n).map(|i| if i % 5 == 0 { 0.0 } else { 0.99 }).collect(),
         }
     }
 

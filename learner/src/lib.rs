@@ -8,6 +8,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod ddpg;
 pub mod fused;
+pub mod nstep;
 pub mod optim;
 pub mod replay;
 pub mod run_dir;

@@ -18,9 +18,10 @@ pub struct Transition<'a> {
     pub reward: f32,
     /// Successor observation, `obs_dim` long.
     pub next_obs: &'a [f32],
-    /// The successor is terminal (success or collision): its value is not bootstrapped. A
-    /// truncation by the step cap is not terminal.
-    pub terminal: bool,
+    /// What multiplies the successor's value in the target: `gamma^k` for a `k`-step
+    /// transition, 0 when the successor is terminal (success or collision). A truncation by the
+    /// step cap is not terminal and keeps `gamma^k`.
+    pub discount: f32,
 }
 
 /// A sampled batch, row-major `(batch, dim)` per field.
@@ -36,8 +37,8 @@ pub struct Batch {
     pub rewards: Vec<f32>,
     /// `(len, obs_dim)`.
     pub next_obs: Vec<f32>,
-    /// `(len,)`: 1.0 where the successor is terminal, else 0.0.
-    pub terminal: Vec<f32>,
+    /// `(len,)`: the bootstrap discount (0 for terminal successors).
+    pub discount: Vec<f32>,
 }
 
 /// Fixed-capacity FIFO replay of transitions.
@@ -50,7 +51,7 @@ pub struct ReplayBuffer {
     actions: Vec<f32>,
     rewards: Vec<f32>,
     next_obs: Vec<f32>,
-    terminal: Vec<f32>,
+    discount: Vec<f32>,
     len: usize,
     inserts: u64,
 }
@@ -68,7 +69,7 @@ impl ReplayBuffer {
             actions: vec![0.0; capacity * act_dim],
             rewards: vec![0.0; capacity],
             next_obs: vec![0.0; capacity * obs_dim],
-            terminal: vec![0.0; capacity],
+            discount: vec![0.0; capacity],
             len: 0,
             inserts: 0,
         }
@@ -110,7 +111,7 @@ impl ReplayBuffer {
         self.next_obs[i * d..(i + 1) * d].copy_from_slice(t.next_obs);
         self.actions[i * a..(i + 1) * a].copy_from_slice(t.action);
         self.rewards[i] = t.reward;
-        self.terminal[i] = if t.terminal { 1.0 } else { 0.0 };
+        self.discount[i] = t.discount;
         self.inserts += 1;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -125,7 +126,7 @@ impl ReplayBuffer {
                 t("actions", vec![n, a], &self.actions[..n * a]),
                 t("rewards", vec![n], &self.rewards[..n]),
                 t("next_obs", vec![n, d], &self.next_obs[..n * d]),
-                t("terminal", vec![n], &self.terminal[..n]),
+                t("discount", vec![n], &self.discount[..n]),
             ],
             self.inserts,
         )
@@ -135,7 +136,7 @@ impl ReplayBuffer {
     pub fn restore(&mut self, inserts: u64, get: impl Fn(&str) -> Option<(Vec<usize>, Vec<f32>)>) -> Result<(), String> {
         let n = (inserts.min(self.capacity as u64)) as usize;
         let (d, a) = (self.obs_dim, self.act_dim);
-        let fields: [(&str, usize); 5] = [("obs", d), ("actions", a), ("rewards", 1), ("next_obs", d), ("terminal", 1)];
+        let fields: [(&str, usize); 5] = [("obs", d), ("actions", a), ("rewards", 1), ("next_obs", d), ("discount", 1)];
         let mut loaded = Vec::new();
         for (name, width) in fields {
             let (shape, values) = get(&format!("replay.{name}")).ok_or_else(|| format!("replay tensor `replay.{name}` is missing"))?;
@@ -148,7 +149,7 @@ impl ReplayBuffer {
         self.actions[..n * a].copy_from_slice(&loaded[1]);
         self.rewards[..n].copy_from_slice(&loaded[2]);
         self.next_obs[..n * d].copy_from_slice(&loaded[3]);
-        self.terminal[..n].copy_from_slice(&loaded[4]);
+        self.discount[..n].copy_from_slice(&loaded[4]);
         self.len = n;
         self.inserts = inserts;
         Ok(())
@@ -163,7 +164,7 @@ impl ReplayBuffer {
         out.next_obs.resize(batch * d, 0.0);
         out.actions.resize(batch * a, 0.0);
         out.rewards.resize(batch, 0.0);
-        out.terminal.resize(batch, 0.0);
+        out.discount.resize(batch, 0.0);
         if self.len == 0 {
             return;
         }
@@ -173,7 +174,7 @@ impl ReplayBuffer {
             out.next_obs[row * d..(row + 1) * d].copy_from_slice(&self.next_obs[i * d..(i + 1) * d]);
             out.actions[row * a..(row + 1) * a].copy_from_slice(&self.actions[i * a..(i + 1) * a]);
             out.rewards[row] = self.rewards[i];
-            out.terminal[row] = self.terminal[i];
+            out.discount[row] = self.discount[i];
         }
     }
 }
@@ -190,7 +191,7 @@ mod tests {
             action: &[mark],
             reward: mark,
             next_obs: &[mark + 0.5, mark + 0.5],
-            terminal: (mark as u32).is_multiple_of(2),
+            discount: if (mark as u32).is_multiple_of(2) { 0.0 } else { 0.99 },
         });
     }
 
@@ -222,7 +223,7 @@ mod tests {
             assert_eq!(b.obs[2 * row], m);
             assert_eq!(b.next_obs[2 * row + 1], m + 0.5);
             assert_eq!(b.actions[row], m);
-            assert_eq!(b.terminal[row], if (m as u32).is_multiple_of(2) { 1.0 } else { 0.0 });
+            assert_eq!(b.discount[row], if (m as u32).is_multiple_of(2) { 0.0 } else { 0.99 });
         }
         let distinct: std::collections::BTreeSet<u32> = b.rewards.iter().map(|v| *v as u32).collect();
         assert_eq!(distinct.len(), 7, "every filled slot gets sampled");

@@ -16,7 +16,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::TrainConfig;
 use crate::ddpg::{Ddpg, UpdateStats};
-use crate::replay::{Batch, ReplayBuffer, Transition};
+use crate::nstep::{NStep, Step};
+use crate::replay::{Batch, ReplayBuffer};
 
 /// Something that watches training: the run directory, a progress bar, a test.
 pub trait TrainObserver {
@@ -66,6 +67,7 @@ pub struct Trainer {
     /// Updates earned but not yet run (fractional replay ratios).
     pub update_credit: f64,
     scenario: Scenario,
+    pub(crate) nstep: NStep,
     block: TransitionBlock,
     batch: Batch,
     episodes: Vec<EpisodeSummary>,
@@ -85,17 +87,18 @@ impl Trainer {
         let replay = ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS);
         let sample_rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(cfg.seed ^ 0x5A3F1E));
         Ok(Self {
-            cfg,
             agent,
             replay,
             worker,
             progress: Progress::default(),
             sample_rng,
             update_credit: 0.0,
+            nstep: NStep::new(cfg.ddpg.n_step, cfg.ddpg.gamma, cfg.worker.num_envs),
             scenario,
             block: TransitionBlock::default(),
             batch: Batch::default(),
             episodes: Vec::new(),
+            cfg,
         })
     }
 
@@ -109,14 +112,17 @@ impl Trainer {
         self.worker.step(&mut self.block, &mut self.episodes)?;
         let b = &self.block;
         let (d, n) = (self.replay.obs_dim(), b.len());
+        let replay = &mut self.replay;
         for i in 0..n {
-            self.replay.push(Transition {
+            let step = Step {
                 obs: &b.obs[i * d..(i + 1) * d],
                 action: &b.actions[i * SECTIONS..(i + 1) * SECTIONS],
                 reward: b.rewards[i],
                 next_obs: &b.next_obs[i * d..(i + 1) * d],
                 terminal: b.terminal[i],
-            });
+                done: b.terminal[i] || b.truncated[i],
+            };
+            self.nstep.push(i, step, |t| replay.push(t));
         }
         self.progress.env_steps += n as u64;
         for e in self.episodes.drain(..) {

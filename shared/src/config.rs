@@ -58,6 +58,26 @@ pub enum ObservationPreset {
     /// Scaled positions, goal offset, curvatures and per-obstacle offsets and clearances.
     #[default]
     Rich,
+    /// `rich` plus kinematic features: the damped least-squares action that moves the tip toward
+    /// the goal, and for each obstacle the one that moves it straight away. Both are functions of
+    /// the state (curvatures, goal, obstacles) that an MLP would otherwise have to learn.
+    Kinematic,
+}
+
+/// Parameters of the `kinematic` observation features.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeatureConfig {
+    /// Tip displacement in metres the features ask for (goal direction, capped at the distance).
+    pub step_length: f64,
+    /// Damping of the least-squares inverse, m^2.
+    pub damping: f64,
+}
+
+impl Default for FeatureConfig {
+    fn default() -> Self {
+        Self { step_length: 0.002, damping: 0.003 }
+    }
 }
 
 /// Reward weights (`environment.md` section 5, paper eq. 12-17). The reward is
@@ -158,6 +178,8 @@ pub struct EnvConfig {
     pub body_points_per_section: usize,
     /// Observation layout.
     pub observation: ObservationPreset,
+    /// Parameters of the `kinematic` observation's features.
+    pub features: FeatureConfig,
     /// Reward weights.
     pub reward: RewardConfig,
     /// Episode generation bounds.
@@ -175,6 +197,7 @@ impl Default for EnvConfig {
             collision: CollisionMode::Tip,
             body_points_per_section: 10,
             observation: ObservationPreset::Rich,
+            features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             generation: GenerationConfig::default(),
         }
@@ -231,6 +254,8 @@ impl EnvConfig {
         if self.collision == CollisionMode::Body && self.body_points_per_section == 0 {
             return Err(ConfigError::invalid("body_points_per_section", "must be at least 1 with collision = \"body\""));
         }
+        positive("features.step_length", self.features.step_length)?;
+        positive("features.damping", self.features.damping)?;
         let w = &self.reward;
         for (name, v) in [
             ("reward.goal_weight", w.goal_weight),

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::env::Env;
-use crate::kinematics::{jacobian, SECTIONS};
+use crate::kinematics::{damped_inverse, jacobian, rate_limited_action, SECTIONS};
 
 /// Chooses actions for environments' current states.
 pub trait Controller {
@@ -85,31 +85,8 @@ impl JacobianBaseline {
             dx[0] += strength * (n[0] + c.swirl * t[0]);
             dx[1] += strength * (n[1] + c.swirl * t[1]);
         }
-        // dq = J^T (J J^T + lambda^2 I)^-1 dx over the position rows.
-        let j = jacobian(env.q(), &env.config().robot.section_lengths);
-        let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
-        for k in 0..SECTIONS {
-            a += j[0][k] * j[0][k];
-            b += j[0][k] * j[1][k];
-            d += j[1][k] * j[1][k];
-        }
-        let l2 = c.damping * c.damping;
-        let (a, d) = (a + l2, d + l2);
-        let det = a * d - b * b;
-        let w = [(d * dx[0] - b * dx[1]) / det, (-b * dx[0] + a * dx[1]) / det];
         let r = &env.config().robot;
-        let mut act = [0.0f32; SECTIONS];
-        let mut peak = 0.0f64;
-        let mut raw = [0.0f64; SECTIONS];
-        for k in 0..SECTIONS {
-            raw[k] = (j[0][k] * w[0] + j[1][k] * w[1]) / (r.kdot_max * r.dt);
-            peak = peak.max(raw[k].abs());
-        }
-        // Keep the direction when the rate limit binds.
-        let shrink = if peak > 1.0 { 1.0 / peak } else { 1.0 };
-        for k in 0..SECTIONS {
-            act[k] = (raw[k] * shrink) as f32;
-        }
-        act
+        let j = jacobian(env.q(), &r.section_lengths);
+        rate_limited_action(damped_inverse(&j, dx, c.damping), r.kdot_max * r.dt).map(|v| v as f32)
     }
 }

@@ -163,6 +163,35 @@ pub fn jacobian(q: &Curvatures, lengths: &[f64; SECTIONS]) -> [[f64; SECTIONS]; 
     jac
 }
 
+/// Damped least-squares inverse of the position rows of `jac`:
+/// `dq = J^T (J J^T + damping^2 I)^-1 dx`, the curvature change that moves the tip by about `dx`.
+pub fn damped_inverse(jac: &[[f64; SECTIONS]; 3], dx: [f64; 2], damping: f64) -> [f64; SECTIONS] {
+    let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
+    for k in 0..SECTIONS {
+        a += jac[0][k] * jac[0][k];
+        b += jac[0][k] * jac[1][k];
+        d += jac[1][k] * jac[1][k];
+    }
+    let l2 = damping * damping;
+    let (a, d) = (a + l2, d + l2);
+    let det = a * d - b * b;
+    let w = [(d * dx[0] - b * dx[1]) / det, (-b * dx[0] + a * dx[1]) / det];
+    let mut dq = [0.0; SECTIONS];
+    for k in 0..SECTIONS {
+        dq[k] = jac[0][k] * w[0] + jac[1][k] * w[1];
+    }
+    dq
+}
+
+/// Scales `dq` (1/m per step) to an action: divided by the per-step rate limit, then shrunk as a
+/// whole so no component leaves `[-1, 1]` (the direction is kept).
+pub fn rate_limited_action(dq: [f64; SECTIONS], max_step: f64) -> [f64; SECTIONS] {
+    let raw = dq.map(|v| v / max_step);
+    let peak = raw.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let shrink = if peak > 1.0 { 1.0 / peak } else { 1.0 };
+    raw.map(|v| v * shrink)
+}
+
 /// `d t(k, l) / dk`, with a series expansion where the exact form cancels badly.
 fn section_translation_derivative(k: f64, l: f64) -> (f64, f64) {
     // t = l * (f(theta), g(theta)) with f = (1 - cos)/theta, g = sin/theta, so dt/dk = l^2 (f', g').
@@ -291,6 +320,19 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_damped_inverse_moves_the_tip_by_the_requested_displacement() {
+        let q = [3.0, -1.0, 5.0];
+        let j = jacobian(&q, &L);
+        let dx = [0.001, -0.0005];
+        let dq = damped_inverse(&j, dx, 1e-6);
+        let before = forward(&q, &L);
+        let after = forward(&[q[0] + dq[0], q[1] + dq[1], q[2] + dq[2]], &L);
+        assert!((after.x - before.x - dx[0]).abs() < 2e-5 && (after.y - before.y - dx[1]).abs() < 2e-5);
+        let a = rate_limited_action([0.5, -0.1, 0.05], 0.05);
+        assert_eq!(a, [1.0, -0.2, 0.1]);
     }
 
     #[test]

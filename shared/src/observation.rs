@@ -3,9 +3,9 @@
 
 use serde::Serialize;
 
-use crate::config::{EnvConfig, ObservationPreset};
+use crate::config::{EnvConfig, FeatureConfig, ObservationPreset};
 use crate::geometry::Point;
-use crate::kinematics::{Curvatures, SECTIONS};
+use crate::kinematics::{damped_inverse, jacobian, rate_limited_action, Curvatures, SECTIONS};
 
 /// What an observation is made from.
 #[derive(Debug, Clone, Copy)]
@@ -35,6 +35,12 @@ pub struct ObservationLayout {
     pub k_range: [f64; 2],
     /// `rich`: clearances are reported as `(d_i - d_col) / length_scale`.
     pub d_col: f64,
+    /// `kinematic`: section lengths, for the Jacobian.
+    pub section_lengths: [f64; SECTIONS],
+    /// `kinematic`: the per-step curvature limit `kdot_max dt` actions are scaled by.
+    pub max_step: f64,
+    /// `kinematic`: feature parameters.
+    pub features: FeatureConfig,
 }
 
 impl ObservationLayout {
@@ -46,6 +52,9 @@ impl ObservationLayout {
             length_scale: cfg.robot.total_length(),
             k_range: [cfg.robot.k_min, cfg.robot.k_max],
             d_col: cfg.d_col(),
+            section_lengths: cfg.robot.section_lengths,
+            max_step: cfg.robot.kdot_max * cfg.robot.dt,
+            features: cfg.features,
         }
     }
 
@@ -54,6 +63,7 @@ impl ObservationLayout {
         match self.preset {
             ObservationPreset::Paper => 4 + self.obstacles,
             ObservationPreset::Rich => 4 + SECTIONS + 3 * self.obstacles,
+            ObservationPreset::Kinematic => 4 + 2 * SECTIONS + 6 * self.obstacles,
         }
     }
 
@@ -65,11 +75,17 @@ impl ObservationLayout {
                 names.extend(["x", "y", "x_goal", "y_goal"].map(String::from));
                 names.extend((1..=self.obstacles).map(|i| format!("d_{i}")));
             }
-            ObservationPreset::Rich => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic => {
                 names.extend(["x/L", "y/L", "(x_goal-x)/L", "(y_goal-y)/L"].map(String::from));
                 names.extend((1..=SECTIONS).map(|i| format!("k{i}_scaled")));
                 for i in 1..=self.obstacles {
                     names.extend([format!("(x_obs{i}-x)/L"), format!("(y_obs{i}-y)/L"), format!("(d_{i}-d_col)/L")]);
+                }
+                if self.preset == ObservationPreset::Kinematic {
+                    names.extend((1..=SECTIONS).map(|k| format!("goal_action_{k}")));
+                    for i in 1..=self.obstacles {
+                        names.extend((1..=SECTIONS).map(|k| format!("away{i}_action_{k}")));
+                    }
                 }
             }
         }
@@ -87,7 +103,7 @@ impl ObservationLayout {
                     *o = *d as f32;
                 }
             }
-            ObservationPreset::Rich => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic => {
                 let s = 1.0 / self.length_scale;
                 out[0] = (tx * s) as f32;
                 out[1] = (ty * s) as f32;
@@ -103,6 +119,35 @@ impl ObservationLayout {
                     rest[3 * i + 1] = ((c[1] - ty) * s) as f32;
                     rest[3 * i + 2] = ((d - self.d_col) * s) as f32;
                 }
+                if self.preset == ObservationPreset::Kinematic {
+                    let start = 4 + SECTIONS + 3 * self.obstacles;
+                    self.write_features(x, &mut out[start..]);
+                }
+            }
+        }
+    }
+
+    /// The `kinematic` features: the goal-seeking action, then one moving away from each obstacle.
+    fn write_features(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
+        let f = &self.features;
+        let jac = jacobian(x.q, &self.section_lengths);
+        let toward = |v: [f64; 2], cap: f64| {
+            let len = v[0].hypot(v[1]);
+            let scale = if len > cap { cap / len } else { 1.0 };
+            let dq = damped_inverse(&jac, [v[0] * scale, v[1] * scale], f.damping);
+            rate_limited_action(dq, self.max_step)
+        };
+        let [tx, ty] = x.tip;
+        let goal = toward([x.goal[0] - tx, x.goal[1] - ty], f.step_length);
+        for k in 0..SECTIONS {
+            out[k] = goal[k] as f32;
+        }
+        for (i, c) in x.obstacles.iter().enumerate() {
+            let away = [tx - c[0], ty - c[1]];
+            let len = away[0].hypot(away[1]).max(1e-12);
+            let a = toward([away[0] / len * f.step_length, away[1] / len * f.step_length], f.step_length);
+            for k in 0..SECTIONS {
+                out[SECTIONS * (i + 1) + k] = a[k] as f32;
             }
         }
     }
@@ -114,7 +159,7 @@ mod tests {
 
     #[test]
     fn sizes_and_names_agree_for_both_presets() {
-        for preset in [ObservationPreset::Paper, ObservationPreset::Rich] {
+        for preset in [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic] {
             for n in 0..4 {
                 let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
                 let l = ObservationLayout::new(&cfg, n);
@@ -123,6 +168,32 @@ mod tests {
         }
         let paper = ObservationLayout::new(&EnvConfig::paper(), 3);
         assert_eq!(paper.dim(), 7, "4 + N, not the 6 + N of the paper's text");
+    }
+
+    #[test]
+    fn kinematic_features_are_the_baseline_directions() {
+        let cfg = EnvConfig { observation: ObservationPreset::Kinematic, ..EnvConfig::default() };
+        let l = ObservationLayout::new(&cfg, 1);
+        let q = [2.0, 3.0, -1.0];
+        let tip = crate::kinematics::forward(&q, &cfg.robot.section_lengths).point();
+        let goal = [tip[0] + 0.1, tip[1]];
+        let x = ObservationInputs { tip, goal, q: &q, obstacles: &[[tip[0] + 0.05, tip[1]]], tip_distances: &[0.05] };
+        let mut out = vec![0.0; l.dim()];
+        l.write(&x, &mut out);
+        let ga = &out[10..13];
+        let away = &out[13..16];
+        assert!(ga.iter().all(|v| v.abs() <= 1.0) && ga.iter().any(|v| v.abs() > 0.99), "the rate limit binds far from the goal: {ga:?}");
+        // Moving by the goal action shifts the tip toward +x; the away action toward -x. (Along the
+        // nearly straight backbone the robot can hardly move, so both test the sideways direction.)
+        let step = |a: &[f32]| {
+            let q2: Vec<f64> = (0..3).map(|k| q[k] + a[k] as f64 * 0.05).collect();
+            let p = crate::kinematics::forward(&[q2[0], q2[1], q2[2]], &cfg.robot.section_lengths);
+            [p.x - tip[0], p.y - tip[1]]
+        };
+        let g = step(ga);
+        assert!(g[0] > 0.0 && g[0] > 2.0 * g[1].abs(), "{g:?}");
+        let w = step(away);
+        assert!(w[0] < 0.0 && -w[0] > 2.0 * w[1].abs(), "{w:?}");
     }
 
     #[test]

@@ -1,0 +1,44 @@
+//! A short training run shows a clear learning signal: with a fixed seed and a small budget,
+//! evaluation success rises well above the untrained actor's on a fixed task.
+//!
+//! The task is kept small so the test is quick and stable: no obstacles (`free`), a 2 cm goal
+//! tolerance, 150-step episodes, the `kinematic` observation and the paper's A1 networks.
+
+use crl_learner::ddpg::DdpgConfig;
+use crl_learner::{TrainConfig, TrainObserver, Trainer};
+use crl_shared::network::Architecture;
+use crl_shared::{ObservationPreset, ScenarioRegistry};
+
+struct Quiet;
+impl TrainObserver for Quiet {}
+
+#[test]
+fn a_small_budget_lifts_success_clearly_above_the_untrained_policy() {
+    let mut cfg = TrainConfig {
+        scenario: "free".into(),
+        seed: 7,
+        ddpg: DdpgConfig {
+            actor_architecture: Architecture::A1,
+            critic_architecture: Architecture::A1,
+            batch_size: 64,
+            tau: 0.005,
+            ..DdpgConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    cfg.env.observation = ObservationPreset::Kinematic;
+    cfg.env.goal_tolerance = 0.02;
+    cfg.env.max_steps = 150;
+    cfg.worker.num_envs = 4;
+    cfg.schedule.min_replay = 500;
+    cfg.schedule.total_env_steps = 10_000;
+    cfg.schedule.eval_every_env_steps = 0;
+    cfg.schedule.final_eval_episodes = 50;
+    let scenario = ScenarioRegistry::default().get("free").unwrap().clone();
+    let mut trainer = Trainer::new(cfg, scenario).unwrap();
+    let before = trainer.evaluate(50).unwrap();
+    let after = trainer.run(&mut Quiet).unwrap();
+    eprintln!("untrained success {:.2}, trained {:.2}", before.success.rate, after.success.rate);
+    assert!(after.success.rate >= before.success.rate + 0.3, "untrained {:.2}, trained {:.2}", before.success.rate, after.success.rate);
+    assert!(after.success.low > before.success.high, "the intervals must separate");
+}
