@@ -45,8 +45,8 @@ fn main() {
         discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
     };
     let mut medians = Vec::new();
-    for kernel in [UpdateKernel::Candle, UpdateKernel::Fused] {
-        let cfg = DdpgConfig { kernel, ..DdpgConfig::default() };
+    for (kernel, threads) in [(UpdateKernel::Candle, 1), (UpdateKernel::Fused, 1), (UpdateKernel::Fused, 2)] {
+        let cfg = DdpgConfig { kernel, threads, ..DdpgConfig::default() };
         let mut agent = Ddpg::new(cfg, obs_dim, act_dim, 0).unwrap();
         let (med, p90) = percentiles(time_each(reps, || {
             black_box(agent.step(&batch).unwrap());
@@ -59,7 +59,11 @@ fn main() {
             1.0 / med
         );
     }
-    println!("fused/candle speed-up (1 thread, same run): {:.2}x", medians[0] / medians[1]);
+    println!(
+        "speed-up over candle in this run: fused 1 thread {:.2}x, fused 2 threads {:.2}x",
+        medians[0] / medians[1],
+        medians[0] / medians[2]
+    );
     let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
     for b in [1usize, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();

@@ -33,6 +33,10 @@ pub struct DdpgConfig {
     pub n_step: usize,
     /// Update implementation.
     pub kernel: UpdateKernel,
+    /// Threads of the fused update's matrix products (the result is bit-identical for any count).
+    /// 1 by default: on the development machine the hand-off to a second rayon thread costs more
+    /// than it saves at these sizes (`docs/learner.md`).
+    pub threads: usize,
 }
 
 impl Default for DdpgConfig {
@@ -48,6 +52,7 @@ impl Default for DdpgConfig {
             batch_size: 128,
             n_step: 1,
             kernel: UpdateKernel::Fused,
+            threads: 1,
         }
     }
 }
@@ -87,6 +92,7 @@ pub struct Ddpg {
     pub(crate) updates: u64,
     device: Device,
     scratch: crate::fused::FusedScratch,
+    matmul: Option<crate::sgemm::Matmul>,
 }
 
 /// Network shapes for an observation and action size.
@@ -128,6 +134,7 @@ impl Ddpg {
             updates: 0,
             device: Device::Cpu,
             scratch: Default::default(),
+            matmul: None,
         })
     }
 
@@ -137,8 +144,10 @@ impl Ddpg {
             UpdateKernel::Candle => self.update(b),
             UpdateKernel::Fused => {
                 let mut scratch = std::mem::take(&mut self.scratch);
-                let out = self.update_fused(b, &mut scratch, crate::sgemm::best_kernel());
+                let mut mm = self.matmul.take().unwrap_or_else(|| crate::sgemm::Matmul::new(crate::sgemm::best_kernel(), self.cfg.threads));
+                let out = self.update_fused(b, &mut scratch, &mut mm);
                 self.scratch = scratch;
+                self.matmul = Some(mm);
                 out
             }
         }

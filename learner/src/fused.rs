@@ -17,7 +17,7 @@ use crl_shared::network::{Activation, Mlp, OutputActivation};
 use crate::ddpg::{Ddpg, UpdateStats};
 use crate::optim::soft_update;
 use crate::replay::Batch;
-use crate::sgemm::{matmul, Kernel, Operand, PackBuffer};
+use crate::sgemm::{Matmul as Mm, Operand};
 
 /// Sets flush-to-zero and denormals-are-zero for this thread's SSE/AVX arithmetic.
 ///
@@ -36,18 +36,6 @@ pub fn flush_denormals() {
             csr |= (1 << 15) | (1 << 6);
             std::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack));
         }
-    }
-}
-
-/// The matrix kernel and its packing buffer, passed down every pass.
-struct Mm<'a> {
-    kernel: Kernel,
-    pack: &'a mut PackBuffer,
-}
-
-impl Mm<'_> {
-    fn run(&mut self, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
-        matmul(self.kernel, dst, a, b, accumulate, self.pack);
     }
 }
 
@@ -93,7 +81,7 @@ struct Activations {
     layers: Vec<Vec<f32>>,
 }
 
-fn forward(net: &Mlp, p: &Params<'_>, x: &[f32], n: usize, acts: &mut Activations, mm: &mut Mm<'_>) {
+fn forward(net: &Mlp, p: &Params<'_>, x: &[f32], n: usize, acts: &mut Activations, mm: &mut Mm) {
     let dims = net.spec().layer_dims();
     acts.layers.resize_with(dims.len(), Vec::new);
     let last = dims.len() - 1;
@@ -163,7 +151,7 @@ fn backward(
     mut grads: Option<&mut [Vec<f32>]>,
     d_input: Option<&mut Vec<f32>>,
     s: &mut BackwardScratch,
-    mm: &mut Mm<'_>,
+    mm: &mut Mm,
 ) {
     let dims = net.spec().layer_dims();
     let last = dims.len() - 1;
@@ -219,7 +207,6 @@ pub struct FusedScratch {
     critic_grads: Vec<Vec<f32>>,
     actor_grads: Vec<Vec<f32>>,
     back: BackwardScratch,
-    pack: PackBuffer,
 }
 
 /// Writes rows `[obs | act]` into `out`.
@@ -236,13 +223,11 @@ impl Ddpg {
     /// One DDPG update with the fused kernels: the same equations in the same order as
     /// [`Ddpg::update`] (target eq. 21, critic eq. 20, actor eq. 19 through the updated critic,
     /// soft update eq. 22).
-    pub fn update_fused(&mut self, b: &Batch, s: &mut FusedScratch, kernel: Kernel) -> Result<UpdateStats> {
+    pub fn update_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<UpdateStats> {
         let n = b.len;
         let d = self.actor.spec().in_dim;
         let a = self.actor.spec().out_dim;
         flush_denormals();
-        let mut pack = std::mem::take(&mut s.pack);
-        let mm = &mut Mm { kernel, pack: &mut pack };
 
         // Eq. 21: y = r + discount Q'(s', mu'(s')), discount = gamma^k (1 - terminal).
         {
@@ -297,7 +282,6 @@ impl Ddpg {
             loss
         };
         self.actor_opt.step_with_grads(&s.actor_grads)?;
-        s.pack = pack;
 
         // Eq. 22.
         soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
@@ -311,6 +295,7 @@ impl Ddpg {
 mod tests {
     use super::*;
     use crate::ddpg::DdpgConfig;
+    use crate::sgemm::{best_kernel, Kernel};
     use crl_shared::network::Architecture;
 
     fn batch(n: usize, d: usize, salt: f32) -> Batch {
@@ -332,15 +317,16 @@ mod tests {
             .collect()
     }
 
-    fn check(arch: Architecture, kernel: Kernel) {
+    fn check(arch: Architecture, kernel: Kernel, threads: usize) {
         let cfg = DdpgConfig { actor_architecture: arch, critic_architecture: arch, tau: 0.05, ..DdpgConfig::default() };
         let mut plain = Ddpg::new(cfg.clone(), 9, 3, 11).unwrap();
         let mut fused = Ddpg::new(cfg, 9, 3, 11).unwrap();
         let mut scratch = FusedScratch::default();
+        let mut mm = Mm::new(kernel, threads);
         for k in 0..8 {
             let b = batch(32, 9, k as f32);
             let p = plain.update(&b).unwrap();
-            let f = fused.update_fused(&b, &mut scratch, kernel).unwrap();
+            let f = fused.update_fused(&b, &mut scratch, &mut mm).unwrap();
             let close = |x: f32, y: f32| (x - y).abs() <= 1e-4 * (1.0 + x.abs().max(y.abs()));
             assert!(
                 close(p.critic_loss, f.critic_loss) && close(p.actor_loss, f.actor_loss) && close(p.q_mean, f.q_mean),
@@ -356,12 +342,27 @@ mod tests {
     #[test]
     fn fused_update_matches_the_candle_autograd_update() {
         for arch in [Architecture::A1, Architecture::A2, Architecture::A3, Architecture::A4] {
-            check(arch, crate::sgemm::best_kernel());
+            check(arch, best_kernel(), 1);
         }
     }
 
     #[test]
     fn fused_update_with_the_gemm_crate_kernel_matches_too() {
-        check(Architecture::A2, Kernel::Gemm);
+        check(Architecture::A2, Kernel::Gemm, 1);
+    }
+
+    #[test]
+    fn fused_update_on_two_threads_is_bit_identical_to_one_thread() {
+        let cfg = DdpgConfig::default();
+        let mut one = Ddpg::new(cfg.clone(), 9, 3, 5).unwrap();
+        let mut two = Ddpg::new(cfg, 9, 3, 5).unwrap();
+        let (mut s1, mut s2) = (FusedScratch::default(), FusedScratch::default());
+        let (mut m1, mut m2) = (Mm::new(best_kernel(), 1), Mm::new(best_kernel(), 2));
+        for k in 0..3 {
+            let b = batch(128, 9, k as f32);
+            one.update_fused(&b, &mut s1, &mut m1).unwrap();
+            two.update_fused(&b, &mut s2, &mut m2).unwrap();
+        }
+        assert_eq!(params(&one), params(&two));
     }
 }

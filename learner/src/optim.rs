@@ -177,18 +177,45 @@ impl AdamKernel<'_> {
         if g.len() != p.len() || m.len() != p.len() {
             bail!("adam: parameter, gradient and moment sizes differ");
         }
-        let (b1, b2, lr, eps) = (self.b1, self.b2, self.lr, self.eps);
-        let (inv_bc1, inv_bc2) = (1.0 / self.bc1, 1.0 / self.bc2);
-        for i in 0..p.len() {
-            let gi = g[i];
-            let mi = b1 * m[i] + (1.0 - b1) * gi;
-            let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
-            m[i] = mi;
-            v[i] = vi;
-            p[i] -= lr * (mi * inv_bc1) / ((vi * inv_bc2).sqrt() + eps);
+        let c = AdamConsts { b1: self.b1, b2: self.b2, lr: self.lr, eps: self.eps, inv_bc1: 1.0 / self.bc1, inv_bc2: 1.0 / self.bc2 };
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected just above.
+            unsafe { adam_loop_avx512(p, g, &mut m, &mut v, &c) };
+            return Ok(());
         }
+        adam_loop(p, g, &mut m, &mut v, &c);
         Ok(())
     }
+}
+
+#[derive(Clone, Copy)]
+struct AdamConsts {
+    b1: f32,
+    b2: f32,
+    lr: f32,
+    eps: f32,
+    inv_bc1: f32,
+    inv_bc2: f32,
+}
+
+/// The elementwise Adam step; written once, compiled for the baseline target and, through
+/// [`adam_loop_avx512`], for AVX-512 (16 lanes instead of SSE's 4).
+#[inline(always)]
+fn adam_loop(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
+    for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let mi = c.b1 * *m + (1.0 - c.b1) * g;
+        let vi = c.b2 * *v + (1.0 - c.b2) * g * g;
+        *m = mi;
+        *v = vi;
+        *p -= c.lr * (mi * c.inv_bc1) / ((vi * c.inv_bc2).sqrt() + c.eps);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_loop_avx512(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts) {
+    adam_loop(p, g, m, v, c)
 }
 
 /// [`AdamKernel`] with the gradient in a plain buffer (the fused update's backward pass).
@@ -223,12 +250,28 @@ impl InplaceOp2 for SoftUpdateKernel {
         if target.len() != online.len() {
             bail!("soft update: target and online sizes differ");
         }
-        let tau = self.tau;
-        for (t, o) in target.iter_mut().zip(online) {
-            *t += tau * (o - *t);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the feature was detected just above.
+            unsafe { soft_update_avx512(target, online, self.tau) };
+            return Ok(());
         }
+        soft_update_loop(target, online, self.tau);
         Ok(())
     }
+}
+
+#[inline(always)]
+fn soft_update_loop(target: &mut [f32], online: &[f32], tau: f32) {
+    for (t, o) in target.iter_mut().zip(online) {
+        *t += tau * (o - *t);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn soft_update_avx512(target: &mut [f32], online: &[f32], tau: f32) {
+    soft_update_loop(target, online, tau)
 }
 
 /// `target <- tau online + (1 - tau) target` for each pair of parameters (paper eq. 22).

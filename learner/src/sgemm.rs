@@ -75,6 +75,57 @@ pub struct PackBuffer {
     packed: Vec<f32>,
 }
 
+/// A matrix-product engine: kernel, packing buffer and, optionally, a second thread.
+///
+/// With a pool, a product big enough to pay for the hand-off is split by rows of the result
+/// into two halves computed on two threads. Each element is computed by the same code either
+/// way, so the split does not change a single bit of the result.
+pub struct Matmul {
+    /// The kernel.
+    pub kernel: Kernel,
+    pack: PackBuffer,
+    pool: Option<rayon::ThreadPool>,
+}
+
+/// Products below this many multiply-adds stay on one thread.
+const SPLIT_MIN_MACS: usize = 100_000;
+
+impl Matmul {
+    /// An engine with `threads` threads (1: no pool).
+    pub fn new(kernel: Kernel, threads: usize) -> Self {
+        let pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().ok()).flatten();
+        Self { kernel, pack: PackBuffer::default(), pool }
+    }
+
+    /// `dst = [dst +] a b`.
+    pub fn run(&mut self, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
+        let (m, n, k) = (a.rows, b.cols, a.cols);
+        let split = m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.pool.is_some();
+        #[cfg(target_arch = "x86_64")]
+        if split && self.kernel == Kernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
+            assert_eq!(a.cols, b.rows, "inner dimensions differ");
+            assert!(dst.len() >= m * n, "destination too short");
+            assert!(a.last_index() < a.data.len() && b.last_index() < b.data.len(), "operand out of bounds");
+            pack_panels(b, &mut self.pack);
+            let half = (m / 2).div_ceil(MR) * MR;
+            let (top, bottom) = dst[..m * n].split_at_mut(half * n);
+            let a_top = Operand { rows: half, ..a };
+            let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
+            let packed = &self.pack.packed;
+            let pool = self.pool.as_ref().expect("split implies a pool");
+            // SAFETY: avx512f was detected; each half reads its own rows of `a` (in bounds, as
+            // asserted) and the shared read-only panels, and writes its own part of `dst`.
+            pool.join(
+                || unsafe { avx512::matmul_packed(top, a_top, packed, n, accumulate) },
+                || unsafe { avx512::matmul_packed(bottom, a_bottom, packed, n, accumulate) },
+            );
+            return;
+        }
+        let _ = split;
+        matmul(self.kernel, dst, a, b, accumulate, &mut self.pack);
+    }
+}
+
 /// `dst (a.rows x b.cols, row-major) = [dst +] a b` with the given kernel.
 pub fn matmul(kernel: Kernel, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool, pack: &mut PackBuffer) {
     assert_eq!(a.cols, b.rows, "inner dimensions differ");
@@ -136,12 +187,17 @@ fn gemm_crate(dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
 fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
     let (k, n) = (b.rows, b.cols);
     let panels = n.div_ceil(NR);
-    pack.packed.clear();
+    // Every value is overwritten below except the last panel's padding columns, zeroed there.
     pack.packed.resize(panels * k * NR, 0.0);
     for p in 0..panels {
         let j0 = p * NR;
         let width = NR.min(n - j0);
         let panel = &mut pack.packed[p * k * NR..(p + 1) * k * NR];
+        if width < NR {
+            for kk in 0..k {
+                panel[kk * NR + width..(kk + 1) * NR].iter_mut().for_each(|v| *v = 0.0);
+            }
+        }
         if b.col_stride == 1 {
             for kk in 0..k {
                 let src = &b.data[kk * b.row_stride + j0..kk * b.row_stride + j0 + width];
@@ -282,10 +338,15 @@ mod tests {
                 let a = if ta { Operand::row_major(&av, k, m).t() } else { Operand::row_major(&av, m, k) };
                 let b = if tb { Operand::row_major(&bv, n, k).t() } else { Operand::row_major(&bv, k, n) };
                 let want = reference(a, b);
-                for kernel in [Kernel::Gemm, best_kernel()] {
+                let mut two = Matmul::new(best_kernel(), 2);
+                for kernel in [Kernel::Gemm, best_kernel(), best_kernel()] {
                     for accumulate in [false, true] {
                         let mut dst = vec![1.0f32; m * n];
-                        matmul(kernel, &mut dst, a, b, accumulate, &mut pack);
+                        if kernel == Kernel::Gemm || !accumulate {
+                            matmul(kernel, &mut dst, a, b, accumulate, &mut pack);
+                        } else {
+                            two.run(&mut dst, a, b, accumulate);
+                        }
                         for (idx, (d, w)) in dst.iter().zip(&want).enumerate() {
                             let w = *w as f32 + if accumulate { 1.0 } else { 0.0 };
                             assert!(
