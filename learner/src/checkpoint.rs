@@ -6,7 +6,8 @@
 //! moments), `replay.{obs,actions,rewards,next_obs,discount}` (the filled part of the replay).
 //! Metadata (JSON strings): `format`, `config`, `scenario`, `progress`, `sample_rng`,
 //! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`,
-//! `nstep_pending` (steps held back for n-step targets).
+//! `nstep_pending` (steps held back for n-step targets), `cloned`, `actor_frozen_until`,
+//! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning).
 //!
 //! Files are written to a temporary name, flushed and renamed, so a crash mid-write leaves the
 //! previous checkpoint intact.
@@ -59,6 +60,14 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     tensors.extend(adam_tensors("critic_opt", a.critic(), &copt));
     let (replay, inserts) = t.replay.snapshot();
     tensors.extend(replay);
+    let demo_inserts = match &t.demos {
+        Some(d) => {
+            let (demo, n) = d.snapshot();
+            tensors.extend(demo.into_iter().map(|(name, s, v)| (name.replacen("replay.", "demos.", 1), s, v)));
+            n
+        }
+        None => 0,
+    };
     let mut meta = HashMap::new();
     meta.insert("format".to_string(), CHECKPOINT_FORMAT.to_string());
     meta.insert("config".into(), serde_json::to_string(&t.cfg)?);
@@ -71,6 +80,9 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     meta.insert("critic_opt_t".into(), copt.t.to_string());
     meta.insert("replay_inserts".into(), inserts.to_string());
     meta.insert("nstep_pending".into(), t.nstep.state_json());
+    meta.insert("cloned".into(), t.cloned.to_string());
+    meta.insert("demo_inserts".into(), demo_inserts.to_string());
+    meta.insert("actor_frozen_until".into(), t.agent.actor_frozen_until.to_string());
     to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
 }
 
@@ -113,6 +125,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let progress: Progress = serde_json::from_str(get("progress")?).context("checkpoint `progress`")?;
     let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
     agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    agent.actor_frozen_until = parse_u64("actor_frozen_until")?;
     trainer.agent = agent;
     trainer.replay.restore(parse_u64("replay_inserts")?, lookup).map_err(|e| anyhow!("checkpoint: {e}"))?;
     let ws: WorkerState = serde_json::from_str(get("worker_state")?).context("checkpoint `worker_state`")?;
@@ -121,6 +134,11 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     trainer.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
     trainer.nstep.restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.cloned = get("cloned")?.parse().context("checkpoint `cloned`")?;
+    if let Some(d) = trainer.demos.as_mut() {
+        let n = parse_u64("demo_inserts")?;
+        d.restore(n, |name| lookup(&name.replacen("replay.", "demos.", 1))).map_err(|e| anyhow!("checkpoint demonstrations: {e}"))?;
+    }
     trainer.progress = progress;
     Ok(trainer)
 }
@@ -172,6 +190,10 @@ mod tests {
         cfg.schedule.replay_capacity = 64; // small, so the ring wraps before the checkpoint
         cfg.schedule.publish_every = 3;
         cfg.env.max_steps = 30;
+        cfg.worker.demo_steps = 30;
+        cfg.schedule.bc_updates = 5;
+        cfg.schedule.critic_warmup_updates = 3;
+        cfg.ddpg.bc_weight = 1.0;
         cfg
     }
 

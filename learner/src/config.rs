@@ -33,6 +33,12 @@ pub struct ScheduleConfig {
     pub eval_seed: u64,
     /// Write a checkpoint every this many updates (0: only at the end).
     pub checkpoint_every: u64,
+    /// Behaviour-cloning steps of the actor on the replay (the baseline's demonstrations) when
+    /// the worker's demonstration phase ends (0: none).
+    pub bc_updates: u64,
+    /// Updates after behaviour cloning that train only the critic, so the actor's first policy
+    /// gradients come from a critic that has evaluated the cloned policy.
+    pub critic_warmup_updates: u64,
 }
 
 impl Default for ScheduleConfig {
@@ -49,6 +55,8 @@ impl Default for ScheduleConfig {
             final_eval_episodes: 100,
             eval_seed: 1_000_000,
             checkpoint_every: 0,
+            bc_updates: 0,
+            critic_warmup_updates: 0,
         }
     }
 }

@@ -33,6 +33,9 @@ pub struct DdpgConfig {
     pub n_step: usize,
     /// Update implementation.
     pub kernel: UpdateKernel,
+    /// Weight of the behaviour-cloning term on demonstrations in the actor loss (0: plain DDPG;
+    /// fused kernel only).
+    pub bc_weight: f64,
     /// Threads of the fused update's matrix products (the result is bit-identical for any count).
     /// 1 by default: on the development machine the hand-off to a second rayon thread costs more
     /// than it saves at these sizes (`docs/learner.md`).
@@ -53,6 +56,7 @@ impl Default for DdpgConfig {
             n_step: 1,
             kernel: UpdateKernel::Fused,
             threads: 1,
+            bc_weight: 0.0,
         }
     }
 }
@@ -93,6 +97,8 @@ pub struct Ddpg {
     device: Device,
     scratch: crate::fused::FusedScratch,
     matmul: Option<crate::sgemm::Matmul>,
+    /// Updates before this count train only the critic (warm-up after behaviour cloning).
+    pub(crate) actor_frozen_until: u64,
 }
 
 /// Network shapes for an observation and action size.
@@ -135,17 +141,23 @@ impl Ddpg {
             device: Device::Cpu,
             scratch: Default::default(),
             matmul: None,
+            actor_frozen_until: 0,
         })
     }
 
     /// One update with the configured kernel and thread count.
     pub fn step(&mut self, b: &Batch) -> Result<UpdateStats> {
+        self.step_with_demos(b, None)
+    }
+
+    /// One update, with a demonstration batch for the behaviour-cloning term when configured.
+    pub fn step_with_demos(&mut self, b: &Batch, demos: Option<&Batch>) -> Result<UpdateStats> {
         match self.cfg.kernel {
             UpdateKernel::Candle => self.update(b),
             UpdateKernel::Fused => {
                 let mut scratch = std::mem::take(&mut self.scratch);
                 let mut mm = self.matmul.take().unwrap_or_else(|| crate::sgemm::Matmul::new(crate::sgemm::best_kernel(), self.cfg.threads));
-                let out = self.update_fused(b, &mut scratch, &mut mm);
+                let out = self.update_fused_with_demos(b, demos, &mut scratch, &mut mm);
                 self.scratch = scratch;
                 self.matmul = Some(mm);
                 out
@@ -193,6 +205,27 @@ impl Ddpg {
             actor_loss: actor_loss.to_scalar::<f32>()?,
             q_mean: q.mean_all()?.to_scalar::<f32>()?,
         })
+    }
+
+    /// One behaviour-cloning step of the actor toward the batch's actions (fused kernel).
+    pub fn behaviour_clone(&mut self, b: &Batch) -> Result<f32> {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let mut mm = self.matmul.take().unwrap_or_else(|| crate::sgemm::Matmul::new(crate::sgemm::best_kernel(), self.cfg.threads));
+        let out = self.behaviour_clone_fused(b, &mut scratch, &mut mm);
+        self.scratch = scratch;
+        self.matmul = Some(mm);
+        out
+    }
+
+    /// The next `updates` updates train only the critic (the fused kernel's warm-up).
+    pub fn freeze_actor_for(&mut self, updates: u64) {
+        self.actor_frozen_until = self.updates + updates;
+    }
+
+    /// Copies the online networks into the targets (after behaviour cloning).
+    pub fn sync_targets(&self) -> Result<()> {
+        self.actor_target.copy_from(&self.actor)?;
+        self.critic_target.copy_from(&self.critic)
     }
 
     /// The online actor.

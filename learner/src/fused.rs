@@ -206,6 +206,7 @@ pub struct FusedScratch {
     d_mu: Vec<f32>,
     critic_grads: Vec<Vec<f32>>,
     actor_grads: Vec<Vec<f32>>,
+    bc_grads: Vec<Vec<f32>>,
     back: BackwardScratch,
 }
 
@@ -224,26 +225,49 @@ impl Ddpg {
     /// [`Ddpg::update`] (target eq. 21, critic eq. 20, actor eq. 19 through the updated critic,
     /// soft update eq. 22).
     pub fn update_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<UpdateStats> {
-        let n = b.len;
-        let d = self.actor.spec().in_dim;
-        let a = self.actor.spec().out_dim;
+        self.update_fused_with_demos(b, None, s, mm)
+    }
+
+    /// [`Self::update_fused`] with an optional behaviour-cloning term on demonstrations (as in
+    /// TD3+BC, Fujimoto & Gu 2021): with `bc_weight > 0` and a demo batch, the actor minimises
+    /// `-mean Q(s, mu(s)) / mean |Q| + bc_weight * mean (mu(s_d) - a_d)^2`.
+    pub fn update_fused_with_demos(&mut self, b: &Batch, demos: Option<&Batch>, s: &mut FusedScratch, mm: &mut Mm) -> Result<UpdateStats> {
         flush_denormals();
+        self.fused_targets(b, s, mm)?;
+        let (critic_loss, q_mean) = self.fused_critic_step(b, s, mm)?;
+        let actor_loss = if self.updates < self.actor_frozen_until {
+            // Critic warm-up after behaviour cloning: the actor waits for a calibrated critic.
+            0.0
+        } else {
+            self.fused_actor_step(b, demos.filter(|_| self.cfg.bc_weight > 0.0), s, mm)?
+        };
+        // Eq. 22.
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
+        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
+        self.updates += 1;
+        Ok(UpdateStats { critic_loss, actor_loss, q_mean })
+    }
 
-        // Eq. 21: y = r + discount Q'(s', mu'(s')), discount = gamma^k (1 - terminal).
-        {
-            let (at_vars, ct_vars) = (self.actor_target.vars(), self.critic_target.vars());
-            let (at, ct) = (Params::lock(&at_vars)?, Params::lock(&ct_vars)?);
-            forward(&self.actor_target, &at, &b.next_obs, n, &mut s.target_actor_acts, mm);
-            let next_mu = s.target_actor_acts.layers.last().expect("layers");
-            concat_rows(&b.next_obs, next_mu, n, d, a, &mut s.sa);
-            forward(&self.critic_target, &ct, &s.sa, n, &mut s.target_critic_acts, mm);
-            let q_next = s.target_critic_acts.layers.last().expect("layers");
-            s.y.clear();
-            s.y.extend((0..n).map(|i| b.rewards[i] + b.discount[i] * q_next[i]));
-        }
+    /// Eq. 21: `y = r + discount Q'(s', mu'(s'))`, `discount = gamma^k (1 - terminal)`, into `s.y`.
+    fn fused_targets(&self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<()> {
+        let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
+        let (at_vars, ct_vars) = (self.actor_target.vars(), self.critic_target.vars());
+        let (at, ct) = (Params::lock(&at_vars)?, Params::lock(&ct_vars)?);
+        forward(&self.actor_target, &at, &b.next_obs, n, &mut s.target_actor_acts, mm);
+        let next_mu = s.target_actor_acts.layers.last().expect("layers");
+        concat_rows(&b.next_obs, next_mu, n, d, a, &mut s.sa);
+        forward(&self.critic_target, &ct, &s.sa, n, &mut s.target_critic_acts, mm);
+        let q_next = s.target_critic_acts.layers.last().expect("layers");
+        s.y.clear();
+        s.y.extend((0..n).map(|i| b.rewards[i] + b.discount[i] * q_next[i]));
+        Ok(())
+    }
 
-        // Eq. 20: critic loss mean((Q - y)^2), gradient 2 (Q - y) / n.
-        let (critic_loss, q_mean) = {
+    /// Eq. 20: one Adam step on `mean (Q(s, a) - y)^2` (gradient `2 (Q - y) / n`). Returns the
+    /// loss and the mean Q before the step.
+    fn fused_critic_step(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<(f32, f32)> {
+        let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
+        let out = {
             let c_vars = self.critic.vars();
             let c = Params::lock(&c_vars)?;
             concat_rows(&b.obs, &b.actions, n, d, a, &mut s.sa);
@@ -258,10 +282,15 @@ impl Ddpg {
             (loss, q_mean)
         };
         self.critic_opt.step_with_grads(&s.critic_grads)?;
+        Ok(out)
+    }
 
-        // Eq. 18-19: actor loss -mean Q(s, mu(s)); backpropagate through the critic to its action
-        // input only, then through the actor.
-        let actor_loss = {
+    /// Eq. 18-19: one Adam step on `-mean Q(s, mu(s))`, backpropagated through the (updated)
+    /// critic to its action input only, then through the actor; plus the behaviour-cloning term
+    /// when `demos` is given. Returns the Q term of the loss.
+    fn fused_actor_step(&mut self, b: &Batch, demos: Option<&Batch>, s: &mut FusedScratch, mm: &mut Mm) -> Result<f32> {
+        let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
+        let loss = {
             let (a_vars, c_vars) = (self.actor.vars(), self.critic.vars());
             let (ap, cp) = (Params::lock(&a_vars)?, Params::lock(&c_vars)?);
             forward(&self.actor, &ap, &b.obs, n, &mut s.actor_acts, mm);
@@ -270,24 +299,66 @@ impl Ddpg {
             forward(&self.critic, &cp, &s.sa, n, &mut s.critic_acts, mm);
             let q = s.critic_acts.layers.last().expect("layers");
             let loss = -q.iter().sum::<f32>() / n as f32;
+            // With a BC term the Q term is normalised by the batch's mean |Q| (TD3+BC), so the
+            // trade-off does not depend on the reward's scale.
+            let q_scale = if demos.is_some() { 1.0 / (q.iter().map(|v| v.abs()).sum::<f32>() / n as f32).max(1e-6) } else { 1.0 };
             s.d_q.clear();
             s.d_q.resize(n, -1.0 / n as f32);
             backward(&self.critic, &cp, &s.sa, n, &s.critic_acts, &s.d_q, None, Some(&mut s.d_input), &mut s.back, mm);
             s.d_mu.clear();
             for i in 0..n {
-                s.d_mu.extend_from_slice(&s.d_input[i * (d + a) + d..(i + 1) * (d + a)]);
+                s.d_mu.extend(s.d_input[i * (d + a) + d..(i + 1) * (d + a)].iter().map(|g| g * q_scale));
             }
             s.actor_grads.resize_with(a_vars.len(), Vec::new);
             backward(&self.actor, &ap, &b.obs, n, &s.actor_acts, &s.d_mu, Some(&mut s.actor_grads), None, &mut s.back, mm);
+            if let Some(demo) = demos {
+                let mut bc_grads = std::mem::take(&mut s.bc_grads);
+                self.clone_gradients(&ap, demo, self.cfg.bc_weight as f32, s, &mut bc_grads, mm);
+                for (g, extra) in s.actor_grads.iter_mut().zip(&bc_grads) {
+                    g.iter_mut().zip(extra).for_each(|(g, e)| *g += e);
+                }
+                s.bc_grads = bc_grads;
+            }
             loss
         };
         self.actor_opt.step_with_grads(&s.actor_grads)?;
+        Ok(loss)
+    }
 
-        // Eq. 22.
-        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
-        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
-        self.updates += 1;
-        Ok(UpdateStats { critic_loss, actor_loss, q_mean })
+    /// Gradients of `weight * mean (mu(s) - a)^2` over `demo` into `grads`; returns the mean.
+    fn clone_gradients(
+        &self,
+        ap: &Params<'_>,
+        demo: &Batch,
+        weight: f32,
+        s: &mut FusedScratch,
+        grads: &mut Vec<Vec<f32>>,
+        mm: &mut Mm,
+    ) -> f32 {
+        forward(&self.actor, ap, &demo.obs, demo.len, &mut s.actor_acts, mm);
+        let mu = s.actor_acts.layers.last().expect("layers");
+        let count = mu.len() as f32;
+        let loss = mu.iter().zip(&demo.actions).map(|(m, t)| (m - t) * (m - t)).sum::<f32>() / count;
+        s.d_mu.clear();
+        s.d_mu.extend(mu.iter().zip(&demo.actions).map(|(m, t)| weight * 2.0 * (m - t) / count));
+        grads.resize_with(ap.guards.len(), Vec::new);
+        backward(&self.actor, ap, &demo.obs, demo.len, &s.actor_acts, &s.d_mu, Some(grads), None, &mut s.back, mm);
+        loss
+    }
+
+    /// One behaviour-cloning step: the actor regresses onto the batch's actions
+    /// (`mean (mu(s) - a)^2`), through the same fused backward pass. Returns the loss.
+    pub fn behaviour_clone_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<f32> {
+        flush_denormals();
+        let mut grads = std::mem::take(&mut s.actor_grads);
+        let loss = {
+            let a_vars = self.actor.vars();
+            let ap = Params::lock(&a_vars)?;
+            self.clone_gradients(&ap, b, 1.0, s, &mut grads, mm)
+        };
+        self.actor_opt.step_with_grads(&grads)?;
+        s.actor_grads = grads;
+        Ok(loss)
     }
 }
 
@@ -349,6 +420,22 @@ mod tests {
     #[test]
     fn fused_update_with_the_gemm_crate_kernel_matches_too() {
         check(Architecture::A2, Kernel::Gemm, 1);
+    }
+
+    #[test]
+    fn behaviour_cloning_fits_the_demonstrated_actions() {
+        let cfg = DdpgConfig { actor_architecture: Architecture::A1, critic_architecture: Architecture::A1, ..DdpgConfig::default() };
+        let mut agent = Ddpg::new(cfg, 9, 3, 5).unwrap();
+        let mut b = batch(64, 9, 0.0);
+        // A smooth target inside (-1, 1): the actor can fit it.
+        b.actions = (0..64 * 3).map(|i| 0.5 * (b.obs[(i / 3) * 9 + i % 3]).sin()).collect();
+        let (mut s, mut mm) = (FusedScratch::default(), Mm::new(best_kernel(), 1));
+        let first = agent.behaviour_clone_fused(&b, &mut s, &mut mm).unwrap();
+        let mut last = first;
+        for _ in 0..300 {
+            last = agent.behaviour_clone_fused(&b, &mut s, &mut mm).unwrap();
+        }
+        assert!(last < 0.05 * first, "loss {first} -> {last}");
     }
 
     #[test]

@@ -13,6 +13,7 @@ pub mod optim;
 pub mod replay;
 pub mod run_dir;
 pub mod sgemm;
+pub mod tensorboard;
 pub mod trainer;
 
 pub use config::TrainConfig;

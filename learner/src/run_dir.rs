@@ -10,6 +10,7 @@ use crl_rollout_worker::EpisodeSummary;
 use crl_shared::evaluation::Summary;
 
 use crate::ddpg::UpdateStats;
+use crate::tensorboard::EventWriter;
 use crate::trainer::{Progress, TrainObserver};
 
 /// `YYYYmmdd-HHMMSS` in UTC for a Unix time.
@@ -28,9 +29,11 @@ pub fn utc_stamp(unix_s: u64) -> String {
     format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
 }
 
-/// Writes a run's metrics as CSV files (episodes, updates, evaluations).
+/// Writes a run's metrics as CSV files (episodes, updates, evaluations) and as TensorBoard
+/// scalars (`charts/`, `losses/`, `eval/`, stepped by env steps).
 pub struct RunDir {
     path: PathBuf,
+    tb: EventWriter,
     episodes: BufWriter<File>,
     updates: BufWriter<File>,
     evals: BufWriter<File>,
@@ -59,6 +62,7 @@ impl RunDir {
         fs::create_dir_all(path).with_context(|| format!("cannot create run directory {}", path.display()))?;
         Ok(Self {
             path: path.to_path_buf(),
+            tb: EventWriter::create(path).with_context(|| format!("cannot create a TensorBoard event file in {}", path.display()))?,
             episodes: csv(&path.join("episodes.csv"), "episode,env_steps,updates,wall_s,return,length,status", resume)?,
             updates: csv(&path.join("updates.csv"), "updates,env_steps,wall_s,critic_loss,actor_loss,q_mean,updates_per_s,env_steps_per_s", resume)?,
             evals: csv(
@@ -80,6 +84,7 @@ impl RunDir {
         self.episodes.flush()?;
         self.updates.flush()?;
         self.evals.flush()?;
+        self.tb.flush()?;
         Ok(())
     }
 }
@@ -129,6 +134,16 @@ impl TrainObserver for RunDir {
             s.effectiveness_score,
             s.mean_final_error,
             s.mean_return
+        );
+        let _ = self.tb.scalars(
+            t.env_steps,
+            &[
+                ("eval/success", s.success.rate),
+                ("eval/collision", s.collision.rate),
+                ("eval/timeout", s.timeout.rate),
+                ("eval/effectiveness", s.effectiveness_score),
+                ("eval/final_error", s.mean_final_error),
+            ],
         );
         let _ = self.flush();
     }

@@ -68,6 +68,11 @@ pub struct Trainer {
     pub update_credit: f64,
     scenario: Scenario,
     pub(crate) nstep: NStep,
+    /// The demonstrations alone, kept for the behaviour-cloning term (when `demo_steps > 0`).
+    pub(crate) demos: Option<ReplayBuffer>,
+    demo_batch: Batch,
+    /// Behaviour cloning has run (or is not configured).
+    pub(crate) cloned: bool,
     block: TransitionBlock,
     batch: Batch,
     episodes: Vec<EpisodeSummary>,
@@ -94,6 +99,9 @@ impl Trainer {
             sample_rng,
             update_credit: 0.0,
             nstep: NStep::new(cfg.ddpg.n_step, cfg.ddpg.gamma, cfg.worker.num_envs),
+            cloned: false,
+            demos: (cfg.worker.demo_steps > 0).then(|| ReplayBuffer::new(cfg.worker.demo_steps as usize, obs_dim, SECTIONS)),
+            demo_batch: Batch::default(),
             scenario,
             block: TransitionBlock::default(),
             batch: Batch::default(),
@@ -109,6 +117,7 @@ impl Trainer {
 
     /// One env step of every instance, then the updates it earned. Returns whether any update ran.
     pub fn step(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
+        let demonstrating = self.worker.is_demonstrating();
         self.worker.step(&mut self.block, &mut self.episodes)?;
         let b = &self.block;
         let (d, n) = (self.replay.obs_dim(), b.len());
@@ -122,7 +131,14 @@ impl Trainer {
                 terminal: b.terminal[i],
                 done: b.terminal[i] || b.truncated[i],
             };
-            self.nstep.push(i, step, |t| replay.push(t));
+            let demos = self.demos.as_mut().filter(|_| demonstrating);
+            match demos {
+                Some(d) => self.nstep.push(i, step, |t| {
+                    d.push(t);
+                    replay.push(t)
+                }),
+                None => self.nstep.push(i, step, |t| replay.push(t)),
+            }
         }
         self.progress.env_steps += n as u64;
         for e in self.episodes.drain(..) {
@@ -133,11 +149,32 @@ impl Trainer {
         if self.replay.len() < self.cfg.schedule.min_replay {
             return Ok(());
         }
+        if self.worker.is_demonstrating() {
+            // Demonstrations fill the replay; learning starts when they end.
+            return Ok(());
+        }
+        if !self.cloned && self.cfg.schedule.bc_updates > 0 {
+            self.cloned = true;
+            for _ in 0..self.cfg.schedule.bc_updates {
+                self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
+                self.agent.behaviour_clone(&self.batch)?;
+            }
+            self.agent.sync_targets()?;
+            self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
+            self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates + 1);
+        }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         while self.update_credit >= 1.0 {
             self.update_credit -= 1.0;
             self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
-            let stats = self.agent.step(&self.batch)?;
+            let demos = match &self.demos {
+                Some(d) if self.cfg.ddpg.bc_weight > 0.0 && !d.is_empty() => {
+                    d.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
+                    Some(&self.demo_batch)
+                }
+                _ => None,
+            };
+            let stats = self.agent.step_with_demos(&self.batch, demos)?;
             self.progress.updates += 1;
             if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
                 self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates);

@@ -3,6 +3,7 @@
 //! with the policy version that chose them.
 
 use candle_core::Result as CandleResult;
+use crl_shared::controller::{Controller, JacobianBaseline};
 use crl_shared::env::Status;
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::{act_batch, Mlp, MlpWeights};
@@ -25,11 +26,15 @@ pub struct WorkerConfig {
     /// Env steps (summed over instances) with uniform random actions before the actor acts
     /// (the warm-up of SB3's `learning_starts` / TD3's start steps).
     pub random_steps: u64,
+    /// Env steps (summed over instances, after the random ones) acted by the classical
+    /// baseline controller plus the exploration noise: demonstrations for the replay and for
+    /// behaviour cloning (0: none, the paper's setting).
+    pub demo_steps: u64,
 }
 
 impl Default for WorkerConfig {
     fn default() -> Self {
-        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0 }
+        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0, demo_steps: 0 }
     }
 }
 
@@ -121,6 +126,7 @@ pub struct RolloutWorker {
     lengths: Vec<u32>,
     actions: Vec<f32>,
     step_out: VecStep,
+    baseline: JacobianBaseline,
 }
 
 impl RolloutWorker {
@@ -153,6 +159,7 @@ impl RolloutWorker {
             lengths: vec![0; n],
             actions: vec![0.0; n * SECTIONS],
             step_out: VecStep::default(),
+            baseline: JacobianBaseline::default(),
         })
     }
 
@@ -217,6 +224,11 @@ impl RolloutWorker {
         Ok(())
     }
 
+    /// True while the baseline controller acts (the demonstration phase).
+    pub fn is_demonstrating(&self) -> bool {
+        self.env_steps >= self.cfg.random_steps && self.env_steps < self.cfg.random_steps + self.cfg.demo_steps
+    }
+
     /// The actor acting now.
     pub fn actor(&self) -> &Mlp {
         &self.actor
@@ -253,7 +265,12 @@ impl RolloutWorker {
                 *a = self.rng.random_range(-1.0f32..=1.0);
             }
         } else {
-            self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
+            if self.is_demonstrating() {
+                let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
+                self.baseline.act_batch(&envs, self.envs.obs(), &mut self.actions);
+            } else {
+                self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
+            }
             for (i, noise) in self.noise.iter_mut().enumerate() {
                 noise.perturb(&mut self.rng, &mut self.actions[i * SECTIONS..(i + 1) * SECTIONS], 1.0);
             }
