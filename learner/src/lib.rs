@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod ddpg;
+pub mod figures;
 pub mod fused;
 pub mod nstep;
 pub mod optim;

@@ -209,18 +209,44 @@ impl EpisodeTracker {
     }
 }
 
-/// Runs the episode `env` is at to its end with `ctrl` and records it.
-pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRecord, EnvError> {
+/// Everything that happened in one episode, step by step (for figures and `Rollout` replies).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Trace {
+    /// The episode.
+    pub episode: crate::episode::Episode,
+    /// Curvatures before the first step and after each step (`steps + 1` entries).
+    pub q: Vec<[f64; 3]>,
+    /// Tip positions, same indexing as `q`.
+    pub tips: Vec<[f64; 2]>,
+    /// Applied (clipped) actions, one per step.
+    pub actions: Vec<[f32; 3]>,
+    /// The summary record.
+    pub record: EpisodeRecord,
+}
+
+/// Runs the episode `env` is at to its end with `ctrl`, keeping every state.
+pub fn trace_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<Trace, EnvError> {
     let mut tracker = EpisodeTracker::start(env);
+    let mut trace = Trace { episode: env.episode().clone(), q: vec![*env.q()], tips: vec![env.tip()], actions: vec![], record: tracker.rec.clone() };
     let mut obs = vec![0.0; env.obs_dim()];
     let mut action = [0.0f32; 3];
     loop {
         env.observe(&mut obs);
         ctrl.act_batch(&[&*env], &obs, &mut action);
-        if tracker.step(env, &action)?.done() {
-            return Ok(tracker.finish());
+        let done = tracker.step(env, &action)?.done();
+        trace.q.push(*env.q());
+        trace.tips.push(env.tip());
+        trace.actions.push(env.last_action());
+        if done {
+            trace.record = tracker.finish();
+            return Ok(trace);
         }
     }
+}
+
+/// Runs the episode `env` is at to its end with `ctrl` and records it.
+pub fn run_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<EpisodeRecord, EnvError> {
+    Ok(trace_episode(env, ctrl)?.record)
 }
 
 /// Evaluates `ctrl` on the episodes of `seeds` in `scenario`. All episodes run in lockstep, so a

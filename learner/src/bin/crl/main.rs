@@ -31,6 +31,8 @@ enum Command {
     Train(train_commands::TrainArgs),
     /// Evaluate an exported actor by the evaluation protocol.
     Eval(train_commands::EvalArgs),
+    /// Draw the paper's Figures 4-7 for a finished run.
+    Figures(train_commands::FiguresArgs),
 }
 
 fn main() -> ExitCode {
@@ -46,6 +48,7 @@ fn main() -> ExitCode {
         Command::Simulate(a) => sim_commands::simulate(a),
         Command::Train(a) => train_commands::train(a),
         Command::Eval(a) => train_commands::eval(a),
+        Command::Figures(a) => train_commands::figures(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

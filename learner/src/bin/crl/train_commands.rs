@@ -178,12 +178,42 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     let report = json!({ "progress": trainer.progress, "final_evaluation": summary });
     std::fs::write(run_path.join("final_eval.json"), serde_json::to_string_pretty(&report)?)?;
+    crl_learner::checkpoint::save(&trainer, &run_path.join("checkpoint.safetensors"))?;
+    match crl_learner::figures::write_run_figures(&run_path, &actor, trainer.scenario(), cfg.schedule.eval_seed) {
+        Ok(files) => eprintln!("crl: figures in {}", files[0].parent().map(|p| p.display().to_string()).unwrap_or_default()),
+        // Figures are a convenience; a missing font must not throw away a finished run.
+        Err(e) => eprintln!("crl: warning: figures not drawn: {e:#}"),
+    }
     print!("{}", summary.table());
     println!(
         "{:<22}{:.1} s ({} env steps, {} updates)",
         "training wall time", trainer.progress.wall_s, trainer.progress.env_steps, trainer.progress.updates
     );
     println!("{:<22}{}", "run directory", run_path.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct FiguresArgs {
+    /// A run directory (with `actor.safetensors` and `episodes.csv`).
+    #[arg(long, value_name = "DIR")]
+    run: PathBuf,
+    /// First evaluation seed of the traced test episodes.
+    #[arg(long, default_value_t = 1_000_000)]
+    seed: u64,
+    /// Extra scenarios (TOML `[[scenario]]` tables).
+    #[arg(long, value_name = "FILE")]
+    scenarios: Option<PathBuf>,
+}
+
+/// `crl figures`: the paper's Figures 4-7 for a finished run.
+pub fn figures(a: FiguresArgs) -> Result<()> {
+    let actor = load_actor(&a.run.join("actor.safetensors"))?;
+    let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
+    let scenario = reg.get(&actor.scenario)?.clone();
+    for f in crl_learner::figures::write_run_figures(&a.run, &actor, &scenario, a.seed)? {
+        println!("{}", f.display());
+    }
     Ok(())
 }
 
