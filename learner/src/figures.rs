@@ -178,7 +178,10 @@ pub fn episode_states(path: &Path, title: &str, t: &Trace) -> Result<()> {
     let halves = root.split_evenly((1, 2));
     let n = t.q.len();
     let series = [
-        (vec![("x", t.tips.iter().map(|p| p[0]).collect::<Vec<_>>(), BLUE), ("y", t.tips.iter().map(|p| p[1]).collect(), GREEN)], "tip position (m)"),
+        (
+            vec![("x", t.tips.iter().map(|p| p[0]).collect::<Vec<_>>(), BLUE), ("y", t.tips.iter().map(|p| p[1]).collect(), GREEN)],
+            "tip position (m)",
+        ),
         (
             vec![
                 ("k1", t.q.iter().map(|q| q[0]).collect::<Vec<_>>(), BLUE),
@@ -221,14 +224,22 @@ pub fn read_episode_returns(run: &Path) -> Result<Vec<f64>> {
     lines
         .enumerate()
         .map(|(i, l)| {
-            l.split(',').nth(col).and_then(|v| v.parse::<f64>().ok()).ok_or_else(|| anyhow!("{} line {}: no number in column `return`", path.display(), i + 2))
+            l.split(',')
+                .nth(col)
+                .and_then(|v| v.parse::<f64>().ok())
+                .ok_or_else(|| anyhow!("{} line {}: no number in column `return`", path.display(), i + 2))
         })
         .collect()
 }
 
 /// Draws Figures 4-7 for a run directory: its training returns and 10 traced evaluation
 /// episodes of `actor` on seeds `first_seed..`. Returns the files written (under `figures/`).
-pub fn write_run_figures(run: &Path, actor: &crl_shared::export::ExportedActor, scenario: &crl_shared::Scenario, first_seed: u64) -> Result<Vec<PathBuf>> {
+pub fn write_run_figures(
+    run: &Path,
+    actor: &crl_shared::export::ExportedActor,
+    scenario: &crl_shared::Scenario,
+    first_seed: u64,
+) -> Result<Vec<PathBuf>> {
     let dir = run.join("figures");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let net = crl_shared::network::Mlp::from_weights(&actor.weights).map_err(|e| anyhow!(e))?;
@@ -239,7 +250,8 @@ pub fn write_run_figures(run: &Path, actor: &crl_shared::export::ExportedActor, 
         traces.push(crl_shared::evaluation::trace_episode(&mut env, &mut policy)?);
     }
     let name = &scenario.name;
-    let files = [dir.join("fig4_trajectories.png"), dir.join("fig5_returns.png"), dir.join("fig6_errors.png"), dir.join("fig7_episode.png")];
+    let files =
+        [dir.join("fig4_trajectories.png"), dir.join("fig5_returns.png"), dir.join("fig6_errors.png"), dir.join("fig7_episode.png")];
     // Fig. 4 shows successful episodes first, as the paper does, then whatever else there is.
     let mut shown: Vec<Trace> = traces.iter().filter(|t| t.record.status == crl_shared::Status::Success).take(3).cloned().collect();
     shown.extend(traces.iter().filter(|t| t.record.status != crl_shared::Status::Success).take(3 - shown.len()).cloned());

@@ -31,6 +31,10 @@ pub trait TrainObserver {
     fn should_stop(&mut self) -> bool {
         false
     }
+    /// A checkpoint is due (every `schedule.checkpoint_every` updates); the observer writes it.
+    fn checkpoint(&mut self, _t: &Trainer) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Counters of a run.
@@ -207,8 +211,12 @@ impl Trainer {
             if s.time_budget_s > 0.0 && start.elapsed().as_secs_f64() >= s.time_budget_s {
                 break;
             }
+            let updates_before = self.progress.updates;
             self.step(obs)?;
             self.progress.wall_s = wall0 + start.elapsed().as_secs_f64();
+            if s.checkpoint_every > 0 && self.progress.updates / s.checkpoint_every > updates_before / s.checkpoint_every {
+                obs.checkpoint(self)?;
+            }
             if self.progress.env_steps >= next_eval {
                 next_eval += s.eval_every_env_steps;
                 let summary = self.evaluate(s.eval_episodes)?;

@@ -227,7 +227,8 @@ pub struct Trace {
 /// Runs the episode `env` is at to its end with `ctrl`, keeping every state.
 pub fn trace_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<Trace, EnvError> {
     let mut tracker = EpisodeTracker::start(env);
-    let mut trace = Trace { episode: env.episode().clone(), q: vec![*env.q()], tips: vec![env.tip()], actions: vec![], record: tracker.rec.clone() };
+    let mut trace =
+        Trace { episode: env.episode().clone(), q: vec![*env.q()], tips: vec![env.tip()], actions: vec![], record: tracker.rec.clone() };
     let mut obs = vec![0.0; env.obs_dim()];
     let mut action = [0.0f32; 3];
     loop {

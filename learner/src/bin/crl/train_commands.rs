@@ -47,6 +47,10 @@ pub struct TrainArgs {
     /// Also copy the trained actor to this path.
     #[arg(long, value_name = "FILE")]
     export: Option<PathBuf>,
+    /// Continue a stopped run from its `checkpoint.safetensors` (its configuration is kept;
+    /// `--steps` and `--time-budget` may extend the budget).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["scenario", "config", "seed"])]
+    resume: Option<PathBuf>,
 }
 
 /// Live progress on stderr: one rewritten line on a terminal, a line every 10 s otherwise.
@@ -94,6 +98,7 @@ impl ProgressBar {
 struct Observers<'a> {
     run: &'a mut RunDir,
     bar: ProgressBar,
+    checkpoint: PathBuf,
 }
 
 impl TrainObserver for Observers<'_> {
@@ -113,6 +118,10 @@ impl TrainObserver for Observers<'_> {
         self.run.evaluation(t, s);
         self.bar.last_eval = Some(s.success.rate);
         self.bar.print(t, true);
+    }
+    fn checkpoint(&mut self, t: &Trainer) -> Result<()> {
+        self.run.flush()?;
+        crl_learner::checkpoint::save(t, &self.checkpoint)
     }
 }
 
@@ -141,15 +150,32 @@ fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
-    let cfg = load_config(&a)?;
-    let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
-    let scenario = reg.get(&cfg.scenario)?.clone();
-    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let run_path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
-    let mut run = RunDir::open(&run_path, false)?;
-    std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
-    eprintln!("crl: training {} for {} env steps into {}", cfg.scenario, cfg.schedule.total_env_steps, run_path.display());
-    let mut trainer = Trainer::new(cfg.clone(), scenario)?;
+    let (mut trainer, run_path, mut run) = match &a.resume {
+        Some(dir) => {
+            let mut trainer = crl_learner::checkpoint::load(&dir.join("checkpoint.safetensors"))?;
+            if let Some(s) = a.steps {
+                trainer.cfg.schedule.total_env_steps = s;
+            }
+            if let Some(t) = a.time_budget {
+                trainer.cfg.schedule.time_budget_s = t;
+            }
+            eprintln!("crl: resuming {} at {} env steps, {} updates", dir.display(), trainer.progress.env_steps, trainer.progress.updates);
+            let run = RunDir::open(dir, true)?;
+            (trainer, dir.clone(), run)
+        }
+        None => {
+            let cfg = load_config(&a)?;
+            let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
+            let scenario = reg.get(&cfg.scenario)?.clone();
+            let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+            let run_path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
+            let run = RunDir::open(&run_path, false)?;
+            std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
+            (Trainer::new(cfg, scenario)?, run_path, run)
+        }
+    };
+    let cfg = trainer.cfg.clone();
+    eprintln!("crl: training {} up to {} env steps in {}", cfg.scenario, cfg.schedule.total_env_steps, run_path.display());
     let bar = ProgressBar {
         start: Instant::now(),
         last: 0.0,
@@ -158,7 +184,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         last_eval: None,
         total_steps: cfg.schedule.total_env_steps,
     };
-    let mut obs = Observers { run: &mut run, bar };
+    let mut obs = Observers { run: &mut run, bar, checkpoint: run_path.join("checkpoint.safetensors") };
     let summary = trainer.run(&mut obs)?;
     obs.bar.print(&trainer.progress, true);
     if obs.bar.tty {

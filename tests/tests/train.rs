@@ -1,0 +1,97 @@
+//! `crl train`, `crl eval`, `crl train --resume` and `crl figures`, run as a user runs them, on a
+//! tiny budget.
+
+use std::path::{Path, PathBuf};
+
+use crl_tests::crl;
+use serde_json::Value;
+
+const TINY: &str = r#"
+scenario = "easy"
+seed = 3
+[ddpg]
+actor_architecture = "A1"
+critic_architecture = "A1"
+batch_size = 32
+n_step = 3
+[env]
+max_steps = 60
+[worker]
+num_envs = 2
+demo_steps = 60
+[schedule]
+total_env_steps = 300
+min_replay = 100
+eval_every_env_steps = 150
+eval_episodes = 4
+final_eval_episodes = 5
+checkpoint_every = 50
+bc_updates = 20
+"#;
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn only_run(dir: &Path) -> PathBuf {
+    let runs: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(runs.len(), 1, "{runs:?}");
+    runs[0].clone()
+}
+
+#[test]
+fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
+    let root = std::env::temp_dir().join(format!("crl-train-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let cfg = root.join("tiny.toml");
+    std::fs::write(&cfg, TINY).unwrap();
+    let runs = root.join("runs");
+    let out = ok(&crl(&["train", "--config", cfg.to_str().unwrap(), "--runs-dir", runs.to_str().unwrap(), "--name", "tiny"]));
+    assert!(out.contains("success [95% CI]"), "{out}");
+    let run = only_run(&runs);
+    assert!(run.file_name().unwrap().to_str().unwrap().starts_with("easy-tiny-s3-"));
+    for f in ["config.toml", "episodes.csv", "updates.csv", "evals.csv", "final_eval.json", "actor.safetensors", "checkpoint.safetensors"] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    assert!(std::fs::read_dir(&run).unwrap().any(|e| e.unwrap().file_name().to_str().unwrap().starts_with("events.out.tfevents.")));
+    let evals = std::fs::read_to_string(run.join("evals.csv")).unwrap();
+    assert_eq!(evals.lines().count(), 1 + 2 + 1, "header, two periodic evaluations, the final one:\n{evals}");
+
+    let actor = run.join("actor.safetensors");
+    let v: Value = serde_json::from_str(&ok(&crl(&["eval", "--policy", actor.to_str().unwrap(), "--episodes", "3", "--json"]))).unwrap();
+    assert_eq!(v["summary"]["episodes"], 3);
+    assert_eq!(v["summary"]["scenario"], "easy");
+
+    // Resume to a larger budget: counters continue from the checkpoint.
+    let before: Value = serde_json::from_str(&std::fs::read_to_string(run.join("final_eval.json")).unwrap()).unwrap();
+    ok(&crl(&["train", "--resume", run.to_str().unwrap(), "--steps", "400"]));
+    let after: Value = serde_json::from_str(&std::fs::read_to_string(run.join("final_eval.json")).unwrap()).unwrap();
+    assert_eq!(before["progress"]["env_steps"], 300);
+    assert_eq!(after["progress"]["env_steps"], 400);
+    assert!(after["progress"]["updates"].as_u64().unwrap() > before["progress"]["updates"].as_u64().unwrap());
+    assert_eq!(only_run(&runs), run, "resume continues in the same directory");
+
+    // Figures need a TrueType font; where none is installed, the error says so.
+    let figs = crl(&["figures", "--run", run.to_str().unwrap()]);
+    if figs.status.success() {
+        for f in ["fig4_trajectories.png", "fig5_returns.png", "fig6_errors.png", "fig7_episode.png"] {
+            let bytes = std::fs::read(run.join("figures").join(f)).unwrap();
+            assert_eq!(&bytes[..4], b"\x89PNG", "{f}");
+        }
+    } else {
+        assert!(String::from_utf8_lossy(&figs.stderr).contains("fonts-dejavu-core"));
+    }
+
+    // A damaged checkpoint is refused with a reason and exit code 2.
+    let ck = run.join("checkpoint.safetensors");
+    let bytes = std::fs::read(&ck).unwrap();
+    std::fs::write(&ck, &bytes[..bytes.len() / 3]).unwrap();
+    let bad = crl(&["train", "--resume", run.to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("checkpoint"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let bad = crl(&["eval", "--policy", cfg.to_str().unwrap()]);
+    assert_eq!(bad.status.code(), Some(2));
+    std::fs::remove_dir_all(&root).ok();
+}
