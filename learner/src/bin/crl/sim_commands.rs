@@ -95,7 +95,7 @@ pub fn episode(a: EpisodeArgs) -> Result<()> {
         "scenario": s.name,
         "seed": e.seed,
         "q0": e.q0,
-        "start": e.start,
+        "start_tip": e.start,
         "goal": e.goal,
         "goal_q": e.goal_q,
         "obstacles": e.obstacles,
