@@ -9,4 +9,4 @@ pub mod noise;
 pub mod worker;
 
 pub use noise::{ActionNoise, NoiseConfig};
-pub use worker::{EpisodeSummary, RolloutWorker, TransitionBlock, WorkerConfig, WorkerState};
+pub use worker::{Demonstrator, EpisodeSummary, RolloutWorker, TransitionBlock, WorkerConfig, WorkerState};

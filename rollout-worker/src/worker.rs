@@ -7,6 +7,7 @@ use crl_shared::controller::{Controller, JacobianBaseline};
 use crl_shared::env::Status;
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::{act_batch, Mlp, MlpWeights};
+use crl_shared::oracle::OracleController;
 use crl_shared::vec_env::{VecEnv, VecStep};
 use crl_shared::{EnvConfig, EnvError, Scenario};
 use rand::{Rng, SeedableRng};
@@ -30,11 +31,25 @@ pub struct WorkerConfig {
     /// baseline controller plus the exploration noise: demonstrations for the replay and for
     /// behaviour cloning (0: none, the paper's setting).
     pub demo_steps: u64,
+    /// Who acts during the demonstration phase.
+    pub demonstrator: Demonstrator,
+}
+
+/// The controller that demonstrates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Demonstrator {
+    /// The damped least-squares baseline (`crl simulate --policy baseline`).
+    #[default]
+    Baseline,
+    /// The grid-search oracle (`crl simulate --policy oracle`); it sees the obstacles, so it is a
+    /// teacher at training time only, never part of the trained policy.
+    Oracle,
 }
 
 impl Default for WorkerConfig {
     fn default() -> Self {
-        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0, demo_steps: 0 }
+        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0, demo_steps: 0, demonstrator: Demonstrator::Baseline }
     }
 }
 
@@ -127,6 +142,7 @@ pub struct RolloutWorker {
     actions: Vec<f32>,
     step_out: VecStep,
     baseline: JacobianBaseline,
+    oracle: OracleController,
 }
 
 impl RolloutWorker {
@@ -160,6 +176,7 @@ impl RolloutWorker {
             actions: vec![0.0; n * SECTIONS],
             step_out: VecStep::default(),
             baseline: JacobianBaseline::default(),
+            oracle: OracleController::default(),
         })
     }
 
@@ -267,7 +284,11 @@ impl RolloutWorker {
         } else {
             if self.is_demonstrating() {
                 let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
-                self.baseline.act_batch(&envs, self.envs.obs(), &mut self.actions);
+                let teacher: &mut dyn Controller = match self.cfg.demonstrator {
+                    Demonstrator::Baseline => &mut self.baseline,
+                    Demonstrator::Oracle => &mut self.oracle,
+                };
+                teacher.act_batch(&envs, self.envs.obs(), &mut self.actions);
             } else {
                 self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
             }

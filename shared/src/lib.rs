@@ -28,6 +28,7 @@ pub mod geometry;
 pub mod kinematics;
 pub mod network;
 pub mod observation;
+pub mod oracle;
 pub mod reward;
 pub mod scenario;
 pub mod seeds;

@@ -113,6 +113,8 @@ pub fn episode(a: EpisodeArgs) -> Result<()> {
 enum PolicyKind {
     /// Damped least-squares inverse Jacobian with a repulsive field (no learning).
     Baseline,
+    /// The grid-search oracle over curvature space (knows the obstacles; the ceiling).
+    Oracle,
 }
 
 #[derive(Debug, Args)]
@@ -142,10 +144,13 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let mut ctrl = match a.policy {
-        PolicyKind::Baseline => JacobianBaseline::new(BaselineConfig::default()),
+    let mut baseline = JacobianBaseline::new(BaselineConfig::default());
+    let mut oracle = crl_shared::oracle::OracleController::default();
+    let ctrl: &mut dyn crl_shared::controller::Controller = match a.policy {
+        PolicyKind::Baseline => &mut baseline,
+        PolicyKind::Oracle => &mut oracle,
     };
-    let (summary, records) = evaluate(&cfg, &s, &mut ctrl, seeds)?;
+    let (summary, records) = evaluate(&cfg, &s, ctrl, seeds)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records }))?);
     } else {
