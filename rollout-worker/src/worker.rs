@@ -33,6 +33,8 @@ pub struct WorkerConfig {
     pub demo_steps: u64,
     /// Who acts during the demonstration phase.
     pub demonstrator: Demonstrator,
+    /// The oracle's parameters when it demonstrates.
+    pub oracle: crl_shared::oracle::OracleConfig,
 }
 
 /// The controller that demonstrates.
@@ -49,7 +51,14 @@ pub enum Demonstrator {
 
 impl Default for WorkerConfig {
     fn default() -> Self {
-        Self { num_envs: 1, noise: NoiseConfig::default(), random_steps: 0, demo_steps: 0, demonstrator: Demonstrator::Baseline }
+        Self {
+            num_envs: 1,
+            noise: NoiseConfig::default(),
+            random_steps: 0,
+            demo_steps: 0,
+            demonstrator: Demonstrator::Baseline,
+            oracle: Default::default(),
+        }
     }
 }
 
@@ -157,6 +166,7 @@ impl RolloutWorker {
         run_seed: u64,
     ) -> std::result::Result<Self, EnvError> {
         let n = cfg.num_envs;
+        let oracle = OracleController::new(cfg.oracle);
         let envs = VecEnv::new(env, scenario, n, run_seed, id << 32)?;
         let noise = (0..n).map(|_| ActionNoise::new(cfg.noise, SECTIONS)).collect();
         let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(run_seed ^ crl_shared::seeds::mix(id ^ 0x5eed)));
@@ -176,7 +186,7 @@ impl RolloutWorker {
             actions: vec![0.0; n * SECTIONS],
             step_out: VecStep::default(),
             baseline: JacobianBaseline::default(),
-            oracle: OracleController::default(),
+            oracle,
         })
     }
 

@@ -64,6 +64,29 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
     assert_eq!(v["summary"]["episodes"], 3);
     assert_eq!(v["summary"]["scenario"], "easy");
 
+    // The exported actor loads in Python with only safetensors and numpy, and acts as `crl act`
+    // does (CI installs both; elsewhere the check says it was skipped).
+    let in_dim = 7 + 3; // rich observation with easy's one obstacle
+    let obs: Vec<String> = (0..in_dim).map(|i| format!("{:.3}", (i as f32 * 0.7).sin())).collect();
+    let obs = obs.join(",");
+    let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", &obs]))).unwrap();
+    let have_python = std::process::Command::new("python3")
+        .args(["-c", "import safetensors, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if have_python {
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/load_actor.py");
+        let out = std::process::Command::new("python3").arg(script).arg(&actor).arg("--obs").arg(&obs).output().unwrap();
+        let py: Value = serde_json::from_str(&ok(&out)).unwrap();
+        assert_eq!(py["spec"]["in_dim"], in_dim);
+        for (a, b) in py["action"].as_array().unwrap().iter().zip(rust["action"].as_array().unwrap()) {
+            assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5, "python {a} vs crl {b}");
+        }
+    } else {
+        eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
+    }
+
     // Resume to a larger budget: counters continue from the checkpoint.
     let before: Value = serde_json::from_str(&std::fs::read_to_string(run.join("final_eval.json")).unwrap()).unwrap();
     ok(&crl(&["train", "--resume", run.to_str().unwrap(), "--steps", "400"]));

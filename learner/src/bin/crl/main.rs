@@ -31,6 +31,8 @@ enum Command {
     Train(train_commands::TrainArgs),
     /// Evaluate an exported actor by the evaluation protocol.
     Eval(train_commands::EvalArgs),
+    /// The action of an exported actor for one observation, as JSON.
+    Act(train_commands::ActArgs),
     /// Draw the paper's Figures 4-7 for a finished run.
     Figures(train_commands::FiguresArgs),
 }
@@ -49,6 +51,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train_commands::train(a),
         Command::Eval(a) => train_commands::eval(a),
         Command::Figures(a) => train_commands::figures(a),
+        Command::Act(a) => train_commands::act(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

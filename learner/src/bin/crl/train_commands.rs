@@ -220,6 +220,41 @@ pub fn train(a: TrainArgs) -> Result<()> {
 }
 
 #[derive(Debug, Args)]
+pub struct ActArgs {
+    /// Exported actor.
+    #[arg(long, value_name = "FILE")]
+    policy: PathBuf,
+    /// One observation, comma-separated, in the actor's layout (`observation_fields`).
+    #[arg(long, allow_hyphen_values = true)]
+    obs: String,
+}
+
+/// `crl act`: the deterministic action of an exported actor for one observation, as JSON.
+pub fn act(a: ActArgs) -> Result<()> {
+    let actor = load_actor(&a.policy)?;
+    let obs: Vec<f32> = a
+        .obs
+        .split(',')
+        .enumerate()
+        .map(|(i, v)| {
+            let x: f32 = v.trim().parse().with_context(|| format!("--obs value {} is {:?}, not a number", i + 1, v.trim()))?;
+            if x.is_finite() {
+                Ok(x)
+            } else {
+                bail!("--obs value {} is {x}, expected a finite number", i + 1)
+            }
+        })
+        .collect::<Result<_>>()?;
+    if obs.len() != actor.weights.spec.in_dim {
+        bail!("--obs has {} values, the actor expects {}", obs.len(), actor.weights.spec.in_dim);
+    }
+    let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+    let action = crl_shared::network::act_batch(&net, &obs, 1)?;
+    println!("{}", json!({ "action": action, "version": actor.version }));
+    Ok(())
+}
+
+#[derive(Debug, Args)]
 pub struct FiguresArgs {
     /// A run directory (with `actor.safetensors` and `episodes.csv`).
     #[arg(long, value_name = "DIR")]
