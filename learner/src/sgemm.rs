@@ -262,6 +262,9 @@ mod avx512 {
         let bp = panel.as_ptr();
         let ap = a.data.as_ptr();
         let (rs, cs) = (a.row_stride, a.col_stride);
+        // The full tile gets its own copy of the loop: with the constant row count the compiler
+        // unrolls it and keeps all 24 accumulators in registers; the partial-tile copy below
+        // runs only on the last rows of a product.
         if rows == MR {
             for kk in 0..k {
                 // SAFETY: kk < k and the panel holds k rows of NR values.
