@@ -119,7 +119,7 @@ impl Trainer {
         &self.scenario
     }
 
-    /// One env step of every instance, then the updates it earned. Returns whether any update ran.
+    /// One env step of every instance, then the updates it earned.
     pub fn step(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
         let demonstrating = self.worker.is_demonstrating();
         self.worker.step(&mut self.block, &mut self.episodes)?;
