@@ -48,7 +48,7 @@ fn main() {
     println!("forward kinematics            {:>8.2} M calls/s  ({:.1} ns/call)", fk / 1e6, 1e9 / fk);
 
     for (scenario, collision) in [("easy", CollisionMode::Tip), ("hard", CollisionMode::Tip), ("easy", CollisionMode::Body)] {
-        let cfg = EnvConfig { collision, ..EnvConfig::default() };
+        let cfg = EnvConfig { collision, observation: crl_shared::ObservationPreset::Rich, ..EnvConfig::default() };
         let s = reg.get(scenario).unwrap().clone();
         let mut env = Env::new(cfg.clone(), s.clone(), 1).unwrap();
         let mut obs = vec![0.0f32; env.obs_dim()];

@@ -53,10 +53,11 @@ pub enum CollisionMode {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
 pub enum ObservationPreset {
-    /// `[x, y, x_goal, y_goal, d_1 .. d_N]`, eq. 10 as written, unscaled.
+    /// `[x, y, x_goal, y_goal, d_1 .. d_N]`, eq. 10 as written, unscaled. The default until
+    /// another preset measurably beats it in the default learner (`environment.md` section 4).
+    #[default]
     Paper,
     /// Scaled positions, goal offset, curvatures and per-obstacle offsets and clearances.
-    #[default]
     Rich,
     /// `rich` plus kinematic features: the damped least-squares action that moves the tip toward
     /// the goal, and for each obstacle the one that moves it straight away. Both are functions of
@@ -196,7 +197,7 @@ impl Default for EnvConfig {
             margin: 0.005,
             collision: CollisionMode::Tip,
             body_points_per_section: 10,
-            observation: ObservationPreset::Rich,
+            observation: ObservationPreset::Paper,
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             generation: GenerationConfig::default(),

@@ -415,10 +415,14 @@ mod tests {
         fn curvatures_never_leave_their_limits(seed in 0u64..1000, actions in proptest::collection::vec(proptest::array::uniform3(-1e6f32..1e6f32), 1..400)) {
             let cfg = EnvConfig { max_steps: 10_000, ..EnvConfig::default() };
             let mut e = Env::new(cfg, ScenarioRegistry::default().get("free").unwrap().clone(), seed).unwrap();
-            for a in actions {
-                e.step(&a).unwrap();
+            for (t, a) in actions.iter().enumerate() {
+                let out = e.step(a).unwrap();
                 for k in e.q() {
                     prop_assert!((-4.0..=16.0).contains(k), "k = {k}");
+                }
+                // An episode can end at the goal on the way; keep driving a fresh one.
+                if out.status.done() {
+                    e.reset(seed + 1 + t as u64).unwrap();
                 }
             }
         }

@@ -132,7 +132,7 @@ mod tests {
     use candle_core::Device;
 
     fn actor() -> ExportedActor {
-        let env = EnvConfig::default();
+        let env = EnvConfig { observation: crate::config::ObservationPreset::Rich, ..EnvConfig::default() };
         let (hidden, activation) = Architecture::A1.spec();
         let spec =
             MlpSpec { in_dim: ObservationLayout::new(&env, 2).dim(), hidden, out_dim: 3, activation, output: OutputActivation::Tanh };

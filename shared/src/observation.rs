@@ -198,7 +198,7 @@ mod tests {
 
     #[test]
     fn rich_observation_is_scaled_to_unit_ranges() {
-        let cfg = EnvConfig::default();
+        let cfg = EnvConfig { observation: ObservationPreset::Rich, ..EnvConfig::default() };
         let l = ObservationLayout::new(&cfg, 1);
         let q = [16.0, -4.0, 6.0];
         let x = ObservationInputs { tip: [0.3, 0.0], goal: [0.0, 0.3], q: &q, obstacles: &[[0.3, 0.3]], tip_distances: &[0.3] };

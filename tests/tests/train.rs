@@ -66,7 +66,7 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
 
     // The exported actor loads in Python with only safetensors and numpy, and acts as `crl act`
     // does (CI installs both; elsewhere the check says it was skipped).
-    let in_dim = 7 + 3; // rich observation with easy's one obstacle
+    let in_dim = 4 + 1; // the default `paper` observation with easy's one obstacle
     let obs: Vec<String> = (0..in_dim).map(|i| format!("{:.3}", (i as f32 * 0.7).sin())).collect();
     let obs = obs.join(",");
     let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", &obs]))).unwrap();
