@@ -154,14 +154,7 @@ impl Ddpg {
     pub fn step_with_demos(&mut self, b: &Batch, demos: Option<&Batch>) -> Result<UpdateStats> {
         match self.cfg.kernel {
             UpdateKernel::Candle => self.update(b),
-            UpdateKernel::Fused => {
-                let mut scratch = std::mem::take(&mut self.scratch);
-                let mut mm = self.matmul.take().unwrap_or_else(|| crate::sgemm::Matmul::new(crate::sgemm::best_kernel(), self.cfg.threads));
-                let out = self.update_fused_with_demos(b, demos, &mut scratch, &mut mm);
-                self.scratch = scratch;
-                self.matmul = Some(mm);
-                out
-            }
+            UpdateKernel::Fused => self.with_fused_buffers(|agent, scratch, mm| agent.update_fused_with_demos(b, demos, scratch, mm)),
         }
     }
 
@@ -209,9 +202,18 @@ impl Ddpg {
 
     /// One behaviour-cloning step of the actor toward the batch's actions (fused kernel).
     pub fn behaviour_clone(&mut self, b: &Batch) -> Result<f32> {
+        self.with_fused_buffers(|agent, scratch, mm| agent.behaviour_clone_fused(b, scratch, mm))
+    }
+
+    /// Runs `f` with the fused kernel's reused buffers and matrix engine (made on first use)
+    /// lent out of `self`, so `f` can take `&mut self` as well.
+    fn with_fused_buffers<T>(
+        &mut self,
+        f: impl FnOnce(&mut Self, &mut crate::fused::FusedScratch, &mut crate::sgemm::Matmul) -> Result<T>,
+    ) -> Result<T> {
         let mut scratch = std::mem::take(&mut self.scratch);
         let mut mm = self.matmul.take().unwrap_or_else(|| crate::sgemm::Matmul::new(crate::sgemm::best_kernel(), self.cfg.threads));
-        let out = self.behaviour_clone_fused(b, &mut scratch, &mut mm);
+        let out = f(self, &mut scratch, &mut mm);
         self.scratch = scratch;
         self.matmul = Some(mm);
         out
