@@ -47,7 +47,7 @@ fn adam_tensors(prefix: &str, net: &Mlp, st: &AdamState) -> Vec<NamedTensor> {
 
 /// Serialises the trainer's whole state.
 pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
-    let a = &t.agent;
+    let a = &t.core.agent;
     let (at, ct) = a.targets();
     let (aopt, copt) = a.optimiser_states();
     let mut tensors = Vec::new();
@@ -58,9 +58,9 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     tensors.extend(net_tensors("worker_actor", t.worker.actor())?);
     tensors.extend(adam_tensors("actor_opt", a.actor(), &aopt));
     tensors.extend(adam_tensors("critic_opt", a.critic(), &copt));
-    let (replay, inserts) = t.replay.snapshot();
+    let (replay, inserts) = t.core.replay.snapshot();
     tensors.extend(replay);
-    let demo_inserts = match &t.demos {
+    let demo_inserts = match &t.core.demos {
         Some(d) => {
             let (demo, n) = d.snapshot();
             tensors.extend(demo.into_iter().map(|(name, s, v)| (name.replacen("replay.", "demos.", 1), s, v)));
@@ -73,16 +73,16 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     meta.insert("config".into(), serde_json::to_string(&t.cfg)?);
     meta.insert("scenario".into(), serde_json::to_string(t.scenario())?);
     meta.insert("progress".into(), serde_json::to_string(&t.progress)?);
-    meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&t.sample_rng))?);
+    meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&t.core.sample_rng))?);
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
     meta.insert("actor_opt_t".into(), aopt.t.to_string());
     meta.insert("critic_opt_t".into(), copt.t.to_string());
     meta.insert("replay_inserts".into(), inserts.to_string());
-    meta.insert("nstep_pending".into(), t.nstep.state_json());
-    meta.insert("cloned".into(), t.cloned.to_string());
+    meta.insert("nstep_pending".into(), t.core.nstep.get(&0).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
+    meta.insert("cloned".into(), t.core.cloned.to_string());
     meta.insert("demo_inserts".into(), demo_inserts.to_string());
-    meta.insert("actor_frozen_until".into(), t.agent.actor_frozen_until.to_string());
+    meta.insert("actor_frozen_until".into(), t.core.agent.actor_frozen_until.to_string());
     to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
 }
 
@@ -98,7 +98,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let by_name: HashMap<&str, &NamedTensor> = tensors.iter().map(|t| (t.0.as_str(), t)).collect();
     let lookup = |name: &str| by_name.get(name).map(|t| (t.1.clone(), t.2.clone()));
     let mut trainer = Trainer::new(cfg.clone(), scenario)?;
-    let (actor_spec, critic_spec) = network_specs(&cfg.ddpg, trainer.replay.obs_dim(), trainer.replay.act_dim());
+    let (actor_spec, critic_spec) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
     let net = |prefix: &str, spec: &crl_shared::network::MlpSpec| -> Result<Mlp> {
         Mlp::from_tensors(spec.clone(), &format!("{prefix}."), |n| {
             lookup(n).and_then(|(s, v)| Tensor::from_vec(v, s.as_slice(), &Device::Cpu).ok())
@@ -126,16 +126,16 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
     agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
     agent.actor_frozen_until = parse_u64("actor_frozen_until")?;
-    trainer.agent = agent;
-    trainer.replay.restore(parse_u64("replay_inserts")?, lookup).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.core.agent = agent;
+    trainer.core.replay.restore(parse_u64("replay_inserts")?, lookup).map_err(|e| anyhow!("checkpoint: {e}"))?;
     let ws: WorkerState = serde_json::from_str(get("worker_state")?).context("checkpoint `worker_state`")?;
     trainer.worker.restore(ws, worker_actor).map_err(|e| anyhow!("checkpoint: {e}"))?;
     let rng: RngState = serde_json::from_str(get("sample_rng")?).context("checkpoint `sample_rng`")?;
-    trainer.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.core.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
-    trainer.nstep.restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
-    trainer.cloned = get("cloned")?.parse().context("checkpoint `cloned`")?;
-    if let Some(d) = trainer.demos.as_mut() {
+    trainer.core.nstep_for(0, cfg.worker.num_envs).restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.core.cloned = get("cloned")?.parse().context("checkpoint `cloned`")?;
+    if let Some(d) = trainer.core.demos.as_mut() {
         let n = parse_u64("demo_inserts")?;
         d.restore(n, |name| lookup(&name.replacen("replay.", "demos.", 1))).map_err(|e| anyhow!("checkpoint demonstrations: {e}"))?;
     }
@@ -198,7 +198,7 @@ mod tests {
     }
 
     fn actor_values(t: &Trainer) -> Vec<f32> {
-        t.agent.actor().to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
+        t.core.agent.actor().to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
     }
 
     #[test]
@@ -208,7 +208,7 @@ mod tests {
         for _ in 0..45 {
             a.step(&mut Quiet).unwrap();
         }
-        assert!(a.progress.updates > 0 && a.replay.inserts() > a.replay.capacity() as u64);
+        assert!(a.progress.updates > 0 && a.core.replay.inserts() > a.core.replay.capacity() as u64);
         let bytes = to_bytes(&a).unwrap();
         let mut b = from_bytes(&bytes).unwrap();
         assert_eq!(actor_values(&a), actor_values(&b));
@@ -218,7 +218,7 @@ mod tests {
         }
         assert_eq!(a.progress, b.progress);
         assert_eq!(actor_values(&a), actor_values(&b), "bit-identical actors after resuming");
-        let (ca, cb) = (a.agent.critic().to_weights().unwrap(), b.agent.critic().to_weights().unwrap());
+        let (ca, cb) = (a.core.agent.critic().to_weights().unwrap(), b.core.agent.critic().to_weights().unwrap());
         assert_eq!(ca, cb);
     }
 

@@ -39,6 +39,9 @@ pub struct ScheduleConfig {
     /// Updates after behaviour cloning that train only the critic, so the actor's first policy
     /// gradients come from a critic that has evaluated the cloned policy.
     pub critic_warmup_updates: u64,
+    /// Capacity of the expert-label buffer when `worker.label_actions` is on (the DAgger
+    /// aggregate: every visited state with the demonstrator's action there).
+    pub label_capacity: usize,
 }
 
 impl Default for ScheduleConfig {
@@ -57,8 +60,21 @@ impl Default for ScheduleConfig {
             checkpoint_every: 0,
             bc_updates: 0,
             critic_warmup_updates: 0,
+            label_capacity: 1_000_000,
         }
     }
+}
+
+/// Which learner turns experience into the actor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum LearnerKind {
+    /// DDPG (the paper), optionally with a behaviour-cloning term (`ddpg.bc_weight`).
+    #[default]
+    Ddpg,
+    /// DAgger (Ross et al. 2011): the actor regresses on the demonstrator's labels at the
+    /// states its own noisy rollouts visit; no critic. Needs `worker.label_actions`.
+    Dagger,
 }
 
 /// Everything a training run needs.
@@ -71,7 +87,10 @@ pub struct TrainConfig {
     pub seed: u64,
     /// The environment.
     pub env: EnvConfig,
-    /// The learner's algorithm.
+    /// The learner.
+    pub learner: LearnerKind,
+    /// DDPG's hyperparameters (with `learner = "dagger"`, only the actor's network and optimiser
+    /// and the batch size are used).
     pub ddpg: DdpgConfig,
     /// How the (local) worker acts.
     pub worker: WorkerConfig,
@@ -85,6 +104,7 @@ impl Default for TrainConfig {
             scenario: "easy".into(),
             seed: 0,
             env: EnvConfig::default(),
+            learner: LearnerKind::Ddpg,
             ddpg: DdpgConfig::default(),
             worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
             schedule: ScheduleConfig::default(),
@@ -140,6 +160,12 @@ impl TrainConfig {
                 "schedule.min_replay",
                 format!("{} exceeds schedule.replay_capacity {}, so updates would never start", s.min_replay, s.replay_capacity),
             );
+        }
+        if self.worker.label_actions && s.label_capacity == 0 {
+            return bad("schedule.label_capacity", "must be at least 1 when worker.label_actions is on, got 0".into());
+        }
+        if self.learner == LearnerKind::Dagger && !self.worker.label_actions {
+            return bad("learner", "\"dagger\" needs expert labels: set worker.label_actions = true".into());
         }
         crl_shared::seeds::evaluation_seeds(s.eval_seed, s.eval_episodes.max(s.final_eval_episodes))
             .map_err(|e| format!("schedule.eval_seed: {e}"))?;

@@ -6,6 +6,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod core;
 pub mod ddpg;
 pub mod figures;
 pub mod fused;
@@ -13,6 +14,7 @@ pub mod nstep;
 pub mod optim;
 pub mod replay;
 pub mod run_dir;
+pub mod service;
 pub mod sgemm;
 pub mod tensorboard;
 pub mod trainer;

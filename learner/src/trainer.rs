@@ -4,20 +4,16 @@
 
 use std::time::Instant;
 
+use crate::ddpg::UpdateStats;
 use anyhow::{Context, Result};
 use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
 use crl_shared::evaluation::{evaluate, Summary};
-use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::ActorPolicy;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{Scenario, Status};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 use crate::config::TrainConfig;
-use crate::ddpg::{Ddpg, UpdateStats};
-use crate::nstep::{NStep, Step};
-use crate::replay::{Batch, ReplayBuffer};
+use crate::core::LearnerCore;
 
 /// Something that watches training: the run directory, a progress bar, a test.
 pub trait TrainObserver {
@@ -58,57 +54,41 @@ pub struct Progress {
 pub struct Trainer {
     /// The configuration.
     pub cfg: TrainConfig,
-    /// The learner's algorithm state.
-    pub agent: Ddpg,
-    /// Replay.
-    pub replay: ReplayBuffer,
+    /// Replay, labels and the algorithm.
+    pub core: LearnerCore,
     /// The worker.
     pub worker: RolloutWorker,
     /// Counters.
     pub progress: Progress,
-    /// Replay sampling RNG.
-    pub sample_rng: ChaCha8Rng,
     /// Updates earned but not yet run (fractional replay ratios).
     pub update_credit: f64,
     scenario: Scenario,
-    pub(crate) nstep: NStep,
-    /// The demonstrations alone, kept for the behaviour-cloning term (when `demo_steps > 0`).
-    pub(crate) demos: Option<ReplayBuffer>,
-    demo_batch: Batch,
-    /// Behaviour cloning has run (or is not configured).
-    pub(crate) cloned: bool,
     block: TransitionBlock,
-    batch: Batch,
     episodes: Vec<EpisodeSummary>,
 }
 
 /// Updates between observer `update` calls.
 const LOG_EVERY: u64 = 100;
 
+/// The local worker's id (its n-step queues are the ones a checkpoint saves).
+const WORKER_ID: u64 = 0;
+
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig, scenario: Scenario) -> Result<Self> {
         cfg.validate().map_err(anyhow::Error::msg)?;
         let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
-        let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
-        let actor = agent.actor().deep_clone()?;
-        let worker = RolloutWorker::new(0, &cfg.env, &scenario, cfg.worker.clone(), actor, cfg.seed)?;
-        let replay = ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS);
-        let sample_rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(cfg.seed ^ 0x5A3F1E));
+        let mut core = LearnerCore::new(&cfg, obs_dim)?;
+        core.nstep_for(WORKER_ID, cfg.worker.num_envs);
+        let actor = core.agent.actor().deep_clone()?;
+        let worker = RolloutWorker::new(WORKER_ID, &cfg.env, &scenario, cfg.worker.clone(), actor, cfg.seed)?;
         Ok(Self {
-            agent,
-            replay,
+            core,
             worker,
             progress: Progress::default(),
-            sample_rng,
             update_credit: 0.0,
-            nstep: NStep::new(cfg.ddpg.n_step, cfg.ddpg.gamma, cfg.worker.num_envs),
-            cloned: false,
-            demos: (cfg.worker.demo_steps > 0).then(|| ReplayBuffer::new(cfg.worker.demo_steps as usize, obs_dim, SECTIONS)),
-            demo_batch: Batch::default(),
             scenario,
             block: TransitionBlock::default(),
-            batch: Batch::default(),
             episodes: Vec::new(),
             cfg,
         })
@@ -123,65 +103,28 @@ impl Trainer {
     pub fn step(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
         let demonstrating = self.worker.is_demonstrating();
         self.worker.step(&mut self.block, &mut self.episodes)?;
-        let b = &self.block;
-        let (d, n) = (self.replay.obs_dim(), b.len());
-        let replay = &mut self.replay;
-        for i in 0..n {
-            let step = Step {
-                obs: &b.obs[i * d..(i + 1) * d],
-                action: &b.actions[i * SECTIONS..(i + 1) * SECTIONS],
-                reward: b.rewards[i],
-                next_obs: &b.next_obs[i * d..(i + 1) * d],
-                terminal: b.terminal[i],
-                done: b.terminal[i] || b.truncated[i],
-            };
-            let demos = self.demos.as_mut().filter(|_| demonstrating);
-            match demos {
-                Some(d) => self.nstep.push(i, step, |t| {
-                    d.push(t);
-                    replay.push(t)
-                }),
-                None => self.nstep.push(i, step, |t| replay.push(t)),
-            }
-        }
+        let n = self.block.len();
+        self.core.ingest(WORKER_ID, &self.block, demonstrating);
         self.progress.env_steps += n as u64;
         for e in self.episodes.drain(..) {
             self.progress.episodes += 1;
             self.progress.successes += (e.status == Status::Success) as u64;
             obs.episode(&self.progress, &e);
         }
-        if self.replay.len() < self.cfg.schedule.min_replay {
-            return Ok(());
-        }
-        if self.worker.is_demonstrating() {
+        if !self.core.ready() || self.worker.is_demonstrating() {
             // Demonstrations fill the replay; learning starts when they end.
             return Ok(());
         }
-        if !self.cloned && self.cfg.schedule.bc_updates > 0 {
-            self.cloned = true;
-            for _ in 0..self.cfg.schedule.bc_updates {
-                self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
-                self.agent.behaviour_clone(&self.batch)?;
-            }
-            self.agent.sync_targets()?;
-            self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
-            self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates + 1);
+        if self.core.clone_once()? {
+            self.worker.set_actor(self.core.agent.actor().deep_clone()?, self.progress.updates + 1);
         }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         while self.update_credit >= 1.0 {
             self.update_credit -= 1.0;
-            self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
-            let demos = match &self.demos {
-                Some(d) if self.cfg.ddpg.bc_weight > 0.0 && !d.is_empty() => {
-                    d.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
-                    Some(&self.demo_batch)
-                }
-                _ => None,
-            };
-            let stats = self.agent.step_with_demos(&self.batch, demos)?;
+            let stats = self.core.update()?;
             self.progress.updates += 1;
             if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
-                self.worker.set_actor(self.agent.actor().deep_clone()?, self.progress.updates);
+                self.worker.set_actor(self.core.agent.actor().deep_clone()?, self.progress.updates);
                 self.progress.policy_version = self.progress.updates;
             }
             if self.progress.updates.is_multiple_of(LOG_EVERY) {
@@ -194,7 +137,7 @@ impl Trainer {
     /// Evaluates the current deterministic actor on `episodes` evaluation episodes.
     pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
         let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-        let mut policy = ActorPolicy::new(self.agent.actor().clone());
+        let mut policy = ActorPolicy::new(self.core.agent.actor().clone());
         let (summary, _) = evaluate(&self.cfg.env, &self.scenario, &mut policy, seeds).context("evaluation")?;
         Ok(summary)
     }

@@ -2,9 +2,11 @@
 //! for batched inference, and exploration noise. It takes actor weights and returns blocks of
 //! transitions and episode summaries.
 //!
-//! Must not know: gRPC, sockets or the learner's internals. The local mode drives it over
-//! in-process channels; the distributed mode wraps it in a stream client.
+//! Must not know: the learner's internals. The core (`worker`, `noise`) knows no gRPC either: the
+//! local mode drives it in-process; `client` is the thin adapter that streams it to a remote
+//! learner.
 
+pub mod client;
 pub mod noise;
 pub mod worker;
 

@@ -35,6 +35,10 @@ pub struct WorkerConfig {
     pub demonstrator: Demonstrator,
     /// The oracle's parameters when it demonstrates.
     pub oracle: crl_shared::oracle::OracleConfig,
+    /// Ask the demonstrator for its action at every state the worker visits, whoever acts, and
+    /// send it with the transition (`TransitionBlock::labels`): the expert labels of DAgger
+    /// (Ross et al. 2011). The labels are teaching signal only; they never drive the env.
+    pub label_actions: bool,
 }
 
 /// The controller that demonstrates.
@@ -58,6 +62,7 @@ impl Default for WorkerConfig {
             demo_steps: 0,
             demonstrator: Demonstrator::Baseline,
             oracle: Default::default(),
+            label_actions: false,
         }
     }
 }
@@ -83,6 +88,9 @@ pub struct TransitionBlock {
     pub terminal: Vec<bool>,
     /// `(n,)`: the episode was cut by the step cap.
     pub truncated: Vec<bool>,
+    /// `(n, 3)`: the demonstrator's own action at `obs` (before noise) when it was asked (the
+    /// demonstration phase, or every step with `label_actions`), else empty.
+    pub labels: Vec<f32>,
 }
 
 impl TransitionBlock {
@@ -287,18 +295,28 @@ impl RolloutWorker {
         out.policy_version = self.version;
         out.obs.clear();
         out.obs.extend_from_slice(self.envs.obs());
-        if self.env_steps < self.cfg.random_steps {
+        out.labels.clear();
+        let random = self.env_steps < self.cfg.random_steps;
+        let demonstrating = self.is_demonstrating();
+        if demonstrating || self.cfg.label_actions {
+            let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
+            let teacher: &mut dyn Controller = match self.cfg.demonstrator {
+                Demonstrator::Baseline => &mut self.baseline,
+                Demonstrator::Oracle => &mut self.oracle,
+            };
+            out.labels.resize(n * SECTIONS, 0.0);
+            teacher.act_batch(&envs, self.envs.obs(), &mut out.labels);
+            for a in out.labels.iter_mut() {
+                *a = a.clamp(-1.0, 1.0);
+            }
+        }
+        if random {
             for a in self.actions.iter_mut() {
                 *a = self.rng.random_range(-1.0f32..=1.0);
             }
         } else {
-            if self.is_demonstrating() {
-                let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
-                let teacher: &mut dyn Controller = match self.cfg.demonstrator {
-                    Demonstrator::Baseline => &mut self.baseline,
-                    Demonstrator::Oracle => &mut self.oracle,
-                };
-                teacher.act_batch(&envs, self.envs.obs(), &mut self.actions);
+            if demonstrating {
+                self.actions.copy_from_slice(&out.labels);
             } else {
                 self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
             }

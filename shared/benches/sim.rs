@@ -79,4 +79,21 @@ fn main() {
         println!("env step, 1 instance ({mode:<22}) {:>6.2} M steps/s  ({:.0} ns/step)", single / 1e6, 1e9 / single);
         println!("env step, 64-batch  ({mode:<22}) {:>6.2} M steps/s  ({:.0} ns/step)", vec_rate / 1e6, 1e9 / vec_rate);
     }
+
+    // The oracle's cost per episode: one grid solve (what a labelling worker pays per episode).
+    let easy = reg.get("easy").unwrap().clone();
+    let cfg = EnvConfig::default();
+    for grid_step in [0.1, 0.2] {
+        let oc = crl_shared::oracle::OracleConfig { grid_step, ..Default::default() };
+        let mut seed = 0;
+        let solves = if quick { 2 } else { 5 };
+        let per_s = rate(3, solves, || {
+            for _ in 0..solves {
+                seed += 1;
+                let env = Env::new(cfg.clone(), easy.clone(), seed).unwrap();
+                black_box(crl_shared::oracle::GridOracle::solve(&cfg, env.episode(), oc));
+            }
+        });
+        println!("oracle grid solve, step {grid_step:.1}    {:>8.1} ms/episode", 1e3 / per_s);
+    }
 }

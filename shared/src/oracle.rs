@@ -32,11 +32,15 @@ pub struct OracleConfig {
     /// Extra clearance in metres a grid node keeps beyond `d_col`, so the path between two free
     /// nodes (which the search does not check) stays clear too.
     pub node_margin: f64,
+    /// Goal nodes are free nodes whose tip lies within this many metres of the goal, or within
+    /// the env's goal tolerance when that is larger (0: the tolerance). A coarse grid has few
+    /// nodes within 5 mm of a goal, often none; a radius of about `approach_radius` keeps one.
+    pub goal_radius: f64,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003 }
+        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0 }
     }
 }
 
@@ -53,7 +57,6 @@ pub struct GridOracle {
     n: usize,
     /// Moves to the nearest goal node, `UNREACHED` where blocked, cut off or on the border.
     dist: Vec<u16>,
-    offsets: [isize; 26],
     env_steps_per_move: f64,
 }
 
@@ -66,6 +69,7 @@ impl GridOracle {
         let mut dist = vec![UNREACHED; p * p * p];
         let mut free = vec![false; p * p * p];
         let keep = env.d_col() + cfg.node_margin;
+        let goal_radius = env.goal_tolerance.max(cfg.goal_radius);
         let mut queue = VecDeque::new();
         for a in 0..n {
             for b in 0..n {
@@ -81,7 +85,7 @@ impl GridOracle {
                     };
                     let i = ((a + 1) * p + (b + 1)) * p + (c + 1);
                     free[i] = clear;
-                    if clear && distance(&tip, &episode.goal) <= env.goal_tolerance {
+                    if clear && distance(&tip, &episode.goal) <= goal_radius {
                         dist[i] = 0;
                         queue.push_back(i);
                     }
@@ -110,14 +114,7 @@ impl GridOracle {
                 }
             }
         }
-        Self { cfg, k_min: r.k_min, n, dist, offsets, env_steps_per_move: cfg.grid_step / (r.kdot_max * r.dt) }
-    }
-
-    fn node_q(&self, i: usize) -> Curvatures {
-        let p = self.n + 2;
-        let (a, b, c) = (i / (p * p) - 1, (i / p) % p - 1, i % p - 1);
-        let s = self.cfg.grid_step;
-        [self.k_min + a as f64 * s, self.k_min + b as f64 * s, self.k_min + c as f64 * s]
+        Self { cfg, k_min: r.k_min, n, dist, env_steps_per_move: cfg.grid_step / (r.kdot_max * r.dt) }
     }
 
     fn nearest(&self, q: &Curvatures) -> usize {
@@ -132,42 +129,67 @@ impl GridOracle {
         (d != UNREACHED).then(|| (d as f64 * self.env_steps_per_move).round() as u32)
     }
 
-    /// The demonstrator's action at `env`'s state: toward the neighbour one move closer to the
-    /// goal; the damped least-squares step near the goal or where the grid gives no way.
+    /// The demonstrator's action at `env`'s state, defined for any configuration, on the grid or
+    /// off it (a learner asks it about the states it visits): of the 26 moves of one grid step
+    /// from `q` itself, the one whose end has the fewest moves left, ties broken by the tip's
+    /// distance to the goal there. Moving by whole grid steps keeps `q`'s offset from the grid,
+    /// so the path runs parallel to a grid path instead of cutting its corners. Near the goal,
+    /// or where no move leads anywhere, the damped least-squares step.
     pub fn action(&self, env: &Env) -> [f32; SECTIONS] {
-        let q = env.q();
+        let q = *env.q();
         let r = &env.config().robot;
-        let i = self.nearest(q);
-        let here = self.dist[i];
-        let near_goal = env.error() <= self.cfg.approach_radius;
-        let mut best: Option<(u16, usize)> = None;
-        if !near_goal && here != UNREACHED && here > 0 {
-            for off in self.offsets {
-                let j = (i as isize + off) as usize;
-                let d = self.dist[j];
-                if d < here && best.is_none_or(|(bd, _)| d < bd) {
-                    best = Some((d, j));
+        let goal = env.episode().goal;
+        let max_step = r.kdot_max * r.dt;
+        let here = self.dist[self.nearest(&q)];
+        let mut best: Option<(u16, f64, [f64; SECTIONS])> = None;
+        // Off the free grid (the node margin blocks the nearest node), look up to three grid
+        // steps out for the way back onto it.
+        let reach = if here == UNREACHED { 3 } else { 1 };
+        if env.error() > self.cfg.approach_radius && here != 0 {
+            for steps in 1..=reach {
+                for dir in MOVES {
+                    let len = steps as f64 * self.cfg.grid_step;
+                    let end: Curvatures = std::array::from_fn(|s| (q[s] + dir[s] * len).clamp(r.k_min, r.k_max));
+                    let d = self.dist[self.nearest(&end)];
+                    if d == UNREACHED {
+                        continue;
+                    }
+                    let e = distance(&forward(&end, &r.section_lengths).point(), &goal);
+                    if best.is_none_or(|(bd, be, _)| (d, e) < (bd, be)) {
+                        best = Some((d, e, dir));
+                    }
+                }
+                if best.is_some() {
+                    break;
                 }
             }
         }
-        let max_step = r.kdot_max * r.dt;
         match best {
-            Some((_, j)) => {
-                let target = self.node_q(j);
-                let dq = [target[0] - q[0], target[1] - q[1], target[2] - q[2]];
-                // Reach the neighbour in one move's worth of env steps.
-                rate_limited_action(dq.map(|v| v / self.env_steps_per_move), max_step).map(|v| v as f32)
-            }
-            None => {
+            Some((d, _, dir)) if here == UNREACHED || d < here => dir.map(|v| v as f32),
+            _ => {
                 let tip = env.tip();
-                let goal = env.episode().goal;
                 let dx = [goal[0] - tip[0], goal[1] - tip[1]];
-                let jac = jacobian(q, &r.section_lengths);
+                let jac = jacobian(&q, &r.section_lengths);
                 rate_limited_action(damped_inverse(&jac, dx, 0.003), max_step).map(|v| v as f32)
             }
         }
     }
 }
+
+/// The 26 grid moves: each curvature -1, 0 or +1 grid steps, not all zero.
+const MOVES: [[f64; SECTIONS]; 26] = {
+    let mut m = [[0.0; SECTIONS]; 26];
+    let mut k = 0;
+    let mut code = 0;
+    while code < 27 {
+        if code != 13 {
+            m[k] = [(code / 9) as f64 - 1.0, ((code / 3) % 3) as f64 - 1.0, (code % 3) as f64 - 1.0];
+            k += 1;
+        }
+        code += 1;
+    }
+    m
+};
 
 /// The oracle as a controller: it solves each new episode's grid once (keyed by seed, start and
 /// goal) and follows it.

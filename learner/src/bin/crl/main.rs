@@ -1,9 +1,10 @@
 //! `crl`, the front door of continuum-rl: the command line over the simulator, the learner and
-//! (later) the services.
+//! the gRPC services.
 //!
 //! Exit codes: 0 success, 2 any error (bad arguments, unreadable or invalid files, unknown
 //! scenario). Errors print once, on one line, prefixed `crl: error:`.
 
+mod service_commands;
 mod sim_commands;
 mod train_commands;
 
@@ -35,6 +36,14 @@ enum Command {
     Act(train_commands::ActArgs),
     /// Draw the paper's Figures 4-7 for a finished run.
     Figures(train_commands::FiguresArgs),
+    /// Train with remote rollout workers over gRPC, and serve policy queries.
+    Learner(service_commands::LearnerArgs),
+    /// A rollout worker: run environments with the learner's newest policy, stream transitions.
+    RolloutWorker(service_commands::WorkerArgs),
+    /// Serve an exported actor over gRPC (Act, GetPolicy, Rollout, Status), without training.
+    Serve(service_commands::ServeArgs),
+    /// Call a running learner: status, act, policy.
+    Query(service_commands::QueryArgs),
 }
 
 fn main() -> ExitCode {
@@ -52,6 +61,10 @@ fn main() -> ExitCode {
         Command::Eval(a) => train_commands::eval(a),
         Command::Figures(a) => train_commands::figures(a),
         Command::Act(a) => train_commands::act(a),
+        Command::Learner(a) => service_commands::learner(a),
+        Command::RolloutWorker(a) => service_commands::rollout_worker(a),
+        Command::Serve(a) => service_commands::serve(a),
+        Command::Query(a) => service_commands::query(a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -134,6 +134,16 @@ pub struct SimulateArgs {
     /// Print JSON (summary and per-episode records) instead of a table.
     #[arg(long)]
     json: bool,
+    /// Oracle grid spacing in 1/m (`--policy oracle`).
+    #[arg(long, default_value_t = crl_shared::oracle::OracleConfig::default().grid_step)]
+    grid_step: f64,
+    /// Extra clearance in metres the oracle's grid nodes keep beyond d_col (`--policy oracle`).
+    #[arg(long, default_value_t = crl_shared::oracle::OracleConfig::default().node_margin)]
+    node_margin: f64,
+    /// Radius in metres within which the oracle's grid nodes count as goal nodes (0: the goal
+    /// tolerance; `--policy oracle`).
+    #[arg(long, default_value_t = 0.0)]
+    goal_radius: f64,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -145,7 +155,16 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let mut baseline = JacobianBaseline::new(BaselineConfig::default());
-    let mut oracle = crl_shared::oracle::OracleController::default();
+    if !(a.grid_step > 0.0 && a.grid_step.is_finite() && a.node_margin >= 0.0) {
+        bail!("--grid-step must be a positive number and --node-margin 0 or more, got {} and {}", a.grid_step, a.node_margin);
+    }
+    let oracle_cfg = crl_shared::oracle::OracleConfig {
+        grid_step: a.grid_step,
+        node_margin: a.node_margin,
+        goal_radius: a.goal_radius,
+        ..Default::default()
+    };
+    let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
     let ctrl: &mut dyn crl_shared::controller::Controller = match a.policy {
         PolicyKind::Baseline => &mut baseline,
         PolicyKind::Oracle => &mut oracle,

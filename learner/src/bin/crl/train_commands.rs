@@ -22,7 +22,7 @@ use crate::sim_commands::EnvSource;
 pub struct TrainArgs {
     /// Scenario (overrides the config file's `scenario`).
     #[arg(long)]
-    scenario: Option<String>,
+    pub(crate) scenario: Option<String>,
     /// Training configuration (TOML; any subset of `TrainConfig`).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -37,20 +37,20 @@ pub struct TrainArgs {
     time_budget: Option<f64>,
     /// Experiment name, part of the run directory's name.
     #[arg(long, default_value = "ddpg")]
-    name: String,
+    pub(crate) name: String,
     /// Where run directories go.
     #[arg(long, default_value = "runs")]
-    runs_dir: PathBuf,
+    pub(crate) runs_dir: PathBuf,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    scenarios: Option<PathBuf>,
+    pub(crate) scenarios: Option<PathBuf>,
     /// Also copy the trained actor to this path.
     #[arg(long, value_name = "FILE")]
-    export: Option<PathBuf>,
+    pub(crate) export: Option<PathBuf>,
     /// Continue a stopped run from its `checkpoint.safetensors` (its configuration is kept;
     /// `--steps` and `--time-budget` may extend the budget).
     #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["scenario", "config", "seed"])]
-    resume: Option<PathBuf>,
+    pub(crate) resume: Option<PathBuf>,
 }
 
 /// Live progress on stderr: one rewritten line on a terminal, a line every 10 s otherwise.
@@ -125,7 +125,7 @@ impl TrainObserver for Observers<'_> {
     }
 }
 
-fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
+pub(crate) fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
     let mut cfg = match &a.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
@@ -192,7 +192,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     run.flush()?;
     let actor = ExportedActor {
-        weights: trainer.agent.actor().to_weights()?,
+        weights: trainer.core.agent.actor().to_weights()?,
         env: cfg.env.clone(),
         scenario: cfg.scenario.clone(),
         version: trainer.progress.updates,
@@ -264,7 +264,7 @@ pub struct FiguresArgs {
     seed: u64,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    scenarios: Option<PathBuf>,
+    pub(crate) scenarios: Option<PathBuf>,
 }
 
 /// `crl figures`: the paper's Figures 4-7 for a finished run.
@@ -285,7 +285,7 @@ pub struct EvalArgs {
     policy: PathBuf,
     /// Scenario; defaults to the one the actor was trained on.
     #[arg(long)]
-    scenario: Option<String>,
+    pub(crate) scenario: Option<String>,
     /// Evaluation episodes.
     #[arg(long, default_value_t = 100)]
     episodes: u64,
@@ -297,7 +297,7 @@ pub struct EvalArgs {
     json: bool,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    scenarios: Option<PathBuf>,
+    pub(crate) scenarios: Option<PathBuf>,
 }
 
 /// Loads an exported actor file with a message that names it.

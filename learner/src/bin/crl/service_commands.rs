@@ -1,0 +1,193 @@
+//! The distributed commands: `crl learner` (train with remote workers, serve queries),
+//! `crl serve` (serve a policy file), `crl rollout-worker`, and `crl query` (call the learner
+//! from a terminal).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use crl_learner::run_dir::{utc_stamp, RunDir};
+use crl_proto::v1 as pb;
+
+use crate::sim_commands::EnvSource;
+use crate::train_commands::{load_actor, load_config, TrainArgs};
+
+#[derive(Debug, Args)]
+pub struct LearnerArgs {
+    #[command(flatten)]
+    run: TrainArgs,
+    /// Address to serve gRPC on.
+    #[arg(long, default_value = "0.0.0.0:50051")]
+    listen: SocketAddr,
+    /// Stop serving once training has finished (default: keep serving the final policy).
+    #[arg(long)]
+    exit_when_done: bool,
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+pub fn learner(a: LearnerArgs) -> Result<()> {
+    init_tracing();
+    if a.run.resume.is_some() || a.run.export.is_some() {
+        bail!("`crl learner` does not take --resume or --export; the final actor is written to the run directory as policy.safetensors");
+    }
+    let cfg = load_config(&a.run)?;
+    let reg = EnvSource { env_config: None, scenarios: a.run.scenarios.clone() }.load()?.1;
+    let scenario = reg.get(&cfg.scenario)?.clone();
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let run_path = a.run.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.run.name, cfg.seed, utc_stamp(now)));
+    let run = RunDir::open(&run_path, false)?;
+    std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
+    eprintln!(
+        "crl: learner training {} up to {} env steps in {}, listening on {}",
+        cfg.scenario,
+        cfg.schedule.total_env_steps,
+        run_path.display(),
+        a.listen
+    );
+    let shared = crl_learner::service::train(cfg, scenario, a.listen, Box::new(run), a.exit_when_done)?;
+    let p = shared.current();
+    std::fs::write(run_path.join("policy.safetensors"), p.bytes.as_slice())?;
+    eprintln!("crl: final policy version {} in {}", p.version, run_path.join("policy.safetensors").display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Exported actor to serve (no training).
+    #[arg(long, value_name = "FILE")]
+    policy: PathBuf,
+    /// Address to serve gRPC on.
+    #[arg(long, default_value = "0.0.0.0:50051")]
+    listen: SocketAddr,
+    /// Scenario whose obstacle count tasks must match (default: the one the actor was trained on).
+    #[arg(long)]
+    scenario: Option<String>,
+}
+
+pub fn serve(a: ServeArgs) -> Result<()> {
+    init_tracing();
+    let actor = load_actor(&a.policy)?;
+    let reg = crl_shared::ScenarioRegistry::default();
+    let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
+    eprintln!("crl: serving {} (version {}) on {}", a.policy.display(), actor.version, a.listen);
+    crl_learner::service::serve_policy(actor, scenario, a.listen)
+}
+
+#[derive(Debug, Args)]
+pub struct WorkerArgs {
+    /// Learner address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    learner: String,
+    /// This worker's id, unique among the learner's workers (default: the process id).
+    #[arg(long)]
+    id: Option<u64>,
+    /// Environment instances (default: the learner's `worker.num_envs`).
+    #[arg(long, default_value_t = 0)]
+    num_envs: u32,
+    /// Scenario this worker expects (default: whatever the learner trains).
+    #[arg(long, default_value = "")]
+    scenario: String,
+    /// Give up after this many consecutive failed connects (0: never).
+    #[arg(long, default_value_t = 0)]
+    max_retries: u32,
+}
+
+pub fn rollout_worker(a: WorkerArgs) -> Result<()> {
+    init_tracing();
+    let cfg = crl_rollout_worker::client::ClientConfig {
+        learner: a.learner,
+        worker_id: a.id.unwrap_or(std::process::id() as u64),
+        num_envs: a.num_envs,
+        scenario: a.scenario,
+        initial_backoff: Duration::from_millis(200),
+        max_backoff: Duration::from_secs(10),
+        max_retries: a.max_retries,
+    };
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    match rt.block_on(crl_rollout_worker::client::run(cfg)) {
+        Ok(reason) => {
+            eprintln!("crl: worker stopped: {reason}");
+            Ok(())
+        }
+        Err(e) => bail!("worker: {e}"),
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct QueryArgs {
+    /// Learner address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    learner: String,
+    #[command(subcommand)]
+    what: Query,
+}
+
+#[derive(Debug, Subcommand)]
+enum Query {
+    /// Counters, rates, workers and the last evaluation, as JSON.
+    Status,
+    /// The action for one observation (comma-separated floats), as JSON.
+    Act {
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        obs: Vec<f32>,
+    },
+    /// Save the current policy as a safetensors file.
+    Policy {
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+pub fn query(a: QueryArgs) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    rt.block_on(async {
+        let mut c = pb::learner_client::LearnerClient::connect(a.learner.clone())
+            .await
+            .with_context(|| format!("cannot reach the learner at {}", a.learner))?
+            .max_decoding_message_size(64 << 20);
+        let fail = |s: tonic::Status| anyhow::anyhow!("{:?}: {}", s.code(), s.message());
+        match a.what {
+            Query::Status => {
+                let s = c.status(pb::StatusRequest {}).await.map_err(fail)?.into_inner();
+                let workers: Vec<_> = s
+                    .workers
+                    .iter()
+                    .map(|w| {
+                        serde_json::json!({"worker_id": w.worker_id, "num_envs": w.num_envs, "transitions": w.transitions,
+                        "episodes": w.episodes, "env_steps_per_s": w.env_steps_per_s, "acting_version": w.acting_version})
+                    })
+                    .collect();
+                let eval = s.last_evaluation.map(|e| {
+                    serde_json::json!({"env_steps": e.env_steps, "episodes": e.episodes,
+                    "success": e.success, "collision": e.collision, "timeout": e.timeout})
+                });
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&serde_json::json!({
+                        "scenario": s.scenario, "training": s.training, "policy_version": s.policy_version,
+                        "updates": s.updates, "inserts": s.inserts, "samples": s.samples, "replay_size": s.replay_size,
+                        "updates_per_s": s.updates_per_s, "inserts_per_s": s.inserts_per_s, "episodes": s.episodes,
+                        "successes": s.successes, "policy_lag": s.policy_lag, "workers": workers, "last_evaluation": eval,
+                    }))?
+                );
+            }
+            Query::Act { obs } => {
+                let req = pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: obs })) };
+                let r = c.act(req).await.map_err(fail)?.into_inner();
+                println!("{}", serde_json::json!({"version": r.version, "action": r.actions}));
+            }
+            Query::Policy { out } => {
+                let p = c.get_policy(pb::GetPolicyRequest {}).await.map_err(fail)?.into_inner();
+                std::fs::write(&out, &p.safetensors).with_context(|| format!("cannot write {}", out.display()))?;
+                eprintln!("crl: policy version {} ({} bytes) written to {}", p.version, p.safetensors.len(), out.display());
+            }
+        }
+        Ok(())
+    })
+}

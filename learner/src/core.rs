@@ -1,0 +1,164 @@
+//! The learner core: what turns transitions into actor weights, whoever delivers them. It owns
+//! the replay, the label (or demonstration) buffer, the per-source n-step queues and the
+//! algorithm state. The local trainer feeds it in-process; the gRPC service feeds it from worker
+//! streams. Neither the interleaving of acting and learning nor any transport lives here.
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, Result};
+use crl_rollout_worker::TransitionBlock;
+use crl_shared::kinematics::SECTIONS;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{LearnerKind, TrainConfig};
+use crate::ddpg::{Ddpg, UpdateStats};
+use crate::nstep::{NStep, Step};
+use crate::replay::{Batch, ReplayBuffer, Transition};
+
+/// Replay, labels, n-step queues and the agent.
+pub struct LearnerCore {
+    pub(crate) cfg: TrainConfig,
+    /// The algorithm state.
+    pub agent: Ddpg,
+    /// Replay.
+    pub replay: ReplayBuffer,
+    /// Replay sampling RNG.
+    pub sample_rng: ChaCha8Rng,
+    /// What the behaviour-cloning term and DAgger learn from: with `label_actions`, every visited
+    /// state with the demonstrator's action there; otherwise the demonstration phase's
+    /// transitions (when `demo_steps > 0`).
+    pub(crate) demos: Option<ReplayBuffer>,
+    /// One n-step queue set per source (worker id), made on its first block.
+    pub(crate) nstep: BTreeMap<u64, NStep>,
+    /// Behaviour cloning has run (or is not configured).
+    pub(crate) cloned: bool,
+    /// Transitions sampled so far (batch rows), for the samples-per-insert rate limiter.
+    pub samples: u64,
+    batch: Batch,
+    demo_batch: Batch,
+}
+
+impl LearnerCore {
+    /// A fresh core for observations of `obs_dim` entries.
+    pub fn new(cfg: &TrainConfig, obs_dim: usize) -> Result<Self> {
+        let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
+        let replay = ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS);
+        let demos = match (cfg.worker.label_actions, cfg.worker.demo_steps) {
+            (true, _) => Some(ReplayBuffer::new(cfg.schedule.label_capacity, obs_dim, SECTIONS)),
+            (false, 0) => None,
+            (false, steps) => Some(ReplayBuffer::new(steps as usize, obs_dim, SECTIONS)),
+        };
+        Ok(Self {
+            agent,
+            replay,
+            sample_rng: ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(cfg.seed ^ 0x5A3F1E)),
+            demos,
+            nstep: BTreeMap::new(),
+            cloned: false,
+            samples: 0,
+            batch: Batch::default(),
+            demo_batch: Batch::default(),
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// The n-step queues of `source`, made for `instances` environments on first use.
+    pub fn nstep_for(&mut self, source: u64, instances: usize) -> &mut NStep {
+        let (n, gamma) = (self.cfg.ddpg.n_step, self.cfg.ddpg.gamma);
+        self.nstep.entry(source).or_insert_with(|| NStep::new(n, gamma, instances))
+    }
+
+    /// Forgets what a source left half-done (a worker that went away): its held-back steps.
+    pub fn drop_source(&mut self, source: u64) {
+        self.nstep.remove(&source);
+    }
+
+    /// Stores one block from `source` (one env step of each of its instances). `demonstrating`:
+    /// the demonstrator chose the block's actions. Returns the transitions it completed.
+    pub fn ingest(&mut self, source: u64, b: &TransitionBlock, demonstrating: bool) -> usize {
+        let (d, n) = (self.replay.obs_dim(), b.len());
+        let labelled = self.cfg.worker.label_actions && b.labels.len() == n * SECTIONS;
+        let before = self.replay.inserts();
+        let (n_step, gamma) = (self.cfg.ddpg.n_step, self.cfg.ddpg.gamma);
+        let nstep = self.nstep.entry(source).or_insert_with(|| NStep::new(n_step, gamma, n));
+        for i in 0..n {
+            if let (true, Some(labels)) = (labelled, self.demos.as_mut()) {
+                let o = &b.obs[i * d..(i + 1) * d];
+                let action = &b.labels[i * SECTIONS..(i + 1) * SECTIONS];
+                labels.push(Transition { obs: o, action, reward: 0.0, next_obs: o, discount: 0.0 });
+            }
+            let step = Step {
+                obs: &b.obs[i * d..(i + 1) * d],
+                action: &b.actions[i * SECTIONS..(i + 1) * SECTIONS],
+                reward: b.rewards[i],
+                next_obs: &b.next_obs[i * d..(i + 1) * d],
+                terminal: b.terminal[i],
+                done: b.terminal[i] || b.truncated[i],
+            };
+            let replay = &mut self.replay;
+            match self.demos.as_mut().filter(|_| demonstrating && !labelled) {
+                Some(demos) => nstep.push(i, step, |t| {
+                    demos.push(t);
+                    replay.push(t)
+                }),
+                None => nstep.push(i, step, |t| replay.push(t)),
+            }
+        }
+        (self.replay.inserts() - before) as usize
+    }
+
+    /// Enough replay to start updating.
+    pub fn ready(&self) -> bool {
+        self.replay.len() >= self.cfg.schedule.min_replay
+    }
+
+    /// Runs the behaviour-cloning phase if it is configured and has not run. Returns true when it
+    /// ran now (the caller publishes the cloned actor).
+    pub fn clone_once(&mut self) -> Result<bool> {
+        if self.cloned || self.cfg.schedule.bc_updates == 0 {
+            return Ok(false);
+        }
+        self.cloned = true;
+        // Clean expert labels when there are any; else the demonstrations as executed.
+        let source = self.demos.as_ref().filter(|_| self.cfg.worker.label_actions).unwrap_or(&self.replay);
+        for _ in 0..self.cfg.schedule.bc_updates {
+            source.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
+            self.agent.behaviour_clone(&self.batch)?;
+        }
+        self.agent.sync_targets()?;
+        self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
+        Ok(true)
+    }
+
+    /// One gradient update of the configured learner.
+    pub fn update(&mut self) -> Result<UpdateStats> {
+        self.samples += self.cfg.ddpg.batch_size as u64;
+        match self.cfg.learner {
+            LearnerKind::Dagger => self.imitation_update(),
+            LearnerKind::Ddpg => self.ddpg_update(),
+        }
+    }
+
+    /// One DAgger step: the actor regresses on a batch of expert labels.
+    fn imitation_update(&mut self) -> Result<UpdateStats> {
+        let labels = self.demos.as_ref().filter(|d| !d.is_empty()).context("DAgger has no expert labels yet")?;
+        labels.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
+        let bc_loss = self.agent.behaviour_clone(&self.demo_batch)?;
+        Ok(UpdateStats { actor_loss: bc_loss, ..UpdateStats::default() })
+    }
+
+    /// One DDPG update on a replay batch (with a batch of demonstrations or labels for the
+    /// behaviour-cloning term when `ddpg.bc_weight > 0`).
+    fn ddpg_update(&mut self) -> Result<UpdateStats> {
+        self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
+        let demos = match &self.demos {
+            Some(d) if self.cfg.ddpg.bc_weight > 0.0 && !d.is_empty() => {
+                d.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
+                Some(&self.demo_batch)
+            }
+            _ => None,
+        };
+        Ok(self.agent.step_with_demos(&self.batch, demos)?)
+    }
+}

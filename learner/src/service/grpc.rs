@@ -1,0 +1,295 @@
+//! The `continuum_rl.v1.Learner` service: thin handlers over [`Shared`]. The worker session
+//! validates every message before anything reaches the learner thread.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crl_proto::v1 as pb;
+use crl_rollout_worker::client::status_name;
+use crl_rollout_worker::EpisodeSummary;
+use crl_shared::network::act_batch;
+use crl_shared::{Env, Status as EpStatus};
+use pb::learner_message::Kind as Down;
+use pb::worker_message::Kind as Up;
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+use super::state::{Inbound, Shared, WorkerInfo};
+use super::validate;
+
+/// The service.
+pub struct LearnerService {
+    shared: Arc<Shared>,
+}
+
+impl LearnerService {
+    /// Serves `shared`.
+    pub fn new(shared: Arc<Shared>) -> Self {
+        Self { shared }
+    }
+}
+
+type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
+
+fn policy_message(p: &super::state::Published) -> pb::LearnerMessage {
+    pb::LearnerMessage { kind: Some(Down::Policy(pb::PolicyWeights { version: p.version, safetensors: p.bytes.as_ref().clone() })) }
+}
+
+fn parse_status(s: &str) -> EpStatus {
+    match s {
+        "success" => EpStatus::Success,
+        "collision" => EpStatus::Collision,
+        _ => EpStatus::Truncated,
+    }
+}
+
+#[tonic::async_trait]
+impl pb::learner_server::Learner for LearnerService {
+    type WorkerSessionStream = BoxStream<pb::LearnerMessage>;
+
+    async fn worker_session(&self, req: Request<Streaming<pb::WorkerMessage>>) -> Result<Response<Self::WorkerSessionStream>, Status> {
+        let shared = self.shared.clone();
+        let Some(inbox) = shared.inbox.clone().filter(|_| shared.training()) else {
+            return Err(Status::failed_precondition(
+                "this learner is not training (serving a policy, or training finished); no workers are needed",
+            ));
+        };
+        let mut up = req.into_inner();
+        let hello = match up.next().await {
+            Some(Ok(pb::WorkerMessage { kind: Some(Up::Hello(h)) })) => h,
+            Some(Ok(_)) => return Err(Status::invalid_argument("the first message of a worker session must be a Hello")),
+            Some(Err(e)) => return Err(e),
+            None => return Err(Status::invalid_argument("the worker session ended before its Hello")),
+        };
+        if !hello.scenario.is_empty() && hello.scenario != shared.scenario.name {
+            return Err(Status::invalid_argument(format!(
+                "worker expects scenario {:?} but this learner trains {:?}",
+                hello.scenario, shared.scenario.name
+            )));
+        }
+        let num_envs = if hello.num_envs == 0 { shared.worker_cfg.num_envs as u32 } else { hello.num_envs };
+        if num_envs > validate::MAX_NUM_ENVS {
+            return Err(Status::invalid_argument(format!("num_envs must lie in 1..={}, got {num_envs}", validate::MAX_NUM_ENVS)));
+        }
+        let id = hello.worker_id;
+        {
+            let mut w = shared.workers.lock().unwrap();
+            if w.contains_key(&id) {
+                return Err(Status::already_exists(format!("worker id {id} is already connected; give each worker its own --id")));
+            }
+            w.insert(id, WorkerInfo { num_envs, since: Some(Instant::now()), ..WorkerInfo::default() });
+        }
+        tracing::info!(worker = id, num_envs, "worker connected");
+        let (tx, rx) = mpsc::channel::<Result<pb::LearnerMessage, Status>>(16);
+        let welcome = pb::Welcome {
+            env_json: serde_json::to_string(&shared.env).unwrap_or_default(),
+            scenario_json: serde_json::to_string(&shared.scenario).unwrap_or_default(),
+            worker_json: serde_json::to_string(&shared.worker_cfg).unwrap_or_default(),
+            run_seed: shared.run_seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15),
+            obs_dim: shared.obs_dim as u32,
+            act_dim: crl_shared::kinematics::SECTIONS as u32,
+            observation_layout: shared.layout.clone(),
+            rows_per_message: num_envs * shared.steps_per_message,
+        };
+        tokio::spawn(async move {
+            let mut policy_rx = shared.policy.subscribe();
+            let mut done_rx = shared.done.subscribe();
+            let mut outstanding = 0u64;
+            let chunk = num_envs as u64 * shared.steps_per_message as u64;
+            let end = |reason: &str| tracing::info!(worker = id, reason, "worker session ended");
+            let first = policy_rx.borrow_and_update().clone();
+            if tx.send(Ok(pb::LearnerMessage { kind: Some(Down::Welcome(welcome)) })).await.is_err()
+                || tx.send(Ok(policy_message(&first))).await.is_err()
+            {
+                end("gone before welcome");
+            } else {
+                loop {
+                    // Keep about two messages' worth of credit with the worker.
+                    while outstanding < 2 * chunk && shared.limiter.lock().unwrap().try_grant(chunk) {
+                        outstanding += chunk;
+                        if tx.send(Ok(pb::LearnerMessage { kind: Some(Down::Credits(pb::Credits { rows: chunk })) })).await.is_err() {
+                            break;
+                        }
+                    }
+                    let room = shared.room.notified();
+                    tokio::select! {
+                        msg = up.next() => match msg {
+                            None => { end("worker closed the stream"); break; }
+                            Some(Err(e)) => { end(&format!("stream error: {}", e.message())); break; }
+                            Some(Ok(pb::WorkerMessage { kind: Some(Up::Transitions(b)) })) => {
+                                let demonstration = b.demonstration;
+                                match validate::transitions(b, id, num_envs as usize, shared.obs_dim) {
+                                    Ok(blocks) => {
+                                        let rows: u64 = blocks.iter().map(|b| b.len() as u64).sum();
+                                        outstanding = outstanding.saturating_sub(rows);
+                                        if inbox.send(Inbound::Transitions { worker: id, blocks, demonstration }).await.is_err() {
+                                            break;
+                                        }
+                                    }
+                                    Err(status) => {
+                                        tracing::warn!(worker = id, error = status.message(), "refused a transition batch");
+                                        let _ = tx.send(Err(status)).await;
+                                        break;
+                                    }
+                                }
+                            }
+                            Some(Ok(pb::WorkerMessage { kind: Some(Up::Episodes(e)) })) => {
+                                let episodes = e.episodes.into_iter().map(|e| EpisodeSummary {
+                                    worker_id: id, episode_id: e.episode_id, episode_return: e.episode_return,
+                                    length: e.length, status: parse_status(&e.status),
+                                }).collect();
+                                if inbox.send(Inbound::Episodes { worker: id, episodes }).await.is_err() {
+                                    break;
+                                }
+                            }
+                            Some(Ok(_)) => {
+                                let _ = tx.send(Err(Status::invalid_argument("a worker sends Hello only once, first"))).await;
+                                break;
+                            }
+                        },
+                        changed = policy_rx.changed() => {
+                            if changed.is_err() { break; }
+                            let p = policy_rx.borrow_and_update().clone();
+                            if tx.send(Ok(policy_message(&p))).await.is_err() { end("gone"); break; }
+                        }
+                        _ = done_rx.changed() => {
+                            let reason = "training finished".to_string();
+                            let _ = tx.send(Ok(pb::LearnerMessage { kind: Some(Down::Shutdown(pb::Shutdown { reason })) })).await;
+                            end("training finished");
+                            break;
+                        }
+                        _ = room => {}
+                        _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+                    }
+                }
+            }
+            shared.limiter.lock().unwrap().revoke(outstanding);
+            shared.workers.lock().unwrap().remove(&id);
+            let _ = inbox.send(Inbound::Gone { worker: id }).await;
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx)) as Self::WorkerSessionStream))
+    }
+
+    async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        let s = &self.shared;
+        let (obs, rows) = match req.into_inner().input {
+            Some(pb::act_request::Input::Observations(o)) => {
+                let rows = validate::observations(&o, s.obs_dim)?;
+                (o.values, rows)
+            }
+            Some(pb::act_request::Input::Task(t)) => {
+                let episode = validate::task(&t, &s.env, &s.scenario)?;
+                let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
+                env.reset_to(episode);
+                (env.observation(), 1)
+            }
+            None => return Err(Status::invalid_argument("give either observations or a task")),
+        };
+        let p = s.current();
+        let actions = act_batch(&p.actor, &obs, rows).map_err(|e| Status::internal(e.to_string()))?;
+        Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions }))
+    }
+
+    async fn get_policy(&self, _req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+        let s = &self.shared;
+        let p = s.current();
+        Ok(Response::new(pb::Policy {
+            version: p.version,
+            safetensors: p.bytes.as_ref().clone(),
+            obs_dim: s.obs_dim as u32,
+            act_dim: crl_shared::kinematics::SECTIONS as u32,
+            observation_layout: s.layout.clone(),
+            scenario: s.scenario.name.clone(),
+        }))
+    }
+
+    type WatchPolicyStream = BoxStream<pb::PolicyVersion>;
+
+    async fn watch_policy(&self, _req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        let mut rx = self.shared.policy.subscribe();
+        let shared = self.shared.clone();
+        let (tx, out) = mpsc::channel(4);
+        tokio::spawn(async move {
+            loop {
+                let v = rx.borrow_and_update().version;
+                let updates = shared.counters.lock().unwrap().updates;
+                if tx.send(Ok(pb::PolicyVersion { version: v, updates })).await.is_err() || rx.changed().await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(out)) as Self::WatchPolicyStream))
+    }
+
+    async fn rollout(&self, req: Request<pb::RolloutRequest>) -> Result<Response<pb::RolloutResponse>, Status> {
+        let s = &self.shared;
+        let r = req.into_inner();
+        let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
+        let episode = validate::task(&task, &s.env, &s.scenario)?;
+        let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
+        env.reset_to(episode);
+        let cap = if r.max_steps == 0 { s.env.max_steps } else { r.max_steps.min(s.env.max_steps) };
+        let p = s.current();
+        let mut steps = Vec::new();
+        let mut status = EpStatus::Running;
+        for _ in 0..cap {
+            let a = act_batch(&p.actor, &env.observation(), 1).map_err(|e| Status::internal(e.to_string()))?;
+            let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
+            let tip = env.tip();
+            steps.push(pb::RolloutStep { curvatures: env.q().to_vec(), tip_x: tip[0], tip_y: tip[1], action: a, error: env.error() });
+            status = out.status;
+            if out.status.done() {
+                break;
+            }
+        }
+        Ok(Response::new(pb::RolloutResponse { version: p.version, status: status_name(status).into(), steps }))
+    }
+
+    async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
+        let s = &self.shared;
+        let c = s.counters.lock().unwrap().clone();
+        let workers = s
+            .workers
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(id, w)| {
+                let secs = w.since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+                pb::WorkerStatus {
+                    worker_id: *id,
+                    num_envs: w.num_envs,
+                    transitions: w.transitions,
+                    episodes: w.episodes,
+                    env_steps_per_s: if secs > 0.0 { w.transitions as f64 / secs } else { 0.0 },
+                    acting_version: w.acting_version,
+                }
+            })
+            .collect();
+        let last_evaluation = c.last_evaluation.as_ref().map(|(steps, e)| pb::Evaluation {
+            env_steps: *steps,
+            episodes: e.episodes as u64,
+            success: e.success.rate,
+            collision: e.collision.rate,
+            timeout: e.timeout.rate,
+        });
+        Ok(Response::new(pb::StatusResponse {
+            scenario: s.scenario.name.clone(),
+            training: s.training(),
+            policy_version: s.current().version,
+            updates: c.updates,
+            inserts: c.inserts,
+            samples: c.samples,
+            replay_size: c.replay_size,
+            updates_per_s: c.updates_per_s,
+            inserts_per_s: c.inserts_per_s,
+            episodes: c.episodes,
+            successes: c.successes,
+            workers,
+            last_evaluation,
+            policy_lag: c.policy_lag,
+        }))
+    }
+}

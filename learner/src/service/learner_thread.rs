@@ -1,0 +1,168 @@
+//! The learner thread: the learner core fed from worker streams. It drains the inbox, runs
+//! updates while the rate limiter allows, publishes every `publish_every` updates, evaluates on
+//! the schedule and finishes with a final evaluation and the exported actor. It owns all
+//! training state; the async handlers only see what it publishes.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Result;
+use crl_shared::network::ActorPolicy;
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::Status;
+use tokio::sync::mpsc::error::TryRecvError;
+use tokio::sync::mpsc::Receiver;
+
+use super::state::{Inbound, Published, Shared};
+use crate::config::TrainConfig;
+use crate::core::LearnerCore;
+use crate::trainer::{Progress, TrainObserver};
+
+/// Runs training to its budget. `obs` sees episodes, updates and evaluations (the run directory).
+pub fn run(
+    cfg: TrainConfig,
+    mut core: LearnerCore,
+    shared: Arc<Shared>,
+    mut inbox: Receiver<Inbound>,
+    obs: &mut dyn TrainObserver,
+) -> Result<()> {
+    crate::fused::flush_denormals();
+    let s = cfg.schedule.clone();
+    let start = Instant::now();
+    let mut p = Progress::default();
+    let mut next_eval = if s.eval_every_env_steps > 0 { s.eval_every_env_steps } else { u64::MAX };
+    let mut rate_mark = (Instant::now(), 0u64, 0u64);
+    let mut saw_policy_rows = cfg.worker.demo_steps == 0;
+    loop {
+        // Everything that has arrived, then updates while the band allows.
+        loop {
+            let msg = match inbox.try_recv() {
+                Ok(m) => m,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => return Ok(()),
+            };
+            handle(&mut core, &shared, &mut p, &mut saw_policy_rows, msg, obs);
+        }
+        if core.ready() && saw_policy_rows && !shared.limiter.lock().unwrap().is_warm() {
+            shared.limiter.lock().unwrap().set_warm();
+            shared.room.notify_waiters();
+        }
+        let may = shared.limiter.lock().unwrap().may_update();
+        if may {
+            if core.clone_once()? {
+                publish(&core, &shared, p.updates + 1)?;
+            }
+            let stats = core.update()?;
+            p.updates += 1;
+            shared.limiter.lock().unwrap().updated();
+            if p.updates.is_multiple_of(s.publish_every) {
+                publish(&core, &shared, p.updates)?;
+                p.policy_version = p.updates;
+            }
+            if p.updates.is_multiple_of(100) {
+                p.wall_s = start.elapsed().as_secs_f64();
+                obs.update(&p, &stats);
+            }
+            if p.updates.is_multiple_of(16) {
+                shared.room.notify_waiters();
+            }
+        } else {
+            shared.room.notify_waiters();
+            // Nothing to do until a worker sends more.
+            match inbox.blocking_recv() {
+                Some(m) => handle(&mut core, &shared, &mut p, &mut saw_policy_rows, m, obs),
+                None => return Ok(()),
+            }
+        }
+        {
+            let mut c = shared.counters.lock().unwrap();
+            c.updates = p.updates;
+            c.samples = core.samples;
+            c.replay_size = core.replay.len() as u64;
+            c.inserts = p.env_steps;
+            c.episodes = p.episodes;
+            c.successes = p.successes;
+            let dt = rate_mark.0.elapsed().as_secs_f64();
+            if dt >= 1.0 {
+                c.updates_per_s = (p.updates - rate_mark.1) as f64 / dt;
+                c.inserts_per_s = (p.env_steps - rate_mark.2) as f64 / dt;
+                rate_mark = (Instant::now(), p.updates, p.env_steps);
+            }
+        }
+        p.wall_s = start.elapsed().as_secs_f64();
+        if p.env_steps >= next_eval {
+            next_eval += s.eval_every_env_steps;
+            evaluate(&core, &cfg, &shared, &p, s.eval_episodes, obs)?;
+        }
+        if p.env_steps >= s.total_env_steps || (s.time_budget_s > 0.0 && p.wall_s >= s.time_budget_s) {
+            publish(&core, &shared, p.updates.max(1))?;
+            evaluate(&core, &cfg, &shared, &p, s.final_eval_episodes, obs)?;
+            shared.done.send_replace(true);
+            return Ok(());
+        }
+    }
+}
+
+fn handle(
+    core: &mut LearnerCore,
+    shared: &Shared,
+    p: &mut Progress,
+    saw_policy_rows: &mut bool,
+    msg: Inbound,
+    obs: &mut dyn TrainObserver,
+) {
+    match msg {
+        Inbound::Transitions { worker, blocks, demonstration } => {
+            let version = shared.current().version;
+            let mut rows = 0u64;
+            for b in &blocks {
+                core.ingest(worker, b, demonstration);
+                rows += b.len() as u64;
+                let lag = version.saturating_sub(b.policy_version) as f64;
+                let mut c = shared.counters.lock().unwrap();
+                c.policy_lag = if p.env_steps == 0 { lag } else { 0.99 * c.policy_lag + 0.01 * lag };
+            }
+            // Learning starts when demonstrations end (as in the local mode).
+            *saw_policy_rows |= !demonstration;
+            p.env_steps += rows;
+            shared.limiter.lock().unwrap().received(rows);
+            if let Some(w) = shared.workers.lock().unwrap().get_mut(&worker) {
+                w.transitions += rows;
+                w.acting_version = blocks.last().map_or(w.acting_version, |b| b.policy_version);
+            }
+        }
+        Inbound::Episodes { worker, episodes } => {
+            for e in &episodes {
+                p.episodes += 1;
+                p.successes += (e.status == Status::Success) as u64;
+                obs.episode(p, e);
+            }
+            if let Some(w) = shared.workers.lock().unwrap().get_mut(&worker) {
+                w.episodes += episodes.len() as u64;
+            }
+        }
+        Inbound::Gone { worker } => core.drop_source(worker),
+    }
+}
+
+fn publish(core: &LearnerCore, shared: &Shared, version: u64) -> Result<()> {
+    let published = Published::new(core.agent.actor().deep_clone()?, version, &shared.env, &shared.scenario.name)?;
+    shared.policy.send_replace(Arc::new(published));
+    Ok(())
+}
+
+fn evaluate(
+    core: &LearnerCore,
+    cfg: &TrainConfig,
+    shared: &Shared,
+    p: &Progress,
+    episodes: u64,
+    obs: &mut dyn TrainObserver,
+) -> Result<()> {
+    let seeds = evaluation_seeds(cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
+    let mut policy = ActorPolicy::new(core.agent.actor().clone());
+    let (summary, _) = crl_shared::evaluation::evaluate(&cfg.env, &shared.scenario, &mut policy, seeds)?;
+    obs.evaluation(p, &summary);
+    shared.counters.lock().unwrap().last_evaluation = Some((p.env_steps, summary));
+    Ok(())
+}

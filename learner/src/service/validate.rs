@@ -1,0 +1,191 @@
+//! Request validation: every size against the announced layout, every float finite, every
+//! count in range. A bad request gets INVALID_ARGUMENT with a message that says what to fix, and
+//! nothing it carried reaches the learner.
+
+use crl_proto::v1 as pb;
+use crl_rollout_worker::TransitionBlock;
+use crl_shared::episode::Episode;
+use crl_shared::kinematics::{forward, SECTIONS};
+use crl_shared::{EnvConfig, Scenario};
+use tonic::Status;
+
+/// Largest number of rows one `Act` may ask for.
+pub const MAX_ACT_ROWS: usize = 4096;
+/// Largest number of env instances one worker may run.
+pub const MAX_NUM_ENVS: u32 = 4096;
+
+fn bad(msg: String) -> Status {
+    Status::invalid_argument(msg)
+}
+
+fn finite(name: &str, v: &[f32]) -> Result<(), Status> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(i) => Err(bad(format!("{name}[{i}] is {}; every value must be a finite number", v[i]))),
+        None => Ok(()),
+    }
+}
+
+/// Checks one transition message from a worker with `num_envs` instances and splits it into
+/// per-step blocks of `num_envs` rows.
+pub fn transitions(b: pb::TransitionBatch, worker: u64, num_envs: usize, obs_dim: usize) -> Result<Vec<TransitionBlock>, Status> {
+    let rows = b.rewards.len();
+    if rows == 0 || !rows.is_multiple_of(num_envs) {
+        return Err(bad(format!("a transition batch must hold a positive multiple of num_envs = {num_envs} rows, got {rows}")));
+    }
+    let want = [
+        ("episode_ids", b.episode_ids.len(), rows),
+        ("obs", b.obs.len(), rows * obs_dim),
+        ("actions", b.actions.len(), rows * SECTIONS),
+        ("next_obs", b.next_obs.len(), rows * obs_dim),
+        ("terminal", b.terminal.len(), rows),
+        ("truncated", b.truncated.len(), rows),
+    ];
+    for (name, got, expect) in want {
+        if got != expect {
+            return Err(bad(format!("{name} has {got} values; {rows} rows need {expect} (obs_dim {obs_dim}, act_dim {SECTIONS})")));
+        }
+    }
+    if !b.labels.is_empty() && b.labels.len() != rows * SECTIONS {
+        return Err(bad(format!("labels has {} values; expected 0 or {}", b.labels.len(), rows * SECTIONS)));
+    }
+    finite("obs", &b.obs)?;
+    finite("actions", &b.actions)?;
+    finite("rewards", &b.rewards)?;
+    finite("next_obs", &b.next_obs)?;
+    finite("labels", &b.labels)?;
+    if let Some(i) = b.actions.iter().position(|a| a.abs() > 1.0) {
+        return Err(bad(format!("actions[{i}] is {}; actions lie in [-1, 1]", b.actions[i])));
+    }
+    let steps = rows / num_envs;
+    let labelled = !b.labels.is_empty();
+    Ok((0..steps)
+        .map(|k| {
+            let (r0, r1) = (k * num_envs, (k + 1) * num_envs);
+            TransitionBlock {
+                worker_id: worker,
+                policy_version: b.policy_version,
+                episode_ids: b.episode_ids[r0..r1].to_vec(),
+                obs: b.obs[r0 * obs_dim..r1 * obs_dim].to_vec(),
+                actions: b.actions[r0 * SECTIONS..r1 * SECTIONS].to_vec(),
+                rewards: b.rewards[r0..r1].to_vec(),
+                next_obs: b.next_obs[r0 * obs_dim..r1 * obs_dim].to_vec(),
+                terminal: b.terminal[r0..r1].to_vec(),
+                truncated: b.truncated[r0..r1].to_vec(),
+                labels: if labelled { b.labels[r0 * SECTIONS..r1 * SECTIONS].to_vec() } else { Vec::new() },
+            }
+        })
+        .collect())
+}
+
+/// Checks `Act`'s observation batch.
+pub fn observations(o: &pb::Observations, obs_dim: usize) -> Result<usize, Status> {
+    let rows = o.rows as usize;
+    if rows == 0 || rows > MAX_ACT_ROWS {
+        return Err(bad(format!("rows must lie in 1..={MAX_ACT_ROWS}, got {rows}")));
+    }
+    if o.values.len() != rows * obs_dim {
+        return Err(bad(format!("values has {} entries; {rows} rows of obs_dim {obs_dim} need {}", o.values.len(), rows * obs_dim)));
+    }
+    finite("values", &o.values)?;
+    Ok(rows)
+}
+
+/// Turns a task into the episode it describes, checking it against the robot and scenario.
+pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episode, Status> {
+    if t.curvatures.len() != SECTIONS {
+        return Err(bad(format!("curvatures must have {SECTIONS} entries, got {}", t.curvatures.len())));
+    }
+    let (lo, hi) = (env.robot.k_min, env.robot.k_max);
+    for (i, k) in t.curvatures.iter().enumerate() {
+        if !k.is_finite() || *k < lo || *k > hi {
+            return Err(bad(format!("curvatures[{i}] is {k}; curvatures lie in [{lo}, {hi}] 1/m")));
+        }
+    }
+    if !(t.goal_x.is_finite() && t.goal_y.is_finite()) {
+        return Err(bad(format!("goal ({}, {}) must be finite", t.goal_x, t.goal_y)));
+    }
+    let n = scenario.obstacle_count();
+    if t.obstacles.len() != n {
+        return Err(bad(format!("scenario {:?} has {n} obstacles; the task gives {}", scenario.name, t.obstacles.len())));
+    }
+    if let Some(i) = t.obstacles.iter().position(|o| !(o.x.is_finite() && o.y.is_finite())) {
+        return Err(bad(format!("obstacles[{i}] must be finite")));
+    }
+    let q0 = [t.curvatures[0], t.curvatures[1], t.curvatures[2]];
+    Ok(Episode {
+        seed: 0,
+        q0,
+        start: forward(&q0, &env.robot.section_lengths).point(),
+        goal_q: q0,
+        goal: [t.goal_x, t.goal_y],
+        obstacles: t.obstacles.iter().map(|o| [o.x, o.y]).collect(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn batch(rows: usize, obs_dim: usize) -> pb::TransitionBatch {
+        pb::TransitionBatch {
+            policy_version: 3,
+            episode_ids: vec![0; rows],
+            obs: vec![0.1; rows * obs_dim],
+            actions: vec![0.5; rows * 3],
+            rewards: vec![-1.0; rows],
+            next_obs: vec![0.2; rows * obs_dim],
+            terminal: vec![false; rows],
+            truncated: vec![false; rows],
+            labels: vec![],
+            demonstration: false,
+        }
+    }
+
+    #[test]
+    fn a_well_formed_batch_splits_into_steps() {
+        let blocks = transitions(batch(8, 5), 7, 4, 5).unwrap();
+        assert_eq!(blocks.len(), 2);
+        assert!(blocks.iter().all(|b| b.len() == 4 && b.obs.len() == 20 && b.worker_id == 7 && b.policy_version == 3));
+    }
+
+    #[test]
+    fn bad_batches_are_refused_with_the_field_named() {
+        type Breaker = Box<dyn Fn(&mut pb::TransitionBatch)>;
+        let cases: Vec<(Breaker, &str)> = vec![
+            (Box::new(|b| b.obs.pop().map(|_| ()).unwrap()), "obs has"),
+            (Box::new(|b| b.next_obs[3] = f32::NAN), "next_obs[3] is NaN"),
+            (Box::new(|b| b.rewards[0] = f32::INFINITY), "rewards[0] is inf"),
+            (Box::new(|b| b.actions[1] = 1.5), "actions[1] is 1.5"),
+            (Box::new(|b| b.labels = vec![0.0; 5]), "labels has 5"),
+            (Box::new(|b| b.terminal.push(true)), "terminal has 9"),
+        ];
+        for (break_it, want) in cases {
+            let mut b = batch(8, 5);
+            break_it(&mut b);
+            let err = transitions(b, 0, 4, 5).unwrap_err();
+            assert_eq!(err.code(), tonic::Code::InvalidArgument);
+            assert!(err.message().contains(want), "{:?} lacks {want:?}", err.message());
+        }
+        let err = transitions(batch(6, 5), 0, 4, 5).unwrap_err();
+        assert!(err.message().contains("multiple of num_envs = 4"), "{}", err.message());
+    }
+
+    #[test]
+    fn tasks_are_checked_against_robot_and_scenario() {
+        let env = EnvConfig::default();
+        let easy = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
+        let ok = pb::Task { curvatures: vec![1.0, 2.0, 3.0], goal_x: 0.1, goal_y: 0.2, obstacles: vec![pb::Obstacle { x: 0.1, y: 0.1 }] };
+        assert_eq!(task(&ok, &env, &easy).unwrap().obstacles.len(), 1);
+        let mut far = ok.clone();
+        far.curvatures[1] = 40.0;
+        assert!(task(&far, &env, &easy).unwrap_err().message().contains("curvatures[1] is 40"));
+        let mut two = ok.clone();
+        two.obstacles.push(pb::Obstacle { x: 0.0, y: 0.0 });
+        assert!(task(&two, &env, &easy).unwrap_err().message().contains("has 1 obstacles"));
+        let mut nan = ok;
+        nan.goal_x = f64::NAN;
+        assert!(task(&nan, &env, &easy).unwrap_err().message().contains("finite"));
+        let o = pb::Observations { rows: 2, values: vec![0.0; 9] };
+        assert!(observations(&o, 5).unwrap_err().message().contains("need 10"));
+    }
+}

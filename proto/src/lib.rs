@@ -1,0 +1,12 @@
+//! The wire contract between the learner, the rollout workers and policy clients: the code
+//! generated from `continuum_rl/v1/learner.proto`. It knows nothing of training; the learner and
+//! worker crates convert between these messages and their own types at the edge.
+
+/// Package `continuum_rl.v1`.
+#[allow(missing_docs, clippy::all)]
+pub mod v1 {
+    tonic::include_proto!("continuum_rl.v1");
+
+    /// The encoded file descriptor set, for gRPC server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("continuum_rl_v1_descriptor");
+}
