@@ -31,6 +31,15 @@ fn worker(addr: &str, id: u64) -> Proc {
     Proc(child)
 }
 
+fn http_get(addr: &str, path: &str) -> String {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(addr).expect("metrics port answers");
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
 async fn status(c: &mut LearnerClient<tonic::transport::Channel>) -> pb::StatusResponse {
     c.status(pb::StatusRequest {}).await.expect("status answers").into_inner()
 }
@@ -68,9 +77,11 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
     let addr = format!("http://{listen}");
+    let metrics = format!("127.0.0.1:{}", free_port());
     let _learner = Proc(
         Command::new(binary("crl"))
             .args(["learner", "--config", cfg.to_str().unwrap(), "--listen", &listen, "--runs-dir", dir.to_str().unwrap()])
+            .args(["--metrics-listen", &metrics])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
@@ -139,8 +150,58 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let after = wait_for(&mut client, "training to go on with one worker", |s| s.updates >= before.updates + 100).await;
     assert_eq!(after.workers[0].worker_id, 2);
 
+    // Prometheus metrics over HTTP carry the same counters.
+    let page = http_get(&metrics, "/metrics");
+    assert!(page.starts_with("HTTP/1.1 200"), "{page}");
+    let updates: f64 = page
+        .lines()
+        .find_map(|l| l.strip_prefix("crl_updates_total "))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("no crl_updates_total in {page}"));
+    assert!(updates >= after.updates as f64, "{updates} < {}", after.updates);
+    assert!(page.contains("crl_worker_env_steps_per_second{worker=\"2\"}"), "{page}");
+
     // A restarted worker reconnects under its id.
     let _w1 = worker(&addr, 1);
     wait_for(&mut client, "worker 1 to reconnect", |s| s.workers.iter().any(|w| w.worker_id == 1 && w.transitions > 0)).await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The Python example (`examples/query_learner.py`, grpcio with code generated from proto/)
+/// against a real learner process. CI installs grpcio; elsewhere the check is skipped, loudly.
+#[test]
+fn the_python_grpc_example_queries_a_real_learner() {
+    let have = Command::new("python3").args(["-c", "import grpc, grpc_tools"]).status().map(|s| s.success()).unwrap_or(false);
+    if !have {
+        eprintln!("SKIPPED: python3 with grpcio and grpcio-tools not found (CI installs them)");
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("crl-py-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let _learner = Proc(
+        Command::new(binary("crl"))
+            .args(["learner", "--scenario", "medium", "--listen", &listen, "--runs-dir", dir.to_str().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("learner starts"),
+    );
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/query_learner.py");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let out = loop {
+        let out = Command::new("python3").arg(&script).arg(&listen).output().expect("python runs");
+        if out.status.success() || Instant::now() > deadline {
+            break out;
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    };
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the example failed: {stderr}");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert_eq!(report["scenario"], "medium");
+    assert_eq!(report["wrong_size_act"], "INVALID_ARGUMENT");
+    assert_eq!(report["action"].as_array().unwrap().len(), 3);
+    assert_eq!(report["task_action"].as_array().map(|a| a.len()), Some(3), "{report}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,10 +5,11 @@
 //! - `state`: what handlers and the learner thread share (policy, limiter, counters, inbox);
 //! - `learner_thread`: the core fed from worker streams, on its own OS thread;
 //! - `rate_limiter`: samples-per-insert flow control (credits);
-//! - `validate`: request checks; `grpc`: the handlers.
+//! - `validate`: request checks; `grpc`: the handlers; `metrics`: Prometheus text over HTTP.
 
 pub mod grpc;
 pub mod learner_thread;
+pub mod metrics;
 pub mod rate_limiter;
 pub mod state;
 pub mod validate;
@@ -91,6 +92,7 @@ pub fn train(
     cfg: TrainConfig,
     scenario: Scenario,
     listen: SocketAddr,
+    metrics_listen: Option<SocketAddr>,
     mut obs: Box<dyn TrainObserver + Send>,
     exit_when_done: bool,
 ) -> Result<Arc<Shared>> {
@@ -116,6 +118,14 @@ pub fn train(
             let _ = tokio::signal::ctrl_c().await;
         }
     };
+    if let Some(addr) = metrics_listen {
+        let m = shared.clone();
+        rt.spawn(async move {
+            if let Err(e) = metrics::serve(m, addr).await {
+                tracing::error!(%addr, error = %e, "metrics server stopped");
+            }
+        });
+    }
     rt.block_on(serve(shared.clone(), listen, stop))?;
     if learner.is_finished() {
         learner.join().map_err(|_| anyhow::anyhow!("the learner thread panicked"))??;

@@ -24,6 +24,9 @@ pub struct LearnerArgs {
     /// Stop serving once training has finished (default: keep serving the final policy).
     #[arg(long)]
     exit_when_done: bool,
+    /// Also serve Prometheus metrics over HTTP on this address (e.g. 0.0.0.0:9464).
+    #[arg(long)]
+    metrics_listen: Option<SocketAddr>,
 }
 
 fn init_tracing() {
@@ -50,7 +53,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         run_path.display(),
         a.listen
     );
-    let shared = crl_learner::service::train(cfg, scenario, a.listen, Box::new(run), a.exit_when_done)?;
+    let shared = crl_learner::service::train(cfg, scenario, a.listen, a.metrics_listen, Box::new(run), a.exit_when_done)?;
     let p = shared.current();
     std::fs::write(run_path.join("policy.safetensors"), p.bytes.as_slice())?;
     eprintln!("crl: final policy version {} in {}", p.version, run_path.join("policy.safetensors").display());
