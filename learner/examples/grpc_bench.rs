@@ -1,0 +1,112 @@
+//! Learner ingest capacity, Act latency and weight broadcast over real gRPC on loopback.
+//!
+//! Run: `cargo run --release -p crl-learner --example grpc_bench`
+//!
+//! Starts a learner in this process (paper networks, `easy`, replay ratio 0 so it only
+//! ingests), then for 1, 2, 4 and 8 synthetic producers (worker sessions streaming valid
+//! 64-row batches as fast as credits allow) prints transitions/s received over 3 s, and the
+//! latency of 2,000 sequential batch-1 `Act` calls (p50, p99) and their rate.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use crl_learner::config::TrainConfig;
+use crl_learner::trainer::TrainObserver;
+use crl_proto::v1 as pb;
+use pb::learner_client::LearnerClient;
+use pb::learner_message::Kind as Down;
+use pb::worker_message::Kind as Up;
+use tokio_stream::StreamExt;
+
+struct Quiet;
+impl TrainObserver for Quiet {}
+
+async fn producer(addr: String, id: u64, stop: Instant) {
+    let mut c = LearnerClient::connect(addr).await.unwrap().max_decoding_message_size(64 << 20);
+    let (tx, rx) = tokio::sync::mpsc::channel(16);
+    tx.send(pb::WorkerMessage { kind: Some(Up::Hello(pb::Hello { worker_id: id, scenario: String::new(), num_envs: 8 })) }).await.unwrap();
+    let mut down = c.worker_session(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    let Some(Ok(pb::LearnerMessage { kind: Some(Down::Welcome(w)) })) = down.next().await else { panic!("no welcome") };
+    let (rows, d) = (w.rows_per_message as usize, w.obs_dim as usize);
+    let batch = pb::TransitionBatch {
+        policy_version: 0,
+        episode_ids: vec![0; rows],
+        obs: vec![0.1; rows * d],
+        actions: vec![0.2; rows * 3],
+        rewards: vec![-1.0; rows],
+        next_obs: vec![0.1; rows * d],
+        terminal: vec![false; rows],
+        truncated: vec![false; rows],
+        labels: vec![],
+        demonstration: false,
+    };
+    let mut credits = 0u64;
+    while Instant::now() < stop {
+        while credits < rows as u64 {
+            match down.next().await {
+                Some(Ok(pb::LearnerMessage { kind: Some(Down::Credits(k)) })) => credits += k.rows,
+                Some(Ok(_)) => {}
+                _ => return,
+            }
+        }
+        credits -= rows as u64;
+        if tx.send(pb::WorkerMessage { kind: Some(Up::Transitions(batch.clone())) }).await.is_err() {
+            return;
+        }
+    }
+}
+
+fn main() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let listen: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    let addr = format!("http://{listen}");
+    let mut cfg = TrainConfig::default();
+    cfg.schedule.updates_per_env_step = 0.0;
+    cfg.schedule.total_env_steps = u64::MAX / 2;
+    cfg.schedule.eval_every_env_steps = 0;
+    cfg.schedule.replay_capacity = 200_000;
+    let scenario = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
+    std::thread::spawn(move || crl_learner::service::train(cfg, scenario, listen, None, Box::new(Quiet), false));
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut client = loop {
+            match LearnerClient::connect(addr.clone()).await {
+                Ok(c) => break c,
+                Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+            }
+        };
+        let mut next_id = 1;
+        for n in [1u64, 2, 4, 8] {
+            let before = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
+            let t0 = Instant::now();
+            let stop = t0 + Duration::from_secs(3);
+            let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop))).collect();
+            next_id += n;
+            for t in tasks {
+                let _ = t.await;
+            }
+            let after = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
+            let rate = (after - before) as f64 / t0.elapsed().as_secs_f64();
+            println!("ingest, {n} producer(s) x 8 envs, 64-row batches  {:>10.0} transitions/s", rate);
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+        let obs_dim = client.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
+        let req =
+            pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })) };
+        let mut lat = Vec::new();
+        let t0 = Instant::now();
+        for _ in 0..2000 {
+            let t = Instant::now();
+            client.act(req.clone()).await.unwrap();
+            lat.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+        let total = t0.elapsed().as_secs_f64();
+        lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        println!(
+            "Act, batch 1, sequential: p50 {:.0} us, p99 {:.0} us, {:.0} calls/s",
+            lat[lat.len() / 2],
+            lat[lat.len() * 99 / 100],
+            2000.0 / total
+        );
+    });
+}
