@@ -27,7 +27,7 @@ use crl_shared::Scenario;
 use crate::config::TrainConfig;
 use crate::ddpg::{network_specs, Ddpg};
 use crate::optim::AdamState;
-use crate::trainer::{Progress, Trainer};
+use crate::trainer::{Progress, Trainer, WORKER_ID};
 
 /// Format tag of a checkpoint.
 pub const CHECKPOINT_FORMAT: &str = "continuum-rl.checkpoint.v1";
@@ -79,7 +79,7 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     meta.insert("actor_opt_t".into(), aopt.t.to_string());
     meta.insert("critic_opt_t".into(), copt.t.to_string());
     meta.insert("replay_inserts".into(), inserts.to_string());
-    meta.insert("nstep_pending".into(), t.core.nstep.get(&0).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
+    meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
     meta.insert("cloned".into(), t.core.cloned.to_string());
     meta.insert("demo_inserts".into(), demo_inserts.to_string());
     meta.insert("actor_frozen_until".into(), t.core.agent.actor_frozen_until.to_string());
@@ -133,7 +133,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let rng: RngState = serde_json::from_str(get("sample_rng")?).context("checkpoint `sample_rng`")?;
     trainer.core.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
-    trainer.core.nstep_for(0, cfg.worker.num_envs).restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.core.nstep_for(WORKER_ID, cfg.worker.num_envs).restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.core.cloned = get("cloned")?.parse().context("checkpoint `cloned`")?;
     if let Some(d) = trainer.core.demos.as_mut() {
         let n = parse_u64("demo_inserts")?;

@@ -16,6 +16,12 @@ use crate::ddpg::{Ddpg, UpdateStats};
 use crate::nstep::{NStep, Step};
 use crate::replay::{Batch, ReplayBuffer, Transition};
 
+/// `source`'s n-step queues in `all`, made for `instances` environments on first use (a free
+/// function so `ingest` can hold them beside the buffers it fills).
+fn queues_of<'a>(all: &'a mut BTreeMap<u64, NStep>, cfg: &TrainConfig, source: u64, instances: usize) -> &'a mut NStep {
+    all.entry(source).or_insert_with(|| NStep::new(cfg.ddpg.n_step, cfg.ddpg.gamma, instances))
+}
+
 /// Replay, labels, n-step queues and the agent.
 pub struct LearnerCore {
     pub(crate) cfg: TrainConfig,
@@ -65,8 +71,7 @@ impl LearnerCore {
 
     /// The n-step queues of `source`, made for `instances` environments on first use.
     pub fn nstep_for(&mut self, source: u64, instances: usize) -> &mut NStep {
-        let (n, gamma) = (self.cfg.ddpg.n_step, self.cfg.ddpg.gamma);
-        self.nstep.entry(source).or_insert_with(|| NStep::new(n, gamma, instances))
+        queues_of(&mut self.nstep, &self.cfg, source, instances)
     }
 
     /// Forgets what a source left half-done (a worker that went away): its held-back steps.
@@ -80,8 +85,7 @@ impl LearnerCore {
         let (d, n) = (self.replay.obs_dim(), b.len());
         let labelled = self.cfg.worker.label_actions && b.labels.len() == n * SECTIONS;
         let before = self.replay.inserts();
-        let (n_step, gamma) = (self.cfg.ddpg.n_step, self.cfg.ddpg.gamma);
-        let nstep = self.nstep.entry(source).or_insert_with(|| NStep::new(n_step, gamma, n));
+        let nstep = queues_of(&mut self.nstep, &self.cfg, source, n);
         for i in 0..n {
             if let (true, Some(labels)) = (labelled, self.demos.as_mut()) {
                 let o = &b.obs[i * d..(i + 1) * d];

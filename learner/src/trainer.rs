@@ -4,7 +4,6 @@
 
 use std::time::Instant;
 
-use crate::ddpg::UpdateStats;
 use anyhow::{Context, Result};
 use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
 use crl_shared::evaluation::{evaluate, Summary};
@@ -14,6 +13,7 @@ use crl_shared::{Scenario, Status};
 
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
+use crate::ddpg::UpdateStats;
 
 /// Something that watches training: the run directory, a progress bar, a test.
 pub trait TrainObserver {
@@ -71,7 +71,7 @@ pub struct Trainer {
 const LOG_EVERY: u64 = 100;
 
 /// The local worker's id (its n-step queues are the ones a checkpoint saves).
-const WORKER_ID: u64 = 0;
+pub(crate) const WORKER_ID: u64 = 0;
 
 impl Trainer {
     /// A fresh run.

@@ -38,6 +38,14 @@ fn policy_message(p: &super::state::Published) -> pb::LearnerMessage {
     pb::LearnerMessage { kind: Some(Down::Policy(pb::PolicyWeights { version: p.version, safetensors: p.bytes.as_ref().clone() })) }
 }
 
+/// An environment standing at the start of the episode `t` describes (validated first).
+fn task_env(s: &Shared, t: &pb::Task) -> Result<Env, Status> {
+    let episode = validate::task(t, &s.env, &s.scenario)?;
+    let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
+    env.reset_to(episode);
+    Ok(env)
+}
+
 fn parse_status(s: &str) -> EpStatus {
     match s {
         "success" => EpStatus::Success,
@@ -180,12 +188,7 @@ impl pb::learner_server::Learner for LearnerService {
                 let rows = validate::observations(&o, s.obs_dim)?;
                 (o.values, rows)
             }
-            Some(pb::act_request::Input::Task(t)) => {
-                let episode = validate::task(&t, &s.env, &s.scenario)?;
-                let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
-                env.reset_to(episode);
-                (env.observation(), 1)
-            }
+            Some(pb::act_request::Input::Task(t)) => (task_env(s, &t)?.observation(), 1),
             None => return Err(Status::invalid_argument("give either observations or a task")),
         };
         let p = s.current();
@@ -228,9 +231,7 @@ impl pb::learner_server::Learner for LearnerService {
         let s = &self.shared;
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
-        let episode = validate::task(&task, &s.env, &s.scenario)?;
-        let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
-        env.reset_to(episode);
+        let mut env = task_env(s, &task)?;
         let cap = if r.max_steps == 0 { s.env.max_steps } else { r.max_steps.min(s.env.max_steps) };
         let p = s.current();
         let mut steps = Vec::new();
@@ -256,16 +257,13 @@ impl pb::learner_server::Learner for LearnerService {
             .lock()
             .unwrap()
             .iter()
-            .map(|(id, w)| {
-                let secs = w.since.map_or(0.0, |t| t.elapsed().as_secs_f64());
-                pb::WorkerStatus {
-                    worker_id: *id,
-                    num_envs: w.num_envs,
-                    transitions: w.transitions,
-                    episodes: w.episodes,
-                    env_steps_per_s: if secs > 0.0 { w.transitions as f64 / secs } else { 0.0 },
-                    acting_version: w.acting_version,
-                }
+            .map(|(id, w)| pb::WorkerStatus {
+                worker_id: *id,
+                num_envs: w.num_envs,
+                transitions: w.transitions,
+                episodes: w.episodes,
+                env_steps_per_s: w.env_steps_per_s(),
+                acting_version: w.acting_version,
             })
             .collect();
         let last_evaluation = c.last_evaluation.as_ref().map(|(steps, e)| pb::Evaluation {

@@ -43,9 +43,12 @@ pub fn run(
             };
             handle(&mut core, &shared, &mut p, &mut saw_policy_rows, msg, obs);
         }
-        if core.ready() && saw_policy_rows && !shared.limiter.lock().unwrap().is_warm() {
-            shared.limiter.lock().unwrap().set_warm();
-            shared.room.notify_waiters();
+        if core.ready() && saw_policy_rows {
+            let mut limiter = shared.limiter.lock().unwrap();
+            if !limiter.is_warm() {
+                limiter.set_warm();
+                shared.room.notify_waiters();
+            }
         }
         let may = shared.limiter.lock().unwrap().may_update();
         if may {

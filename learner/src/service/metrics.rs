@@ -35,9 +35,7 @@ pub fn render(s: &Shared) -> String {
     let _ = writeln!(out, "# HELP crl_worker_env_steps_per_second Env steps per second of one worker.");
     let _ = writeln!(out, "# TYPE crl_worker_env_steps_per_second gauge");
     for (id, w) in workers.iter() {
-        let secs = w.since.map_or(0.0, |t| t.elapsed().as_secs_f64());
-        let rate = if secs > 0.0 { w.transitions as f64 / secs } else { 0.0 };
-        let _ = writeln!(out, "crl_worker_env_steps_per_second{{worker=\"{id}\"}} {rate}");
+        let _ = writeln!(out, "crl_worker_env_steps_per_second{{worker=\"{id}\"}} {}", w.env_steps_per_s());
     }
     out
 }

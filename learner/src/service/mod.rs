@@ -29,7 +29,7 @@ use crate::config::TrainConfig;
 use crate::core::LearnerCore;
 use crate::trainer::TrainObserver;
 use rate_limiter::RateLimiter;
-use state::{Counters, Published, Shared};
+use state::{Counters, Inbound, Published, Shared};
 
 /// Largest message the learner accepts (bytes): a worker batch of 64 instances x 16 steps with
 /// the richest observation is well under 1 MiB.
@@ -60,8 +60,6 @@ fn shared_state(cfg: &TrainConfig, scenario: Scenario, first: Published, inbox: 
         done: watch::channel(false).0,
     })
 }
-
-use state::Inbound;
 
 /// Serves the Learner service, health and reflection on `listen` until `stop` resolves.
 async fn serve(shared: Arc<Shared>, listen: SocketAddr, stop: impl std::future::Future<Output = ()> + Send) -> Result<()> {

@@ -57,6 +57,18 @@ pub struct WorkerInfo {
     pub acting_version: u64,
 }
 
+impl WorkerInfo {
+    /// Transitions per second since the session started.
+    pub fn env_steps_per_s(&self) -> f64 {
+        let secs = self.since.map_or(0.0, |t| t.elapsed().as_secs_f64());
+        if secs > 0.0 {
+            self.transitions as f64 / secs
+        } else {
+            0.0
+        }
+    }
+}
+
 /// Counters for `Status`.
 #[derive(Debug, Clone, Default)]
 pub struct Counters {

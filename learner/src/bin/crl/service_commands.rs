@@ -4,15 +4,13 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::Duration;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
-use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_proto::v1 as pb;
 
-use crate::sim_commands::EnvSource;
-use crate::train_commands::{load_actor, load_config, TrainArgs};
+use crate::train_commands::{load_actor, start_run, FreshRun, TrainArgs};
 
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -39,13 +37,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     if a.run.resume.is_some() || a.run.export.is_some() {
         bail!("`crl learner` does not take --resume or --export; the final actor is written to the run directory as policy.safetensors");
     }
-    let cfg = load_config(&a.run)?;
-    let reg = EnvSource { env_config: None, scenarios: a.run.scenarios.clone() }.load()?.1;
-    let scenario = reg.get(&cfg.scenario)?.clone();
-    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let run_path = a.run.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.run.name, cfg.seed, utc_stamp(now)));
-    let run = RunDir::open(&run_path, false)?;
-    std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
+    let FreshRun { cfg, scenario, path: run_path, run } = start_run(&a.run)?;
     eprintln!(
         "crl: learner training {} up to {} env steps in {}, listening on {}",
         cfg.scenario,

@@ -22,7 +22,7 @@ use crate::sim_commands::EnvSource;
 pub struct TrainArgs {
     /// Scenario (overrides the config file's `scenario`).
     #[arg(long)]
-    pub(crate) scenario: Option<String>,
+    scenario: Option<String>,
     /// Training configuration (TOML; any subset of `TrainConfig`).
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
@@ -37,13 +37,13 @@ pub struct TrainArgs {
     time_budget: Option<f64>,
     /// Experiment name, part of the run directory's name.
     #[arg(long, default_value = "ddpg")]
-    pub(crate) name: String,
+    name: String,
     /// Where run directories go.
     #[arg(long, default_value = "runs")]
-    pub(crate) runs_dir: PathBuf,
+    runs_dir: PathBuf,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    pub(crate) scenarios: Option<PathBuf>,
+    scenarios: Option<PathBuf>,
     /// Also copy the trained actor to this path.
     #[arg(long, value_name = "FILE")]
     pub(crate) export: Option<PathBuf>,
@@ -125,7 +125,7 @@ impl TrainObserver for Observers<'_> {
     }
 }
 
-pub(crate) fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
+fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
     let mut cfg = match &a.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
@@ -149,6 +149,28 @@ pub(crate) fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
     Ok(cfg)
 }
 
+/// A new run: its resolved configuration, scenario, and run directory (named
+/// `<scenario>-<name>-s<seed>-<UTC time>`, holding `config.toml`).
+pub(crate) struct FreshRun {
+    pub(crate) cfg: TrainConfig,
+    pub(crate) scenario: crl_shared::Scenario,
+    pub(crate) path: PathBuf,
+    pub(crate) run: RunDir,
+}
+
+/// Resolves `a` into a configuration and scenario and opens the new run's directory; `crl train`
+/// and `crl learner` start runs the same way.
+pub(crate) fn start_run(a: &TrainArgs) -> Result<FreshRun> {
+    let cfg = load_config(a)?;
+    let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
+    let scenario = reg.get(&cfg.scenario)?.clone();
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
+    let run = RunDir::open(&path, false)?;
+    std::fs::write(path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
+    Ok(FreshRun { cfg, scenario, path, run })
+}
+
 pub fn train(a: TrainArgs) -> Result<()> {
     let (mut trainer, run_path, mut run) = match &a.resume {
         Some(dir) => {
@@ -164,14 +186,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
             (trainer, dir.clone(), run)
         }
         None => {
-            let cfg = load_config(&a)?;
-            let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
-            let scenario = reg.get(&cfg.scenario)?.clone();
-            let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-            let run_path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
-            let run = RunDir::open(&run_path, false)?;
-            std::fs::write(run_path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
-            (Trainer::new(cfg, scenario)?, run_path, run)
+            let fresh = start_run(&a)?;
+            (Trainer::new(fresh.cfg, fresh.scenario)?, fresh.path, fresh.run)
         }
     };
     let cfg = trainer.cfg.clone();
@@ -264,7 +280,7 @@ pub struct FiguresArgs {
     seed: u64,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    pub(crate) scenarios: Option<PathBuf>,
+    scenarios: Option<PathBuf>,
 }
 
 /// `crl figures`: the paper's Figures 4-7 for a finished run.
@@ -285,7 +301,7 @@ pub struct EvalArgs {
     policy: PathBuf,
     /// Scenario; defaults to the one the actor was trained on.
     #[arg(long)]
-    pub(crate) scenario: Option<String>,
+    scenario: Option<String>,
     /// Evaluation episodes.
     #[arg(long, default_value_t = 100)]
     episodes: u64,
@@ -297,7 +313,7 @@ pub struct EvalArgs {
     json: bool,
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
-    pub(crate) scenarios: Option<PathBuf>,
+    scenarios: Option<PathBuf>,
 }
 
 /// Loads an exported actor file with a message that names it.
