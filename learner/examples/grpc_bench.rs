@@ -66,7 +66,9 @@ fn main() {
     cfg.schedule.eval_every_env_steps = 0;
     cfg.schedule.replay_capacity = 200_000;
     let scenario = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
-    std::thread::spawn(move || crl_learner::service::train(cfg, scenario, listen, None, Box::new(Quiet), false));
+    let opts = crl_learner::service::ServeOptions { listen, metrics_listen: None, exit_when_done: false, checkpoint: None };
+    let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
+    std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
         let mut client = loop {

@@ -25,6 +25,7 @@ use crl_shared::seeds::RngState;
 use crl_shared::Scenario;
 
 use crate::config::TrainConfig;
+use crate::core::LearnerCore;
 use crate::ddpg::{network_specs, Ddpg};
 use crate::optim::AdamState;
 use crate::trainer::{Progress, Trainer, WORKER_ID};
@@ -45,9 +46,16 @@ fn adam_tensors(prefix: &str, net: &Mlp, st: &AdamState) -> Vec<NamedTensor> {
     out
 }
 
-/// Serialises the trainer's whole state.
-pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
-    let a = &t.core.agent;
+/// The part of a checkpoint every learner has: networks, targets, Adam moments, replay, labels,
+/// sampling RNG, counters. `format` tells a local run's file from a gRPC learner's.
+fn core_parts(
+    format: &str,
+    cfg: &TrainConfig,
+    scenario: &Scenario,
+    core: &LearnerCore,
+    progress: &Progress,
+) -> Result<(Vec<NamedTensor>, HashMap<String, String>)> {
+    let a = &core.agent;
     let (at, ct) = a.targets();
     let (aopt, copt) = a.optimiser_states();
     let mut tensors = Vec::new();
@@ -55,12 +63,11 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     tensors.extend(net_tensors("critic", a.critic())?);
     tensors.extend(net_tensors("actor_target", at)?);
     tensors.extend(net_tensors("critic_target", ct)?);
-    tensors.extend(net_tensors("worker_actor", t.worker.actor())?);
     tensors.extend(adam_tensors("actor_opt", a.actor(), &aopt));
     tensors.extend(adam_tensors("critic_opt", a.critic(), &copt));
-    let (replay, inserts) = t.core.replay.snapshot();
+    let (replay, inserts) = core.replay.snapshot();
     tensors.extend(replay);
-    let demo_inserts = match &t.core.demos {
+    let demo_inserts = match &core.demos {
         Some(d) => {
             let (demo, n) = d.snapshot();
             tensors.extend(demo.into_iter().map(|(name, s, v)| (name.replacen("replay.", "demos.", 1), s, v)));
@@ -69,91 +76,181 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
         None => 0,
     };
     let mut meta = HashMap::new();
-    meta.insert("format".to_string(), CHECKPOINT_FORMAT.to_string());
-    meta.insert("config".into(), serde_json::to_string(&t.cfg)?);
-    meta.insert("scenario".into(), serde_json::to_string(t.scenario())?);
-    meta.insert("progress".into(), serde_json::to_string(&t.progress)?);
-    meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&t.core.sample_rng))?);
-    meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
-    meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
+    meta.insert("format".to_string(), format.to_string());
+    meta.insert("config".into(), serde_json::to_string(cfg)?);
+    meta.insert("scenario".into(), serde_json::to_string(scenario)?);
+    meta.insert("progress".into(), serde_json::to_string(progress)?);
+    meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&core.sample_rng))?);
     meta.insert("actor_opt_t".into(), aopt.t.to_string());
     meta.insert("critic_opt_t".into(), copt.t.to_string());
     meta.insert("replay_inserts".into(), inserts.to_string());
-    meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
-    meta.insert("cloned".into(), t.core.cloned.to_string());
+    meta.insert("samples".into(), core.samples.to_string());
+    meta.insert("cloned".into(), core.cloned.to_string());
     meta.insert("demo_inserts".into(), demo_inserts.to_string());
-    meta.insert("actor_frozen_until".into(), t.core.agent.actor_frozen_until.to_string());
+    meta.insert("actor_frozen_until".into(), core.agent.actor_frozen_until.to_string());
+    Ok((tensors, meta))
+}
+
+/// A decoded checkpoint file: its tensors by name and its metadata.
+struct Parts {
+    tensors: Vec<NamedTensor>,
+    meta: HashMap<String, String>,
+}
+
+impl Parts {
+    fn decode(bytes: &[u8], format: &str) -> Result<Self> {
+        let (tensors, meta) = from_safetensors(bytes).map_err(|e| anyhow!(e))?;
+        let parts = Self { tensors, meta };
+        let found = parts.get("format")?;
+        if found != format {
+            return Err(anyhow!("checkpoint format is {found:?}, expected {format:?}"));
+        }
+        Ok(parts)
+    }
+
+    fn get(&self, k: &str) -> Result<&str> {
+        self.meta.get(k).map(String::as_str).ok_or_else(|| anyhow!("checkpoint metadata `{k}` is missing"))
+    }
+
+    fn u64(&self, k: &str) -> Result<u64> {
+        self.get(k)?.parse().with_context(|| format!("checkpoint `{k}`"))
+    }
+
+    fn json<T: serde::de::DeserializeOwned>(&self, k: &str) -> Result<T> {
+        serde_json::from_str(self.get(k)?).with_context(|| format!("checkpoint `{k}`"))
+    }
+
+    fn lookup(&self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+        self.tensors.iter().find(|t| t.0 == name).map(|t| (t.1.clone(), t.2.clone()))
+    }
+
+    fn net(&self, prefix: &str, spec: &crl_shared::network::MlpSpec) -> Result<Mlp> {
+        Mlp::from_tensors(spec.clone(), &format!("{prefix}."), |n| {
+            self.lookup(n).and_then(|(s, v)| Tensor::from_vec(v, s.as_slice(), &Device::Cpu).ok())
+        })
+        .map_err(|e| anyhow!("checkpoint: {e}"))
+    }
+
+    fn adam(&self, prefix: &str, net: &Mlp) -> Result<AdamState> {
+        let mut st = AdamState { m: vec![], v: vec![], t: self.u64(&format!("{prefix}_t"))? };
+        for (name, _) in net.named_vars() {
+            for (which, dst) in [("m", &mut st.m), ("v", &mut st.v)] {
+                let key = format!("{prefix}.{which}.{name}");
+                dst.push(self.lookup(&key).ok_or_else(|| anyhow!("checkpoint tensor `{key}` is missing"))?.1);
+            }
+        }
+        Ok(st)
+    }
+
+    /// Restores the common part into `core` (made fresh for the checkpoint's config); returns
+    /// the counters.
+    fn restore_core(&self, cfg: &TrainConfig, core: &mut LearnerCore) -> Result<Progress> {
+        let (actor_spec, critic_spec) = network_specs(&cfg.ddpg, core.replay.obs_dim(), core.replay.act_dim());
+        let actor = self.net("actor", &actor_spec)?;
+        let critic = self.net("critic", &critic_spec)?;
+        let targets = (self.net("actor_target", &actor_spec)?, self.net("critic_target", &critic_spec)?);
+        let aopt = self.adam("actor_opt", &actor)?;
+        let copt = self.adam("critic_opt", &critic)?;
+        let progress: Progress = self.json("progress")?;
+        let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
+        agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        agent.actor_frozen_until = self.u64("actor_frozen_until")?;
+        core.agent = agent;
+        core.replay.restore(self.u64("replay_inserts")?, |n| self.lookup(n)).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        let rng: RngState = self.json("sample_rng")?;
+        core.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
+        core.cloned = self.get("cloned")?.parse().context("checkpoint `cloned`")?;
+        // Older checkpoints did not record it; it only paces the rate limiter.
+        core.samples = self.meta.get("samples").and_then(|s| s.parse().ok()).unwrap_or(0);
+        if let Some(d) = core.demos.as_mut() {
+            let n = self.u64("demo_inserts")?;
+            d.restore(n, |name| self.lookup(&name.replacen("replay.", "demos.", 1)))
+                .map_err(|e| anyhow!("checkpoint demonstrations: {e}"))?;
+        }
+        Ok(progress)
+    }
+}
+
+/// Serialises the trainer's whole state.
+pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
+    let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, t.scenario(), &t.core, &t.progress)?;
+    tensors.extend(net_tensors("worker_actor", t.worker.actor())?);
+    meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
+    meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
+    meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
     to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
 }
 
 /// Rebuilds a trainer from checkpoint bytes, validating every part.
 pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
-    let (tensors, meta) = from_safetensors(bytes).map_err(|e| anyhow!(e))?;
-    let get = |k: &str| meta.get(k).ok_or_else(|| anyhow!("checkpoint metadata `{k}` is missing"));
-    if get("format")? != CHECKPOINT_FORMAT {
-        return Err(anyhow!("checkpoint format is {:?}, expected {CHECKPOINT_FORMAT:?}", get("format")?));
-    }
-    let cfg: TrainConfig = serde_json::from_str(get("config")?).context("checkpoint `config`")?;
-    let scenario: Scenario = serde_json::from_str(get("scenario")?).context("checkpoint `scenario`")?;
-    let by_name: HashMap<&str, &NamedTensor> = tensors.iter().map(|t| (t.0.as_str(), t)).collect();
-    let lookup = |name: &str| by_name.get(name).map(|t| (t.1.clone(), t.2.clone()));
+    let parts = Parts::decode(bytes, CHECKPOINT_FORMAT)?;
+    let cfg: TrainConfig = parts.json("config")?;
+    let scenario: Scenario = parts.json("scenario")?;
     let mut trainer = Trainer::new(cfg.clone(), scenario)?;
-    let (actor_spec, critic_spec) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
-    let net = |prefix: &str, spec: &crl_shared::network::MlpSpec| -> Result<Mlp> {
-        Mlp::from_tensors(spec.clone(), &format!("{prefix}."), |n| {
-            lookup(n).and_then(|(s, v)| Tensor::from_vec(v, s.as_slice(), &Device::Cpu).ok())
-        })
-        .map_err(|e| anyhow!("checkpoint: {e}"))
-    };
-    let actor = net("actor", &actor_spec)?;
-    let critic = net("critic", &critic_spec)?;
-    let targets = (net("actor_target", &actor_spec)?, net("critic_target", &critic_spec)?);
-    let worker_actor = net("worker_actor", &actor_spec)?;
-    let adam = |prefix: &str, net: &Mlp, t: u64| -> Result<AdamState> {
-        let mut st = AdamState { m: vec![], v: vec![], t };
-        for (name, _) in net.named_vars() {
-            for (which, dst) in [("m", &mut st.m), ("v", &mut st.v)] {
-                let key = format!("{prefix}.{which}.{name}");
-                dst.push(lookup(&key).ok_or_else(|| anyhow!("checkpoint tensor `{key}` is missing"))?.1);
-            }
-        }
-        Ok(st)
-    };
-    let parse_u64 = |k: &str| -> Result<u64> { get(k)?.parse().with_context(|| format!("checkpoint `{k}`")) };
-    let aopt = adam("actor_opt", &actor, parse_u64("actor_opt_t")?)?;
-    let copt = adam("critic_opt", &critic, parse_u64("critic_opt_t")?)?;
-    let progress: Progress = serde_json::from_str(get("progress")?).context("checkpoint `progress`")?;
-    let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
-    agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
-    agent.actor_frozen_until = parse_u64("actor_frozen_until")?;
-    trainer.core.agent = agent;
-    trainer.core.replay.restore(parse_u64("replay_inserts")?, lookup).map_err(|e| anyhow!("checkpoint: {e}"))?;
-    let ws: WorkerState = serde_json::from_str(get("worker_state")?).context("checkpoint `worker_state`")?;
+    trainer.progress = parts.restore_core(&cfg, &mut trainer.core)?;
+    let (actor_spec, _) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
+    let worker_actor = parts.net("worker_actor", &actor_spec)?;
+    let ws: WorkerState = parts.json("worker_state")?;
     trainer.worker.restore(ws, worker_actor).map_err(|e| anyhow!("checkpoint: {e}"))?;
-    let rng: RngState = serde_json::from_str(get("sample_rng")?).context("checkpoint `sample_rng`")?;
-    trainer.core.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
-    trainer.update_credit = serde_json::from_str(get("update_credit")?).context("checkpoint `update_credit`")?;
-    trainer.core.nstep_for(WORKER_ID, cfg.worker.num_envs).restore_json(get("nstep_pending")?).map_err(|e| anyhow!("checkpoint: {e}"))?;
-    trainer.core.cloned = get("cloned")?.parse().context("checkpoint `cloned`")?;
-    if let Some(d) = trainer.core.demos.as_mut() {
-        let n = parse_u64("demo_inserts")?;
-        d.restore(n, |name| lookup(&name.replacen("replay.", "demos.", 1))).map_err(|e| anyhow!("checkpoint demonstrations: {e}"))?;
-    }
-    trainer.progress = progress;
+    trainer.update_credit = parts.json("update_credit")?;
+    trainer
+        .core
+        .nstep_for(WORKER_ID, cfg.worker.num_envs)
+        .restore_json(parts.get("nstep_pending")?)
+        .map_err(|e| anyhow!("checkpoint: {e}"))?;
     Ok(trainer)
 }
 
-/// Writes a checkpoint atomically: temporary file, flush and sync, rename.
-pub fn save(t: &Trainer, path: &Path) -> Result<()> {
-    let bytes = to_bytes(t)?;
+/// Format tag of a gRPC learner's checkpoint (no worker state: workers are other processes).
+pub const LEARNER_CHECKPOINT_FORMAT: &str = "continuum-rl.learner-checkpoint.v1";
+
+/// What the gRPC learner saves and resumes: the core and its counters. Steps that remote workers
+/// had in flight, and their half-filled n-step queues, are not part of it; reconnecting workers
+/// start new episodes.
+pub struct LearnerSnapshot {
+    /// The run's configuration.
+    pub cfg: TrainConfig,
+    /// The scenario it trains.
+    pub scenario: Scenario,
+    /// Replay, labels and the agent.
+    pub core: LearnerCore,
+    /// Counters.
+    pub progress: Progress,
+}
+
+/// Serialises a gRPC learner's state.
+pub fn learner_to_bytes(cfg: &TrainConfig, scenario: &Scenario, core: &LearnerCore, progress: &Progress) -> Result<Vec<u8>> {
+    let (tensors, meta) = core_parts(LEARNER_CHECKPOINT_FORMAT, cfg, scenario, core, progress)?;
+    to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
+}
+
+/// Rebuilds a gRPC learner's state from checkpoint bytes.
+pub fn learner_from_bytes(bytes: &[u8]) -> Result<LearnerSnapshot> {
+    let parts = Parts::decode(bytes, LEARNER_CHECKPOINT_FORMAT)?;
+    let cfg: TrainConfig = parts.json("config")?;
+    cfg.validate().map_err(|e| anyhow!("checkpoint `config`: {e}"))?;
+    let scenario: Scenario = parts.json("scenario")?;
+    let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
+    let mut core = LearnerCore::new(&cfg, obs_dim)?;
+    let progress = parts.restore_core(&cfg, &mut core)?;
+    Ok(LearnerSnapshot { cfg, scenario, core, progress })
+}
+
+/// Writes `bytes` to `path` atomically: temporary file, flush and sync, rename.
+pub fn write_atomically(bytes: &[u8], path: &Path) -> Result<()> {
     let tmp = path.with_extension("tmp");
     {
         let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-        f.write_all(&bytes)?;
+        f.write_all(bytes)?;
         f.sync_all()?;
     }
     std::fs::rename(&tmp, path).with_context(|| format!("cannot move checkpoint into {}", path.display()))?;
     Ok(())
+}
+
+/// Writes a local run's checkpoint atomically.
+pub fn save(t: &Trainer, path: &Path) -> Result<()> {
+    write_atomically(&to_bytes(t)?, path)
 }
 
 /// Reads a checkpoint file.

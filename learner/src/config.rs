@@ -42,6 +42,17 @@ pub struct ScheduleConfig {
     /// Capacity of the expert-label buffer when `worker.label_actions` is on (the DAgger
     /// aggregate: every visited state with the demonstrator's action there).
     pub label_capacity: usize,
+    /// Both learning rates fall linearly with the env steps, from their configured values at
+    /// the start to this fraction of them at `total_env_steps` (1: constant, the paper).
+    pub final_lr_fraction: f64,
+}
+
+impl ScheduleConfig {
+    /// The learning-rate factor after `env_steps` env steps.
+    pub fn lr_scale(&self, env_steps: u64) -> f64 {
+        let done = (env_steps as f64 / self.total_env_steps.max(1) as f64).min(1.0);
+        1.0 - (1.0 - self.final_lr_fraction) * done
+    }
 }
 
 impl Default for ScheduleConfig {
@@ -61,6 +72,7 @@ impl Default for ScheduleConfig {
             bc_updates: 0,
             critic_warmup_updates: 0,
             label_capacity: 1_000_000,
+            final_lr_fraction: 1.0,
         }
     }
 }
@@ -160,6 +172,9 @@ impl TrainConfig {
                 "schedule.min_replay",
                 format!("{} exceeds schedule.replay_capacity {}, so updates would never start", s.min_replay, s.replay_capacity),
             );
+        }
+        if !(s.final_lr_fraction > 0.0 && s.final_lr_fraction <= 1.0) {
+            return bad("schedule.final_lr_fraction", format!("must be in (0, 1], got {}", s.final_lr_fraction));
         }
         if self.worker.label_actions && s.label_capacity == 0 {
             return bad("schedule.label_capacity", "must be at least 1 when worker.label_actions is on, got 0".into());

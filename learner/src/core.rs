@@ -135,9 +135,13 @@ impl LearnerCore {
         Ok(true)
     }
 
-    /// One gradient update of the configured learner.
-    pub fn update(&mut self) -> Result<UpdateStats> {
+    /// One gradient update of the configured learner, `env_steps` into the run (for the
+    /// learning-rate schedule).
+    pub fn update(&mut self, env_steps: u64) -> Result<UpdateStats> {
         self.samples += self.cfg.ddpg.batch_size as u64;
+        if self.cfg.schedule.final_lr_fraction < 1.0 {
+            self.agent.scale_learning_rates(self.cfg.schedule.lr_scale(env_steps));
+        }
         match self.cfg.learner {
             LearnerKind::Dagger => self.imitation_update(),
             LearnerKind::Ddpg => self.ddpg_update(),

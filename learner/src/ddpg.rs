@@ -219,6 +219,12 @@ impl Ddpg {
         out
     }
 
+    /// Scales both learning rates to `scale` times their configured values (a schedule).
+    pub fn scale_learning_rates(&mut self, scale: f64) {
+        self.actor_opt.set_lr(self.cfg.actor_optim.lr * scale);
+        self.critic_opt.set_lr(self.cfg.critic_optim.lr * scale);
+    }
+
     /// The next `updates` updates train only the critic (the fused kernel's warm-up).
     pub fn freeze_actor_for(&mut self, updates: u64) {
         self.actor_frozen_until = self.updates + updates;

@@ -66,6 +66,11 @@ impl Adam {
         Self { cfg, v: m.clone(), m, params, t: 0 }
     }
 
+    /// Sets the learning rate of the next steps.
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
     /// One step on the gradients of `grads`; a parameter without a gradient is left alone.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.t += 1;

@@ -90,6 +90,10 @@ impl RunDir {
 }
 
 impl TrainObserver for RunDir {
+    fn flush(&mut self) -> anyhow::Result<()> {
+        RunDir::flush(self)
+    }
+
     fn episode(&mut self, t: &Progress, e: &EpisodeSummary) {
         let status = serde_json::to_string(&e.status).unwrap_or_default();
         let _ = writeln!(

@@ -31,6 +31,10 @@ pub trait TrainObserver {
     fn checkpoint(&mut self, _t: &Trainer) -> Result<()> {
         Ok(())
     }
+    /// What has been written so far should reach the disk (a checkpoint was just taken).
+    fn flush(&mut self) -> Result<()> {
+        Ok(())
+    }
 }
 
 /// Counters of a run.
@@ -121,7 +125,7 @@ impl Trainer {
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         while self.update_credit >= 1.0 {
             self.update_credit -= 1.0;
-            let stats = self.core.update()?;
+            let stats = self.core.update(self.progress.env_steps)?;
             self.progress.updates += 1;
             if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
                 self.worker.set_actor(self.core.agent.actor().deep_clone()?, self.progress.updates);

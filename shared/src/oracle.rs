@@ -27,7 +27,7 @@ pub struct OracleConfig {
     /// Grid spacing in 1/m (0.1 gives the figures of `anchors.md`).
     pub grid_step: f64,
     /// Within this tip-goal distance, metres, the demonstrator stops following the grid and
-    /// closes in with the damped least-squares step.
+    /// closes in with the [`finishing_action`].
     pub approach_radius: f64,
     /// Extra clearance in metres a grid node keeps beyond `d_col`, so the path between two free
     /// nodes (which the search does not check) stays clear too.
@@ -36,15 +36,28 @@ pub struct OracleConfig {
     /// the env's goal tolerance when that is larger (0: the tolerance). A coarse grid has few
     /// nodes within 5 mm of a goal, often none; a radius of about `approach_radius` keeps one.
     pub goal_radius: f64,
+    /// The demonstrator's action is the mean of its next `horizon` actions along its own path
+    /// from the state (1: its action there). Where its rule switches back and forth (sliding
+    /// along the edge of the node margin), the mean is the net way it goes, which a network can
+    /// learn; the switching actions themselves average to a standstill in a regression.
+    pub horizon: u32,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0 }
+        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0, horizon: 1 }
     }
 }
 
 const UNREACHED: u16 = u16::MAX;
+
+/// Nodes whose tip lies within this many metres beyond the goal radius keep only
+/// `NEAR_GOAL_MARGIN` (when the node margin is larger).
+const NEAR_GOAL: f64 = 0.02;
+const NEAR_GOAL_MARGIN: f64 = 0.003;
+
+/// The grid the oracle falls back to when a coarser one finds no way (1/m).
+const FINEST_GRID: f64 = 0.1;
 
 /// Move counts to the goal over the curvature grid of one episode.
 ///
@@ -61,14 +74,29 @@ pub struct GridOracle {
 }
 
 impl GridOracle {
-    /// Searches the grid of `episode` (one backward BFS from every goal node).
+    /// Searches the grid of `episode` (one backward BFS from every goal node). When the node
+    /// margin leaves the start cut off from every goal (a narrow gap), it searches again with the
+    /// near-goal margin, so a wide margin never makes a solvable episode unsolvable.
     pub fn solve(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
+        let wide = Self::solve_with_margin(env, episode, cfg);
+        if wide.steps_from(&episode.q0).is_some() || cfg.node_margin <= NEAR_GOAL_MARGIN {
+            return wide;
+        }
+        let narrow_cfg = OracleConfig { node_margin: NEAR_GOAL_MARGIN, ..cfg };
+        let narrow = Self::solve_with_margin(env, episode, narrow_cfg);
+        if narrow.steps_from(&episode.q0).is_some() || cfg.grid_step <= FINEST_GRID {
+            return narrow;
+        }
+        // Still cut off: a coarse grid can miss a way a finer one finds.
+        Self::solve_with_margin(env, episode, OracleConfig { grid_step: FINEST_GRID, ..narrow_cfg })
+    }
+
+    fn solve_with_margin(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
         let r = &env.robot;
         let n = ((r.k_max - r.k_min) / cfg.grid_step).round() as usize + 1;
         let p = n + 2;
         let mut dist = vec![UNREACHED; p * p * p];
         let mut free = vec![false; p * p * p];
-        let keep = env.d_col() + cfg.node_margin;
         let goal_radius = env.goal_tolerance.max(cfg.goal_radius);
         let mut queue = VecDeque::new();
         for a in 0..n {
@@ -76,13 +104,11 @@ impl GridOracle {
                 for c in 0..n {
                     let q = [r.k_min + a as f64 * cfg.grid_step, r.k_min + b as f64 * cfg.grid_step, r.k_min + c as f64 * cfg.grid_step];
                     let tip = forward(&q, &r.section_lengths).point();
-                    let clear = match env.collision {
-                        CollisionMode::Tip => episode.obstacles.iter().all(|o| distance(&tip, o) >= keep),
-                        CollisionMode::Body => {
-                            let pts = backbone(&q, &r.section_lengths, env.body_points_per_section);
-                            episode.obstacles.iter().all(|o| pts.iter().all(|pt| distance(pt, o) >= keep))
-                        }
-                    };
+                    // Goals may lie 1 cm from an obstacle's edge (the scenario rule), where the
+                    // full margin would leave no goal node; near the goal it shrinks.
+                    let near_goal = distance(&tip, &episode.goal) <= goal_radius + NEAR_GOAL;
+                    let margin = if near_goal { cfg.node_margin.min(NEAR_GOAL_MARGIN) } else { cfg.node_margin };
+                    let clear = clearance(env, &episode.obstacles, &q) >= margin;
                     let i = ((a + 1) * p + (b + 1)) * p + (c + 1);
                     free[i] = clear;
                     if clear && distance(&tip, &episode.goal) <= goal_radius {
@@ -134,12 +160,13 @@ impl GridOracle {
     /// from `q` itself, the one whose end has the fewest moves left, ties broken by the tip's
     /// distance to the goal there. Moving by whole grid steps keeps `q`'s offset from the grid,
     /// so the path runs parallel to a grid path instead of cutting its corners. Near the goal,
-    /// or where no move leads anywhere, the damped least-squares step.
+    /// or where no move leads anywhere, the [`finishing_action`] (a one-step search).
     pub fn action(&self, env: &Env) -> [f32; SECTIONS] {
         let q = *env.q();
-        let r = &env.config().robot;
+        let cfg = env.config();
+        let r = &cfg.robot;
         let goal = env.episode().goal;
-        let max_step = r.kdot_max * r.dt;
+        let obstacles = &env.episode().obstacles;
         let here = self.dist[self.nearest(&q)];
         let mut best: Option<(u16, f64, [f64; SECTIONS])> = None;
         // Off the free grid (the node margin blocks the nearest node), look up to three grid
@@ -155,7 +182,9 @@ impl GridOracle {
                         continue;
                     }
                     let e = distance(&forward(&end, &r.section_lengths).point(), &goal);
-                    if best.is_none_or(|(bd, be, _)| (d, e) < (bd, be)) {
+                    // The search checks nodes, not the way between them: refuse a move whose
+                    // first grid step would touch an obstacle.
+                    if best.is_none_or(|(bd, be, _)| (d, e) < (bd, be)) && self.move_is_clear(cfg, obstacles, &q, &dir) {
                         best = Some((d, e, dir));
                     }
                 }
@@ -166,15 +195,200 @@ impl GridOracle {
         }
         match best {
             Some((d, _, dir)) if here == UNREACHED || d < here => dir.map(|v| v as f32),
-            _ => {
-                let tip = env.tip();
-                let dx = [goal[0] - tip[0], goal[1] - tip[1]];
-                let jac = jacobian(&q, &r.section_lengths);
-                rate_limited_action(damped_inverse(&jac, dx, 0.003), max_step).map(|v| v as f32)
-            }
+            _ if here == 0 || env.error() <= self.cfg.approach_radius => finishing_action(env),
+            // No move parallel to the grid is clear: head for a nearby node instead, which
+            // removes the offset from the grid that brought the robot this close.
+            // Pressed against an obstacle with nowhere to go: back away; otherwise close in.
+            _ => self.steer_to_node(env, here).unwrap_or_else(|| {
+                if clearance(env.config(), &env.episode().obstacles, env.q()) < self.cfg.node_margin {
+                    escape_action(env)
+                } else {
+                    finishing_action(env)
+                }
+            }),
         }
     }
+
+    /// Toward the best node within two grid steps of the nearest one (fewest moves left, then
+    /// the tip's distance to the goal) whose straight way from `q` is clear, at the full rate
+    /// along the largest curvature change. `None` when no such node improves on `here`.
+    fn steer_to_node(&self, env: &Env, here: u16) -> Option<[f32; SECTIONS]> {
+        let q = *env.q();
+        let cfg = env.config();
+        let r = &cfg.robot;
+        let max_step = r.kdot_max * r.dt;
+        let goal = env.episode().goal;
+        let p = self.n + 2;
+        let centre = self.nearest(&q);
+        let (ca, cb, cc) = (centre / (p * p), (centre / p) % p, centre % p);
+        let mut options = Vec::new();
+        for da in -2..=2isize {
+            for db in -2..=2isize {
+                for dc in -2..=2isize {
+                    let (a, b, c) = (ca as isize + da, cb as isize + db, cc as isize + dc);
+                    if [a, b, c].iter().any(|&v| v < 1 || v > self.n as isize) {
+                        continue;
+                    }
+                    let i = ((a as usize * p) + b as usize) * p + c as usize;
+                    let d = self.dist[i];
+                    if d == UNREACHED || (here != UNREACHED && d >= here) {
+                        continue;
+                    }
+                    let node: Curvatures = [a, b, c].map(|v| self.k_min + (v - 1) as f64 * self.cfg.grid_step);
+                    let e = distance(&forward(&node, &r.section_lengths).point(), &goal);
+                    options.push((d, e, node));
+                }
+            }
+        }
+        options.sort_by(|x, y| (x.0, x.1).partial_cmp(&(y.0, y.1)).unwrap_or(std::cmp::Ordering::Equal));
+        options.into_iter().find_map(|(_, _, node)| {
+            let delta: [f64; SECTIONS] = std::array::from_fn(|s| node[s] - q[s]);
+            let span = delta.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            if span < 1e-9 {
+                return None;
+            }
+            let steps = (span / max_step).ceil() as usize;
+            let clear = (1..=steps).all(|i| {
+                let t = (i as f64 / steps as f64).min(1.0);
+                let qi: Curvatures = std::array::from_fn(|s| q[s] + delta[s] * t);
+                clearance(cfg, &env.episode().obstacles, &qi) > FINISH_CLEARANCE
+            });
+            clear.then(|| delta.map(|v| (v / span) as f32))
+        })
+    }
+
+    /// The mean of the next `horizon` actions of [`GridOracle::action`] along its own path from
+    /// `env`'s state (fewer when the episode ends first).
+    pub fn smoothed_action(&self, env: &Env) -> [f32; SECTIONS] {
+        let first = self.action(env);
+        if self.cfg.horizon <= 1 {
+            return first;
+        }
+        let mut sum = first.map(f64::from);
+        let mut count = 1.0;
+        let mut sim = env.clone();
+        let mut a = first;
+        for _ in 1..self.cfg.horizon {
+            match sim.step(&a) {
+                Ok(out) if !out.status.done() => {}
+                _ => break,
+            }
+            a = self.action(&sim);
+            for s in 0..SECTIONS {
+                sum[s] += a[s] as f64;
+            }
+            count += 1.0;
+        }
+        sum.map(|v| (v / count) as f32)
+    }
+
+    /// Whether following `dir` at the full rate for one grid step keeps every checked point
+    /// beyond `d_col` at each env step on the way.
+    fn move_is_clear(&self, cfg: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures, dir: &[f64; SECTIONS]) -> bool {
+        let r = &cfg.robot;
+        let step = r.kdot_max * r.dt;
+        let n = self.env_steps_per_move.ceil() as usize;
+        (1..=n).all(|i| {
+            let qi: Curvatures = std::array::from_fn(|s| (q[s] + dir[s] * step * i as f64).clamp(r.k_min, r.k_max));
+            clearance(cfg, obstacles, &qi) > FINISH_CLEARANCE
+        })
+    }
 }
+
+/// Clearance the finishing step and the grid moves keep beyond `d_col`, metres.
+const FINISH_CLEARANCE: f64 = 0.001;
+
+/// The closest any checked point (the tip, or the backbone with body collision) of `q` comes to
+/// an obstacle, less `d_col`: negative means a collision.
+fn clearance(env: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures) -> f64 {
+    let r = &env.robot;
+    let nearest = |p: &crate::geometry::Point| obstacles.iter().map(|o| distance(p, o)).fold(f64::INFINITY, f64::min);
+    let d = match env.collision {
+        CollisionMode::Tip => nearest(&forward(q, &r.section_lengths).point()),
+        CollisionMode::Body => {
+            backbone(q, &r.section_lengths, env.body_points_per_section).iter().map(nearest).fold(f64::INFINITY, f64::min)
+        }
+    };
+    d - env.d_col()
+}
+
+/// Where no clear grid move leads on (the robot is close to an obstacle): of the 26 directions
+/// at the full rate, the one that gains the most clearance in one env step, ties broken by the
+/// tip-goal distance.
+fn escape_action(env: &Env) -> [f32; SECTIONS] {
+    let q = *env.q();
+    let cfg = env.config();
+    let r = &cfg.robot;
+    let max_step = r.kdot_max * r.dt;
+    let goal = env.episode().goal;
+    let mut best: Option<(f64, f64, [f64; SECTIONS])> = None;
+    for m in MOVES {
+        let next: Curvatures = std::array::from_fn(|s| (q[s] + m[s] * max_step).clamp(r.k_min, r.k_max));
+        let c = clearance(cfg, &env.episode().obstacles, &next);
+        let e = distance(&forward(&next, &r.section_lengths).point(), &goal);
+        if best.is_none_or(|(bc, be, _)| (-c, e) < (-bc, be)) {
+            best = Some((c, e, m));
+        }
+    }
+    best.map_or([0.0; SECTIONS], |(_, _, a)| a.map(|v| v as f32))
+}
+
+/// The final approach (near the goal): of the damped
+/// least-squares step and the 26 directions at full, half and quarter rate, the one that brings
+/// the tip closest to the goal in one env step while keeping clear of the obstacles. A search
+/// over steps, unlike the least-squares step alone, keeps going where the Jacobian is nearly
+/// singular (a goal near the edge of the workspace).
+pub fn finishing_action(env: &Env) -> [f32; SECTIONS] {
+    let q = *env.q();
+    let cfg = env.config();
+    let r = &cfg.robot;
+    let goal = env.episode().goal;
+    let max_step = r.kdot_max * r.dt;
+    let tip = env.tip();
+    let jac = jacobian(&q, &r.section_lengths);
+    let dls = rate_limited_action(damped_inverse(&jac, [goal[0] - tip[0], goal[1] - tip[1]], 0.003), max_step);
+    // The self-motion direction (tip fixed to first order): the cross product of the
+    // Jacobian's position rows, at the full rate.
+    let n = [
+        jac[0][1] * jac[1][2] - jac[0][2] * jac[1][1],
+        jac[0][2] * jac[1][0] - jac[0][0] * jac[1][2],
+        jac[0][0] * jac[1][1] - jac[0][1] * jac[1][0],
+    ];
+    let n_peak = n.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
+    let null = n.map(|v| v / n_peak);
+    let candidates: Vec<[f64; SECTIONS]> = std::iter::once(dls)
+        .chain([1.0, 0.5, 0.25].into_iter().flat_map(|s| MOVES.map(|m| m.map(|v| v * s))))
+        .chain([null, null.map(|v| -v)])
+        .collect();
+    let e_now = env.error();
+    // (unsafe, error, room to the nearest curvature limit, action) per candidate.
+    let scored: Vec<_> = candidates
+        .iter()
+        .map(|a| {
+            let next: Curvatures = std::array::from_fn(|s| (q[s] + a[s] * max_step).clamp(r.k_min, r.k_max));
+            let unsafe_ = clearance(cfg, &env.episode().obstacles, &next) <= FINISH_CLEARANCE;
+            let e = distance(&forward(&next, &r.section_lengths).point(), &goal);
+            let room = next.iter().fold(f64::INFINITY, |m, k| m.min((k - r.k_min).min(r.k_max - k)));
+            (unsafe_, e, room, *a)
+        })
+        .collect();
+    // Safe candidates first, then the smaller error.
+    let best = scored.iter().min_by(|x, y| (x.0, x.1).partial_cmp(&(y.0, y.1)).unwrap_or(std::cmp::Ordering::Equal));
+    match best {
+        Some(b) if b.0 || b.1 < e_now - STALL => b.3.map(|v| v as f32),
+        // Stalled (a singular Jacobian, a curvature at its limit): any safe move that keeps the
+        // error, the self-motion among them, toward more room from the curvature limits. (It
+        // does not rescue a goal node on the wrong side of a limit; nothing local does.)
+        _ => scored
+            .iter()
+            .filter(|c| !c.0 && c.1 <= e_now + STALL)
+            .max_by(|x, y| x.2.partial_cmp(&y.2).unwrap_or(std::cmp::Ordering::Equal))
+            .map_or([0.0; SECTIONS], |c| c.3.map(|v| v as f32)),
+    }
+}
+
+/// Error change per step, metres, below which the final approach counts as stalled.
+const STALL: f64 = 1e-5;
 
 /// The 26 grid moves: each curvature -1, 0 or +1 grid steps, not all zero.
 const MOVES: [[f64; SECTIONS]; 26] = {
@@ -216,7 +430,7 @@ impl Controller for OracleController {
                 self.solved[slot] = Some((env.episode().clone(), GridOracle::solve(env.config(), env.episode(), self.cfg)));
             }
             let (_, grid) = self.solved[slot].as_ref().expect("solved above");
-            out.copy_from_slice(&grid.action(env));
+            out.copy_from_slice(&grid.smoothed_action(env));
         }
     }
 }
@@ -240,6 +454,49 @@ mod tests {
                 return (solvable, out.status, env.steps());
             }
         }
+    }
+
+    /// The demonstrator settings DAgger trains with (`configs/dagger-oracle-margin.toml`): a
+    /// coarse grid, a 1 cm node margin. It must not collide, and must succeed on nearly every
+    /// episode of a fixed set (the 100-episode figures are in docs/learner.md).
+    #[test]
+    fn the_wide_margin_demonstrator_succeeds_without_collision() {
+        {
+            let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, ..OracleConfig::default() };
+            let cfg = EnvConfig::default();
+            let mut successes = 0;
+            let seeds = 12u64;
+            for seed in 0..seeds {
+                let scenario = if seed % 2 == 0 { "easy" } else { "hard" };
+                let mut env = Env::new(cfg.clone(), ScenarioRegistry::default().get(scenario).unwrap().clone(), 5_000 + seed).unwrap();
+                let grid = GridOracle::solve(&cfg, env.episode(), oc);
+                let status = loop {
+                    let out = env.step(&grid.action(&env)).unwrap();
+                    if out.status.done() {
+                        break out.status;
+                    }
+                };
+                assert_ne!(status, crate::env::Status::Collision, "{scenario} seed {}", 5_000 + seed);
+                successes += (status == crate::env::Status::Success) as usize;
+            }
+            assert!(successes >= 11, "{successes} of {seeds} episodes succeeded");
+        }
+    }
+
+    #[test]
+    fn a_margin_that_cuts_the_start_off_falls_back_to_a_narrower_one() {
+        // An obstacle 1 cm beyond d_col from the start tip: a 2 cm node margin blocks every node
+        // near the start, so only the fallback finds a way.
+        let cfg = EnvConfig::default();
+        let env = Env::new(cfg.clone(), ScenarioRegistry::default().get("easy").unwrap().clone(), 3).unwrap();
+        let mut episode = env.episode().clone();
+        let tip = episode.start;
+        episode.obstacles = vec![[tip[0] + cfg.d_col() + 0.01, tip[1]]];
+        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.02, ..OracleConfig::default() };
+        let wide_only = GridOracle::solve_with_margin(&cfg, &episode, oc);
+        let grid = GridOracle::solve(&cfg, &episode, oc);
+        assert!(wide_only.steps_from(&episode.q0).is_none(), "the test needs a start the wide margin cuts off");
+        assert!(grid.steps_from(&episode.q0).is_some(), "the fallback finds a way");
     }
 
     #[test]

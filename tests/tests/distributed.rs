@@ -61,6 +61,24 @@ async fn wait_for(
     }
 }
 
+/// A client, once the learner listens.
+async fn connect(addr: &str) -> LearnerClient<tonic::transport::Channel> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        match LearnerClient::connect(addr.to_string()).await {
+            Ok(c) => return c,
+            Err(e) => {
+                assert!(Instant::now() < deadline, "learner never listened: {e}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
+
+/// A small, fast configuration: A1 networks, 4 instances per worker.
+const SMALL_CONFIG: &str = "[ddpg]\nactor_architecture = \"A1\"\ncritic_architecture = \"A1\"\n[worker]\nnum_envs = 4\n\
+     [schedule]\ntotal_env_steps = 1000000\nmin_replay = 256\npublish_every = 20\neval_every_env_steps = 0\nfinal_eval_episodes = 2\n";
+
 #[tokio::test(flavor = "current_thread")]
 async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_bad_requests() {
     let dir = std::env::temp_dir().join(format!("crl-dist-{}", std::process::id()));
@@ -68,12 +86,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     std::fs::create_dir_all(&dir).unwrap();
     let cfg = dir.join("dist.toml");
     // Small networks (A1) and a small budget keep this short; publish every 20 updates.
-    std::fs::write(
-        &cfg,
-        "[ddpg]\nactor_architecture = \"A1\"\ncritic_architecture = \"A1\"\n[worker]\nnum_envs = 4\n\
-         [schedule]\ntotal_env_steps = 1000000\nmin_replay = 256\npublish_every = 20\neval_every_env_steps = 0\nfinal_eval_episodes = 2\n",
-    )
-    .unwrap();
+    std::fs::write(&cfg, SMALL_CONFIG).unwrap();
     let port = free_port();
     let listen = format!("127.0.0.1:{port}");
     let addr = format!("http://{listen}");
@@ -87,18 +100,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
             .spawn()
             .expect("learner starts"),
     );
-    let mut client = {
-        let deadline = Instant::now() + Duration::from_secs(60);
-        loop {
-            match LearnerClient::connect(addr.clone()).await {
-                Ok(c) => break c,
-                Err(e) => {
-                    assert!(Instant::now() < deadline, "learner never listened: {e}");
-                    tokio::time::sleep(Duration::from_millis(100)).await;
-                }
-            }
-        }
-    };
+    let mut client = connect(&addr).await;
     let w1 = worker(&addr, 1);
     let _w2 = worker(&addr, 2);
 
@@ -164,6 +166,58 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     // A restarted worker reconnects under its id.
     let _w1 = worker(&addr, 1);
     wait_for(&mut client, "worker 1 to reconnect", |s| s.workers.iter().any(|w| w.worker_id == 1 && w.transitions > 0)).await;
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--run-dir`: SIGTERM makes the learner checkpoint and exit; started again on the same
+/// directory it resumes at the counters and version it stopped at, and its worker rides through
+/// the restart by reconnecting.
+#[tokio::test(flavor = "current_thread")]
+async fn a_stopped_learner_resumes_from_its_checkpoint_and_its_worker_reconnects() {
+    let dir = std::env::temp_dir().join(format!("crl-resume-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let cfg = dir.join("small.toml");
+    std::fs::write(&cfg, format!("{SMALL_CONFIG}checkpoint_every = 50\n")).unwrap();
+    let run = dir.join("run");
+    let listen = format!("127.0.0.1:{}", free_port());
+    let addr = format!("http://{listen}");
+    let start_learner = || {
+        Proc(
+            Command::new(binary("crl"))
+                .args(["learner", "--config", cfg.to_str().unwrap(), "--listen", &listen, "--run-dir", run.to_str().unwrap()])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .expect("learner starts"),
+        )
+    };
+    let learner = start_learner();
+    let mut client = connect(&addr).await;
+    let _w = worker(&addr, 7);
+    wait_for(&mut client, "updates before the stop", |s| s.updates >= 150).await;
+    // The blocking wait below stalls this runtime, so close the connection first.
+    drop(client);
+    let pid = learner.0.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let mut learner = learner;
+    let exit = learner.0.wait().expect("the learner exits on SIGTERM");
+    assert!(exit.success(), "the learner exits cleanly on SIGTERM: {exit:?}");
+    let ckpt = run.join("learner-checkpoint.safetensors");
+    assert!(ckpt.exists(), "a checkpoint was written on SIGTERM");
+    let saved = crl_learner::checkpoint::learner_from_bytes(&std::fs::read(&ckpt).unwrap()).expect("the checkpoint loads");
+    assert!(saved.progress.updates >= 150, "{:?}", saved.progress);
+
+    let _learner = start_learner();
+    let mut client = connect(&addr).await;
+    let s = status(&mut client).await;
+    assert!(s.updates >= saved.progress.updates, "resumed at {} updates, saved {}", s.updates, saved.progress.updates);
+    assert!(s.policy_version >= saved.progress.updates, "version {} below the saved {}", s.policy_version, saved.progress.updates);
+    let s = wait_for(&mut client, "the worker to reconnect and training to go on", |t| {
+        t.workers.iter().any(|w| w.worker_id == 7 && w.transitions > 0) && t.updates >= saved.progress.updates + 50
+    })
+    .await;
+    assert!(s.inserts > saved.progress.env_steps, "{s:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

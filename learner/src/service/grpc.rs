@@ -105,6 +105,7 @@ impl pb::learner_server::Learner for LearnerService {
         tokio::spawn(async move {
             let mut policy_rx = shared.policy.subscribe();
             let mut done_rx = shared.done.subscribe();
+            let mut stopping_rx = shared.stopping.subscribe();
             let mut outstanding = 0u64;
             let chunk = num_envs as u64 * shared.steps_per_message as u64;
             let end = |reason: &str| tracing::info!(worker = id, reason, "worker session ended");
@@ -163,6 +164,11 @@ impl pb::learner_server::Learner for LearnerService {
                             let p = policy_rx.borrow_and_update().clone();
                             if tx.send(Ok(policy_message(&p))).await.is_err() { end("gone"); break; }
                         }
+                        _ = stopping_rx.changed() => {
+                            let _ = tx.send(Err(Status::unavailable("the learner is stopping; reconnect to its successor"))).await;
+                            end("learner stopping");
+                            break;
+                        }
                         _ = done_rx.changed() => {
                             let reason = "training finished".to_string();
                             let _ = tx.send(Ok(pb::LearnerMessage { kind: Some(Down::Shutdown(pb::Shutdown { reason })) })).await;
@@ -213,14 +219,23 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn watch_policy(&self, _req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
         let mut rx = self.shared.policy.subscribe();
+        let mut stopping = self.shared.stopping.subscribe();
         let shared = self.shared.clone();
         let (tx, out) = mpsc::channel(4);
         tokio::spawn(async move {
             loop {
                 let v = rx.borrow_and_update().version;
                 let updates = shared.counters.lock().unwrap().updates;
-                if tx.send(Ok(pb::PolicyVersion { version: v, updates })).await.is_err() || rx.changed().await.is_err() {
+                if tx.send(Ok(pb::PolicyVersion { version: v, updates })).await.is_err() {
                     break;
+                }
+                tokio::select! {
+                    changed = rx.changed() => if changed.is_err() { break },
+                    // The stream would otherwise hold the server's graceful shutdown open.
+                    _ = stopping.changed() => {
+                        let _ = tx.send(Err(Status::unavailable("the learner is stopping"))).await;
+                        break;
+                    }
                 }
             }
         });

@@ -1,8 +1,10 @@
 //! The learner thread: the learner core fed from worker streams. It drains the inbox, runs
 //! updates while the rate limiter allows, publishes every `publish_every` updates, evaluates on
-//! the schedule and finishes with a final evaluation and the exported actor. It owns all
-//! training state; the async handlers only see what it publishes.
+//! the schedule, checkpoints every `schedule.checkpoint_every` updates and when asked to stop,
+//! and finishes with a final evaluation. It owns all training state; the async handlers only see
+//! what it publishes.
 
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -14,34 +16,63 @@ use tokio::sync::mpsc::error::TryRecvError;
 use tokio::sync::mpsc::Receiver;
 
 use super::state::{Inbound, Published, Shared};
+use crate::checkpoint::LearnerSnapshot;
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
 use crate::trainer::{Progress, TrainObserver};
 
-/// Runs training to its budget. `obs` sees episodes, updates and evaluations (the run directory).
+/// How the learner thread ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ended {
+    /// The budget is spent and the final evaluation done.
+    Finished,
+    /// Asked to stop before the end (checkpointed when a checkpoint path is set).
+    Stopped,
+}
+
+/// Runs training to its budget, from `snap`'s counters. `obs` sees episodes, updates and
+/// evaluations (the run directory); `checkpoint`, when set, is where the state is saved.
 pub fn run(
-    cfg: TrainConfig,
-    mut core: LearnerCore,
+    snap: LearnerSnapshot,
     shared: Arc<Shared>,
     mut inbox: Receiver<Inbound>,
     obs: &mut dyn TrainObserver,
-) -> Result<()> {
+    checkpoint: Option<PathBuf>,
+) -> Result<Ended> {
     crate::fused::flush_denormals();
+    let LearnerSnapshot { cfg, scenario, mut core, progress: mut p } = snap;
     let s = cfg.schedule.clone();
-    let start = Instant::now();
-    let mut p = Progress::default();
-    let mut next_eval = if s.eval_every_env_steps > 0 { s.eval_every_env_steps } else { u64::MAX };
-    let mut rate_mark = (Instant::now(), 0u64, 0u64);
-    let mut saw_policy_rows = cfg.worker.demo_steps == 0;
+    // Wall time accumulates across restarts.
+    let start = Instant::now() - std::time::Duration::from_secs_f64(p.wall_s);
+    let save = |core: &LearnerCore, p: &Progress, obs: &mut dyn TrainObserver| -> Result<()> {
+        obs.flush()?;
+        match &checkpoint {
+            Some(path) => {
+                crate::checkpoint::write_atomically(&crate::checkpoint::learner_to_bytes(&cfg, &scenario, core, p)?, path)?;
+                tracing::info!(updates = p.updates, env_steps = p.env_steps, path = %path.display(), "checkpoint written");
+                Ok(())
+            }
+            None => Ok(()),
+        }
+    };
+    let mut next_eval = match s.eval_every_env_steps {
+        0 => u64::MAX,
+        every => (p.env_steps / every + 1) * every,
+    };
+    let mut rate_mark = (Instant::now(), p.updates, p.env_steps);
+    let mut saw_policy_rows = cfg.worker.demo_steps == 0 || p.env_steps > cfg.worker.demo_steps;
     loop {
         // Everything that has arrived, then updates while the band allows.
         loop {
             let msg = match inbox.try_recv() {
                 Ok(m) => m,
                 Err(TryRecvError::Empty) => break,
-                Err(TryRecvError::Disconnected) => return Ok(()),
+                Err(TryRecvError::Disconnected) => return Ok(Ended::Stopped),
             };
-            handle(&mut core, &shared, &mut p, &mut saw_policy_rows, msg, obs);
+            if handle(&mut core, &shared, &mut p, &mut saw_policy_rows, msg, obs) {
+                save(&core, &p, obs)?;
+                return Ok(Ended::Stopped);
+            }
         }
         if core.ready() && saw_policy_rows {
             let mut limiter = shared.limiter.lock().unwrap();
@@ -55,12 +86,16 @@ pub fn run(
             if core.clone_once()? {
                 publish(&core, &shared, p.updates + 1)?;
             }
-            let stats = core.update()?;
+            let stats = core.update(p.env_steps)?;
             p.updates += 1;
             shared.limiter.lock().unwrap().updated();
             if p.updates.is_multiple_of(s.publish_every) {
                 publish(&core, &shared, p.updates)?;
                 p.policy_version = p.updates;
+            }
+            if s.checkpoint_every > 0 && p.updates.is_multiple_of(s.checkpoint_every) {
+                p.wall_s = start.elapsed().as_secs_f64();
+                save(&core, &p, obs)?;
             }
             if p.updates.is_multiple_of(100) {
                 p.wall_s = start.elapsed().as_secs_f64();
@@ -73,8 +108,14 @@ pub fn run(
             shared.room.notify_waiters();
             // Nothing to do until a worker sends more.
             match inbox.blocking_recv() {
-                Some(m) => handle(&mut core, &shared, &mut p, &mut saw_policy_rows, m, obs),
-                None => return Ok(()),
+                Some(m) => {
+                    if handle(&mut core, &shared, &mut p, &mut saw_policy_rows, m, obs) {
+                        p.wall_s = start.elapsed().as_secs_f64();
+                        save(&core, &p, obs)?;
+                        return Ok(Ended::Stopped);
+                    }
+                }
+                None => return Ok(Ended::Stopped),
             }
         }
         {
@@ -100,12 +141,14 @@ pub fn run(
         if p.env_steps >= s.total_env_steps || (s.time_budget_s > 0.0 && p.wall_s >= s.time_budget_s) {
             publish(&core, &shared, p.updates.max(1))?;
             evaluate(&core, &cfg, &shared, &p, s.final_eval_episodes, obs)?;
+            save(&core, &p, obs)?;
             shared.done.send_replace(true);
-            return Ok(());
+            return Ok(Ended::Finished);
         }
     }
 }
 
+/// Applies one message; true when it asks the thread to stop.
 fn handle(
     core: &mut LearnerCore,
     shared: &Shared,
@@ -113,7 +156,7 @@ fn handle(
     saw_policy_rows: &mut bool,
     msg: Inbound,
     obs: &mut dyn TrainObserver,
-) {
+) -> bool {
     match msg {
         Inbound::Transitions { worker, blocks, demonstration } => {
             let version = shared.current().version;
@@ -145,7 +188,9 @@ fn handle(
             }
         }
         Inbound::Gone { worker } => core.drop_source(worker),
+        Inbound::Stop => return true,
     }
+    false
 }
 
 fn publish(core: &LearnerCore, shared: &Shared, version: u64) -> Result<()> {

@@ -15,6 +15,7 @@ pub mod state;
 pub mod validate;
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
@@ -25,9 +26,11 @@ use crl_shared::observation::ObservationLayout;
 use crl_shared::Scenario;
 use tokio::sync::{mpsc, watch, Notify};
 
+use crate::checkpoint::LearnerSnapshot;
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
 use crate::trainer::TrainObserver;
+pub use learner_thread::Ended;
 use rate_limiter::RateLimiter;
 use state::{Counters, Inbound, Published, Shared};
 
@@ -37,6 +40,9 @@ pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
 
 /// Steps per instance a worker packs into one transition message.
 const STEPS_PER_MESSAGE: u32 = 8;
+
+/// How long a stopping learner waits for open connections to close.
+const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Transitions the workers may run ahead of the updates (the limiter's band).
 const RATE_TOLERANCE: u64 = 2_000;
@@ -58,6 +64,7 @@ fn shared_state(cfg: &TrainConfig, scenario: Scenario, first: Published, inbox: 
         workers: Mutex::new(Default::default()),
         inbox,
         done: watch::channel(false).0,
+        stopping: watch::channel(false).0,
     })
 }
 
@@ -82,41 +89,88 @@ async fn serve(shared: Arc<Shared>, listen: SocketAddr, stop: impl std::future::
         .with_context(|| format!("gRPC server on {listen}"))
 }
 
-/// Trains `cfg` on `scenario` with remote workers while serving queries. `obs` (the run
-/// directory) sees the run. With `exit_when_done`, the server stops after the final evaluation
-/// (and a grace period for workers to hear the shutdown); otherwise it keeps serving the final
-/// policy until Ctrl-C.
-pub fn train(
-    cfg: TrainConfig,
-    scenario: Scenario,
-    listen: SocketAddr,
-    metrics_listen: Option<SocketAddr>,
-    mut obs: Box<dyn TrainObserver + Send>,
-    exit_when_done: bool,
-) -> Result<Arc<Shared>> {
+/// Where and how the learner serves.
+pub struct ServeOptions {
+    /// gRPC address.
+    pub listen: SocketAddr,
+    /// Prometheus metrics address, if any.
+    pub metrics_listen: Option<SocketAddr>,
+    /// Stop serving after the final evaluation (and a grace period for workers to hear the
+    /// shutdown); otherwise keep serving the final policy until SIGTERM or Ctrl-C.
+    pub exit_when_done: bool,
+    /// Where the learner checkpoints (every `schedule.checkpoint_every` updates, on SIGTERM or
+    /// Ctrl-C, and at the end).
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// A fresh learner's state: a new core, zero counters.
+pub fn fresh(cfg: TrainConfig, scenario: Scenario) -> Result<LearnerSnapshot> {
     cfg.validate().map_err(anyhow::Error::msg)?;
     let obs_dim = ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
     let core = LearnerCore::new(&cfg, obs_dim)?;
-    let first = Published::new(core.agent.actor().deep_clone()?, 0, &cfg.env, &scenario.name)?;
+    Ok(LearnerSnapshot { cfg, scenario, core, progress: Default::default() })
+}
+
+/// Resolves on SIGTERM (what `docker stop` and Kubernetes send) or Ctrl-C.
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(t) => t,
+            Err(_) => return std::future::pending().await,
+        };
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+/// Trains `snap` (fresh or resumed) with remote workers while serving queries. `obs` (the run
+/// directory) sees the run. Returns the shared state (the final policy) and how the run ended.
+pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainObserver + Send>) -> Result<(Arc<Shared>, Ended)> {
+    snap.cfg.validate().map_err(anyhow::Error::msg)?;
+    let version = snap.progress.updates;
+    let first = Published::new(snap.core.agent.actor().deep_clone()?, version, &snap.cfg.env, &snap.scenario.name)?;
     let (tx, rx) = mpsc::channel(64);
-    let shared = shared_state(&cfg, scenario, first, Some(tx));
+    let shared = shared_state(&snap.cfg, snap.scenario.clone(), first, Some(tx.clone()));
     let thread_shared = shared.clone();
-    let learner = std::thread::Builder::new().name("learner".into()).spawn(move || -> Result<()> {
-        let out = learner_thread::run(cfg, core, thread_shared.clone(), rx, obs.as_mut());
-        thread_shared.done.send_replace(true);
+    let checkpoint = opts.checkpoint.clone();
+    // `done` tells workers training is over (they exit); a stop for a restart only ends the
+    // thread, so the workers' sessions drop and they reconnect to the next learner.
+    let (exited_tx, mut exited) = watch::channel(false);
+    let learner = std::thread::Builder::new().name("learner".into()).spawn(move || -> Result<Ended> {
+        let out = learner_thread::run(snap, thread_shared.clone(), rx, obs.as_mut(), checkpoint);
+        if out.is_err() {
+            thread_shared.done.send_replace(true);
+        }
+        exited_tx.send_replace(true);
         out
     })?;
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    let mut done = shared.done.subscribe();
+    let mut finished = shared.done.subscribe();
+    let stopping = shared.clone();
+    let exit_when_done = opts.exit_when_done;
     let stop = async move {
-        if exit_when_done {
-            let _ = done.wait_for(|d| *d).await;
-            tokio::time::sleep(std::time::Duration::from_millis(500)).await;
-        } else {
-            let _ = tokio::signal::ctrl_c().await;
+        let training_ended = async move {
+            let _ = finished.wait_for(|d| *d).await;
+        };
+        tokio::select! {
+            _ = training_ended, if exit_when_done => {
+                tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+            }
+            _ = shutdown_signal() => {
+                tracing::info!("stop requested: checkpointing");
+                let _ = tx.send(Inbound::Stop).await;
+                let _ = exited.wait_for(|e| *e).await;
+                // Open worker streams would hold the graceful shutdown forever.
+                stopping.stopping.send_replace(true);
+            }
         }
     };
-    if let Some(addr) = metrics_listen {
+    if let Some(addr) = opts.metrics_listen {
         let m = shared.clone();
         rt.spawn(async move {
             if let Err(e) = metrics::serve(m, addr).await {
@@ -124,11 +178,23 @@ pub fn train(
             }
         });
     }
-    rt.block_on(serve(shared.clone(), listen, stop))?;
-    if learner.is_finished() {
-        learner.join().map_err(|_| anyhow::anyhow!("the learner thread panicked"))??;
-    }
-    Ok(shared)
+    // A graceful shutdown waits for every connection to finish; a client that never closes its
+    // own would hold the process forever, so a stop gets a few seconds, then the process goes.
+    let mut stopped = shared.stopping.subscribe();
+    let deadline = async move {
+        let _ = stopped.wait_for(|s| *s).await;
+        tokio::time::sleep(SHUTDOWN_GRACE).await;
+        tracing::warn!("connections still open after the shutdown grace period; closing them");
+    };
+    rt.block_on(async {
+        tokio::select! {
+            served = serve(shared.clone(), opts.listen, stop) => served,
+            _ = deadline => Ok(()),
+        }
+    })?;
+    let ended =
+        if learner.is_finished() { learner.join().map_err(|_| anyhow::anyhow!("the learner thread panicked"))?? } else { Ended::Stopped };
+    Ok((shared, ended))
 }
 
 /// Serves a committed policy file (no training) until Ctrl-C.

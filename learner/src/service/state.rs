@@ -40,6 +40,8 @@ pub enum Inbound {
     Episodes { worker: u64, episodes: Vec<EpisodeSummary> },
     /// The worker's session ended.
     Gone { worker: u64 },
+    /// The process is asked to stop (SIGTERM, Ctrl-C): checkpoint, then end the run here.
+    Stop,
 }
 
 /// Per-worker counters.
@@ -124,6 +126,9 @@ pub struct Shared {
     pub inbox: Option<mpsc::Sender<Inbound>>,
     /// Becomes true when training has finished (workers are told to shut down).
     pub done: watch::Sender<bool>,
+    /// Becomes true when this process is stopping before the end (SIGTERM): worker sessions
+    /// end with UNAVAILABLE, so the workers reconnect to the next learner.
+    pub stopping: watch::Sender<bool>,
 }
 
 impl Shared {

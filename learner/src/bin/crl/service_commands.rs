@@ -11,6 +11,7 @@ use clap::{Args, Subcommand};
 use crl_proto::v1 as pb;
 
 use crate::train_commands::{load_actor, start_run, FreshRun, TrainArgs};
+use crl_learner::run_dir::RunDir;
 
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -25,7 +26,15 @@ pub struct LearnerArgs {
     /// Also serve Prometheus metrics over HTTP on this address (e.g. 0.0.0.0:9464).
     #[arg(long)]
     metrics_listen: Option<SocketAddr>,
+    /// Keep the run in this directory, resuming from its `learner-checkpoint.safetensors` when
+    /// it has one (what a restarted container does); without it, each start is a new run under
+    /// `--runs-dir`.
+    #[arg(long, value_name = "DIR")]
+    run_dir: Option<PathBuf>,
 }
+
+/// File name of the gRPC learner's checkpoint in its run directory.
+const LEARNER_CHECKPOINT: &str = "learner-checkpoint.safetensors";
 
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
@@ -35,20 +44,46 @@ fn init_tracing() {
 pub fn learner(a: LearnerArgs) -> Result<()> {
     init_tracing();
     if a.run.resume.is_some() || a.run.export.is_some() {
-        bail!("`crl learner` does not take --resume or --export; the final actor is written to the run directory as policy.safetensors");
+        bail!("`crl learner` does not take --resume or --export; use --run-dir DIR to resume, and find the final actor in the run directory as policy.safetensors");
     }
-    let FreshRun { cfg, scenario, path: run_path, run } = start_run(&a.run)?;
+    let (snap, run_path, run) = match &a.run_dir {
+        Some(dir) if dir.join(LEARNER_CHECKPOINT).exists() => {
+            let path = dir.join(LEARNER_CHECKPOINT);
+            let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            let mut snap = crl_learner::checkpoint::learner_from_bytes(&bytes)
+                .with_context(|| format!("checkpoint {} is not usable", path.display()))?;
+            a.run.apply_budget(&mut snap.cfg.schedule);
+            eprintln!(
+                "crl: learner resuming {} at {} env steps, {} updates",
+                dir.display(),
+                snap.progress.env_steps,
+                snap.progress.updates
+            );
+            let run = RunDir::open(dir, true)?;
+            (snap, dir.clone(), run)
+        }
+        pinned => {
+            let FreshRun { cfg, scenario, path, run } = start_run(&a.run, pinned.as_deref())?;
+            (crl_learner::service::fresh(cfg, scenario)?, path, run)
+        }
+    };
     eprintln!(
         "crl: learner training {} up to {} env steps in {}, listening on {}",
-        cfg.scenario,
-        cfg.schedule.total_env_steps,
+        snap.cfg.scenario,
+        snap.cfg.schedule.total_env_steps,
         run_path.display(),
         a.listen
     );
-    let shared = crl_learner::service::train(cfg, scenario, a.listen, a.metrics_listen, Box::new(run), a.exit_when_done)?;
+    let opts = crl_learner::service::ServeOptions {
+        listen: a.listen,
+        metrics_listen: a.metrics_listen,
+        exit_when_done: a.exit_when_done,
+        checkpoint: Some(run_path.join(LEARNER_CHECKPOINT)),
+    };
+    let (shared, ended) = crl_learner::service::train(snap, opts, Box::new(run))?;
     let p = shared.current();
     std::fs::write(run_path.join("policy.safetensors"), p.bytes.as_slice())?;
-    eprintln!("crl: final policy version {} in {}", p.version, run_path.join("policy.safetensors").display());
+    eprintln!("crl: learner {ended:?}; policy version {} in {}", p.version, run_path.join("policy.safetensors").display());
     Ok(())
 }
 
@@ -79,7 +114,8 @@ pub struct WorkerArgs {
     /// Learner address.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     learner: String,
-    /// This worker's id, unique among the learner's workers (default: the process id).
+    /// This worker's id, unique among the learner's workers (default: derived from the host
+    /// name and the process id).
     #[arg(long)]
     id: Option<u64>,
     /// Environment instances (default: the learner's `worker.num_envs`).
@@ -93,11 +129,19 @@ pub struct WorkerArgs {
     max_retries: u32,
 }
 
+/// A worker id from the host name and the process id: containers all run their worker as
+/// process 1, so the process id alone would give every container the same id.
+fn default_worker_id() -> u64 {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    let fnv = host.trim().bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3));
+    crl_shared::seeds::mix(fnv ^ std::process::id() as u64) % 1_000_000_000
+}
+
 pub fn rollout_worker(a: WorkerArgs) -> Result<()> {
     init_tracing();
     let cfg = crl_rollout_worker::client::ClientConfig {
         learner: a.learner,
-        worker_id: a.id.unwrap_or(std::process::id() as u64),
+        worker_id: a.id.unwrap_or_else(default_worker_id),
         num_envs: a.num_envs,
         scenario: a.scenario,
         initial_backoff: Duration::from_millis(200),
@@ -137,10 +181,40 @@ enum Query {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The standard gRPC health check of the Learner service: exits 0 when it is serving (what
+    /// the container health checks and Kubernetes probes run).
+    Health {
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 3.0)]
+        timeout: f64,
+    },
+}
+
+/// `grpc.health.v1.Health/Check` for the Learner service.
+async fn health_check(addr: &str, timeout: f64) -> Result<()> {
+    use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+    let check = async {
+        let channel = tonic::transport::Endpoint::from_shared(addr.to_string())?.connect().await?;
+        let service = "continuum_rl.v1.Learner".to_string();
+        let r = HealthClient::new(channel).check(HealthCheckRequest { service }).await?.into_inner();
+        anyhow::Ok(r.status())
+    };
+    match tokio::time::timeout(Duration::from_secs_f64(timeout), check).await {
+        Err(_) => bail!("no health answer from {addr} within {timeout} s"),
+        Ok(Err(e)) => bail!("health check of {addr} failed: {e:#}"),
+        Ok(Ok(ServingStatus::Serving)) => {
+            println!("SERVING");
+            Ok(())
+        }
+        Ok(Ok(other)) => bail!("the learner at {addr} reports {other:?}"),
+    }
 }
 
 pub fn query(a: QueryArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    if let Query::Health { timeout } = a.what {
+        return rt.block_on(health_check(&a.learner, timeout));
+    }
     rt.block_on(async {
         let mut c = pb::learner_client::LearnerClient::connect(a.learner.clone())
             .await
@@ -182,6 +256,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 std::fs::write(&out, &p.safetensors).with_context(|| format!("cannot write {}", out.display()))?;
                 eprintln!("crl: policy version {} ({} bytes) written to {}", p.version, p.safetensors.len(), out.display());
             }
+            Query::Health { .. } => unreachable!("answered above"),
         }
         Ok(())
     })

@@ -144,6 +144,9 @@ pub struct SimulateArgs {
     /// tolerance; `--policy oracle`).
     #[arg(long, default_value_t = 0.0)]
     goal_radius: f64,
+    /// The oracle acts with the mean of its next this many actions (`--policy oracle`).
+    #[arg(long, default_value_t = 1)]
+    horizon: u32,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -162,6 +165,7 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         grid_step: a.grid_step,
         node_margin: a.node_margin,
         goal_radius: a.goal_radius,
+        horizon: a.horizon,
         ..Default::default()
     };
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);

@@ -53,6 +53,18 @@ pub struct TrainArgs {
     pub(crate) resume: Option<PathBuf>,
 }
 
+impl TrainArgs {
+    /// `--steps` and `--time-budget` over a schedule (new or resumed).
+    pub(crate) fn apply_budget(&self, s: &mut crl_learner::config::ScheduleConfig) {
+        if let Some(n) = self.steps {
+            s.total_env_steps = n;
+        }
+        if let Some(t) = self.time_budget {
+            s.time_budget_s = t;
+        }
+    }
+}
+
 /// Live progress on stderr: one rewritten line on a terminal, a line every 10 s otherwise.
 struct ProgressBar {
     start: Instant,
@@ -139,12 +151,7 @@ fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
     if let Some(s) = a.seed {
         cfg.seed = s;
     }
-    if let Some(s) = a.steps {
-        cfg.schedule.total_env_steps = s;
-    }
-    if let Some(t) = a.time_budget {
-        cfg.schedule.time_budget_s = t;
-    }
+    a.apply_budget(&mut cfg.schedule);
     cfg.validate().map_err(anyhow::Error::msg)?;
     Ok(cfg)
 }
@@ -158,14 +165,17 @@ pub(crate) struct FreshRun {
     pub(crate) run: RunDir,
 }
 
-/// Resolves `a` into a configuration and scenario and opens the new run's directory; `crl train`
-/// and `crl learner` start runs the same way.
-pub(crate) fn start_run(a: &TrainArgs) -> Result<FreshRun> {
+/// Resolves `a` into a configuration and scenario and opens the new run's directory (`pinned`,
+/// or a new one under `--runs-dir`); `crl train` and `crl learner` start runs the same way.
+pub(crate) fn start_run(a: &TrainArgs, pinned: Option<&Path>) -> Result<FreshRun> {
     let cfg = load_config(a)?;
     let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
     let scenario = reg.get(&cfg.scenario)?.clone();
     let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let path = a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now)));
+    let path = match pinned {
+        Some(p) => p.to_path_buf(),
+        None => a.runs_dir.join(format!("{}-{}-s{}-{}", cfg.scenario, a.name, cfg.seed, utc_stamp(now))),
+    };
     let run = RunDir::open(&path, false)?;
     std::fs::write(path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
     Ok(FreshRun { cfg, scenario, path, run })
@@ -175,18 +185,13 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let (mut trainer, run_path, mut run) = match &a.resume {
         Some(dir) => {
             let mut trainer = crl_learner::checkpoint::load(&dir.join("checkpoint.safetensors"))?;
-            if let Some(s) = a.steps {
-                trainer.cfg.schedule.total_env_steps = s;
-            }
-            if let Some(t) = a.time_budget {
-                trainer.cfg.schedule.time_budget_s = t;
-            }
+            a.apply_budget(&mut trainer.cfg.schedule);
             eprintln!("crl: resuming {} at {} env steps, {} updates", dir.display(), trainer.progress.env_steps, trainer.progress.updates);
             let run = RunDir::open(dir, true)?;
             (trainer, dir.clone(), run)
         }
         None => {
-            let fresh = start_run(&a)?;
+            let fresh = start_run(&a, None)?;
             (Trainer::new(fresh.cfg, fresh.scenario)?, fresh.path, fresh.run)
         }
     };
