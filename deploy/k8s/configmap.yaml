@@ -22,6 +22,7 @@ data:
     grid_step = 0.2
     goal_radius = 0.01
     node_margin = 0.01
+    horizon = 8
     [worker.noise]
     kind = "gaussian"
     sigma = 0.1

@@ -187,3 +187,21 @@ impl TrainConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_learning_rate_falls_linearly_to_its_final_fraction_and_stays() {
+        let s = ScheduleConfig { total_env_steps: 1000, final_lr_fraction: 0.1, ..ScheduleConfig::default() };
+        assert_eq!(s.lr_scale(0), 1.0);
+        assert!((s.lr_scale(500) - 0.55).abs() < 1e-12);
+        assert!((s.lr_scale(1000) - 0.1).abs() < 1e-12);
+        assert!((s.lr_scale(5000) - 0.1).abs() < 1e-12, "past the budget it stays at the final fraction");
+        assert_eq!(ScheduleConfig::default().lr_scale(12_345), 1.0, "the default is the paper's constant rate");
+        let mut cfg = TrainConfig::default();
+        cfg.schedule.final_lr_fraction = 0.0;
+        assert!(cfg.validate().unwrap_err().contains("final_lr_fraction"));
+    }
+}
