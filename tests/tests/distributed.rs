@@ -21,6 +21,21 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// A `crl learner` process with these arguments, its output discarded.
+fn learner(args: &[&str]) -> Proc {
+    let child =
+        Command::new(binary("crl")).arg("learner").args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("learner starts");
+    Proc(child)
+}
+
+/// An empty scratch directory for one test.
+fn fresh_dir(prefix: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 fn worker(addr: &str, id: u64) -> Proc {
     let child = Command::new(binary("crl"))
         .args(["rollout-worker", "--learner", addr, "--id", &id.to_string()])
@@ -81,9 +96,7 @@ const SMALL_CONFIG: &str = "[ddpg]\nactor_architecture = \"A1\"\ncritic_architec
 
 #[tokio::test(flavor = "current_thread")]
 async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_bad_requests() {
-    let dir = std::env::temp_dir().join(format!("crl-dist-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("crl-dist");
     let cfg = dir.join("dist.toml");
     // Small networks (A1) and a small budget keep this short; publish every 20 updates.
     std::fs::write(&cfg, SMALL_CONFIG).unwrap();
@@ -91,15 +104,16 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let listen = format!("127.0.0.1:{port}");
     let addr = format!("http://{listen}");
     let metrics = format!("127.0.0.1:{}", free_port());
-    let _learner = Proc(
-        Command::new(binary("crl"))
-            .args(["learner", "--config", cfg.to_str().unwrap(), "--listen", &listen, "--runs-dir", dir.to_str().unwrap()])
-            .args(["--metrics-listen", &metrics])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("learner starts"),
-    );
+    let _learner = learner(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--listen",
+        &listen,
+        "--runs-dir",
+        dir.to_str().unwrap(),
+        "--metrics-listen",
+        &metrics,
+    ]);
     let mut client = connect(&addr).await;
     let w1 = worker(&addr, 1);
     let _w2 = worker(&addr, 2);
@@ -174,24 +188,13 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
 /// the restart by reconnecting.
 #[tokio::test(flavor = "current_thread")]
 async fn a_stopped_learner_resumes_from_its_checkpoint_and_its_worker_reconnects() {
-    let dir = std::env::temp_dir().join(format!("crl-resume-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("crl-resume");
     let cfg = dir.join("small.toml");
     std::fs::write(&cfg, format!("{SMALL_CONFIG}checkpoint_every = 50\n")).unwrap();
     let run = dir.join("run");
     let listen = format!("127.0.0.1:{}", free_port());
     let addr = format!("http://{listen}");
-    let start_learner = || {
-        Proc(
-            Command::new(binary("crl"))
-                .args(["learner", "--config", cfg.to_str().unwrap(), "--listen", &listen, "--run-dir", run.to_str().unwrap()])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .expect("learner starts"),
-        )
-    };
+    let start_learner = || learner(&["--config", cfg.to_str().unwrap(), "--listen", &listen, "--run-dir", run.to_str().unwrap()]);
     let learner = start_learner();
     let mut client = connect(&addr).await;
     let _w = worker(&addr, 7);
@@ -230,17 +233,9 @@ fn the_python_grpc_example_queries_a_real_learner() {
         eprintln!("SKIPPED: python3 with grpcio and grpcio-tools not found (CI installs them)");
         return;
     }
-    let dir = std::env::temp_dir().join(format!("crl-py-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = fresh_dir("crl-py");
     let listen = format!("127.0.0.1:{}", free_port());
-    let _learner = Proc(
-        Command::new(binary("crl"))
-            .args(["learner", "--scenario", "medium", "--listen", &listen, "--runs-dir", dir.to_str().unwrap()])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("learner starts"),
-    );
+    let _learner = learner(&["--scenario", "medium", "--listen", &listen, "--runs-dir", dir.to_str().unwrap()]);
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/query_learner.py");
     let deadline = Instant::now() + Duration::from_secs(60);
     let out = loop {

@@ -256,7 +256,8 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 std::fs::write(&out, &p.safetensors).with_context(|| format!("cannot write {}", out.display()))?;
                 eprintln!("crl: policy version {} ({} bytes) written to {}", p.version, p.safetensors.len(), out.display());
             }
-            Query::Health { .. } => unreachable!("answered above"),
+            // Answered above, before a Learner client is made.
+            Query::Health { .. } => {}
         }
         Ok(())
     })
