@@ -6,7 +6,9 @@
 # `docker compose` (v2) reads the same file. SCENARIO (easy, medium, hard, or smoke for a quick
 # check) picks deploy/configs/$SCENARIO.toml and the run directory /runs/$SCENARIO on the `runs`
 # volume; the workers train whatever the learner trains; the learner resumes from the
-# checkpoint there when it restarts, and the workers reconnect on their own.
+# checkpoint there when it restarts, and the workers reconnect on their own. Set WORKER_TOKEN
+# and READER_TOKEN to require bearer tokens (workers get the worker one; `crl query` then needs
+# `CRL_TOKEN=$READER_TOKEN`); unset, the learner is open to anyone who reaches its port.
 version: "3.8"
 
 services:
@@ -20,6 +22,9 @@ services:
     ports:
       - "${LEARNER_PORT:-50051}:50051"
       - "${METRICS_PORT:-9464}:9464"
+    environment:
+      CRL_WORKER_TOKEN: ${WORKER_TOKEN:-}
+      CRL_READER_TOKEN: ${READER_TOKEN:-}
     volumes:
       - runs:/runs
     healthcheck:
@@ -36,6 +41,8 @@ services:
     image: continuum-rl-worker:${TAG:-latest}
     command:
       - --learner=http://learner:50051
+    environment:
+      CRL_TOKEN: ${WORKER_TOKEN:-}
     depends_on:
       - learner
     restart: unless-stopped

@@ -6,10 +6,12 @@
 Generates the client stubs from `proto/continuum_rl/v1/learner.proto` into a temporary folder
 (grpcio-tools' protoc), then calls Status, GetPolicy and Act (with an observation of zeros and
 with a task given as curvatures, goal and obstacles) and prints one JSON object. Exits non-zero
-if any answer breaks the contract (an action outside [-1, 1], a wrong count).
+if any answer breaks the contract (an action outside [-1, 1], a wrong count). A learner that
+requires tokens gets the reader token from the CRL_TOKEN variable as `authorization: Bearer`.
 """
 import importlib
 import json
+import os
 import re
 import pathlib
 import sys
@@ -36,10 +38,25 @@ def obstacle_count(layout):
     return sum(1 for f in layout if re.match(r"^\(?d_\d+", f))
 
 
+class AuthInterceptor(grpc.UnaryUnaryClientInterceptor):
+    """Adds the bearer token to every unary call."""
+
+    def __init__(self, token):
+        self.metadata = (("authorization", f"Bearer {token}"),)
+
+    def intercept_unary_unary(self, continuation, details, request):
+        details = details._replace(metadata=tuple(details.metadata or ()) + self.metadata)
+        return continuation(details, request)
+
+
 def main():
     address = sys.argv[1] if len(sys.argv) > 1 else "127.0.0.1:50051"
     pb, rpc = generated_modules()
+    token = os.environ.get("CRL_TOKEN", "").strip()
     with grpc.insecure_channel(address) as channel:
+        if token:
+            auth = AuthInterceptor(token)
+            channel = grpc.intercept_channel(channel, auth)
         stub = rpc.LearnerStub(channel)
         status = stub.Status(pb.StatusRequest(), timeout=10)
         policy = stub.GetPolicy(pb.GetPolicyRequest(), timeout=10)

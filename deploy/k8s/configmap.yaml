@@ -23,6 +23,7 @@ data:
     goal_radius = 0.01
     node_margin = 0.01
     horizon = 8
+    follow_learner = 1
     [worker.noise]
     kind = "gaussian"
     sigma = 0.1

@@ -5,9 +5,14 @@
 //! Starts a learner in this process (paper networks, `easy`, replay ratio 0 so it only
 //! ingests), then for 1, 2, 4 and 8 synthetic producers (worker sessions streaming valid
 //! 64-row batches as fast as credits allow) prints transitions/s received over 3 s, and the
-//! latency of 2,000 sequential batch-1 `Act` calls (p50, p99) and their rate.
+//! latency of 2,000 sequential batch-1 `Act` calls (p50, p99) and their rate. Then a second
+//! learner that trains (one update per transition, new weights every `publish_every` updates)
+//! and, for 1, 2 and 4 producers, the weight broadcast latency: from the moment the learner
+//! starts packing a version to the moment a producer has unpacked it into an actor, as a worker
+//! does (one clock, so the difference is exact).
 
 use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crl_learner::config::TrainConfig;
@@ -21,7 +26,9 @@ use tokio_stream::StreamExt;
 struct Quiet;
 impl TrainObserver for Quiet {}
 
-async fn producer(addr: String, id: u64, stop: Instant) {
+/// A worker session that streams synthetic transitions as credits allow until `stop`; with
+/// `broadcast`, it unpacks every policy it is sent and records the latency in microseconds.
+async fn producer(addr: String, id: u64, stop: Instant, broadcast: Option<Arc<Mutex<Vec<f64>>>>) {
     let mut c = LearnerClient::connect(addr).await.unwrap().max_decoding_message_size(64 << 20);
     let (tx, rx) = tokio::sync::mpsc::channel(16);
     tx.send(pb::WorkerMessage { kind: Some(Up::Hello(pb::Hello { worker_id: id, scenario: String::new(), num_envs: 8 })) }).await.unwrap();
@@ -45,6 +52,13 @@ async fn producer(addr: String, id: u64, stop: Instant) {
         while credits < rows as u64 {
             match down.next().await {
                 Some(Ok(pb::LearnerMessage { kind: Some(Down::Credits(k)) })) => credits += k.rows,
+                Some(Ok(pb::LearnerMessage { kind: Some(Down::Policy(p)) })) => {
+                    if let Some(lat) = &broadcast {
+                        let exported = crl_shared::export::ExportedActor::from_bytes(&p.safetensors).unwrap();
+                        crl_shared::network::Mlp::from_weights(&exported.weights).unwrap();
+                        lat.lock().unwrap().push((crl_shared::unix_micros() - p.published_unix_micros) as f64);
+                    }
+                }
                 Some(Ok(_)) => {}
                 _ => return,
             }
@@ -56,33 +70,54 @@ async fn producer(addr: String, id: u64, stop: Instant) {
     }
 }
 
-fn main() {
+/// Starts a learner with `cfg` (paper networks, `easy`) on a free loopback port in a thread of
+/// this process; returns its address.
+fn start_learner(cfg: TrainConfig) -> String {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let listen: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let addr = format!("http://{listen}");
+    let scenario = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
+    let opts = crl_learner::service::ServeOptions {
+        listen,
+        metrics_listen: None,
+        exit_when_done: false,
+        checkpoint: None,
+        tokens: crl_proto::auth::Tokens::open(),
+    };
+    let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
+    std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));
+    format!("http://{listen}")
+}
+
+async fn connect(addr: &str) -> LearnerClient<tonic::transport::Channel> {
+    loop {
+        match LearnerClient::connect(addr.to_string()).await {
+            Ok(c) => break c,
+            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
+        }
+    }
+}
+
+/// The `p`th percentile of sorted values (NaN when there are none).
+fn percentile(sorted: &[f64], p: usize) -> f64 {
+    sorted.get((sorted.len() * p / 100).min(sorted.len().saturating_sub(1))).copied().unwrap_or(f64::NAN)
+}
+
+fn main() {
     let mut cfg = TrainConfig::default();
     cfg.schedule.updates_per_env_step = 0.0;
     cfg.schedule.total_env_steps = u64::MAX / 2;
     cfg.schedule.eval_every_env_steps = 0;
     cfg.schedule.replay_capacity = 200_000;
-    let scenario = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
-    let opts = crl_learner::service::ServeOptions { listen, metrics_listen: None, exit_when_done: false, checkpoint: None };
-    let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
-    std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));
+    let addr = start_learner(cfg.clone());
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     rt.block_on(async {
-        let mut client = loop {
-            match LearnerClient::connect(addr.clone()).await {
-                Ok(c) => break c,
-                Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
-            }
-        };
+        let mut client = connect(&addr).await;
         let mut next_id = 1;
         for n in [1u64, 2, 4, 8] {
             let before = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
             let t0 = Instant::now();
             let stop = t0 + Duration::from_secs(3);
-            let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop))).collect();
+            let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop, None))).collect();
             next_id += n;
             for t in tasks {
                 let _ = t.await;
@@ -106,9 +141,40 @@ fn main() {
         lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
         println!(
             "Act, batch 1, sequential: p50 {:.0} us, p99 {:.0} us, {:.0} calls/s",
-            lat[lat.len() / 2],
-            lat[lat.len() * 99 / 100],
+            percentile(&lat, 50),
+            percentile(&lat, 99),
             2000.0 / total
         );
+    });
+    // Broadcast: a learner that trains and publishes every 10 updates (configs/distributed-easy.toml).
+    cfg.schedule.updates_per_env_step = 1.0;
+    cfg.schedule.publish_every = 10;
+    let addr = start_learner(cfg);
+    rt.block_on(async {
+        let mut client = connect(&addr).await;
+        let mut next_id = 1;
+        for n in [1u64, 2, 4] {
+            let lat = Arc::new(Mutex::new(Vec::new()));
+            let before = client.status(pb::StatusRequest {}).await.unwrap().into_inner();
+            let t0 = Instant::now();
+            let stop = t0 + Duration::from_secs(5);
+            let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop, Some(lat.clone())))).collect();
+            next_id += n;
+            for t in tasks {
+                let _ = t.await;
+            }
+            let after = client.status(pb::StatusRequest {}).await.unwrap().into_inner();
+            let mut lat = std::mem::take(&mut *lat.lock().unwrap());
+            lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            let secs = t0.elapsed().as_secs_f64();
+            println!(
+                "broadcast, {n} producer(s), publish every 10 updates: {} deliveries, p50 {:.0} us, p99 {:.0} us ({:.0} updates/s)",
+                lat.len(),
+                percentile(&lat, 50),
+                percentile(&lat, 99),
+                (after.updates - before.updates) as f64 / secs
+            );
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
     });
 }

@@ -3,6 +3,8 @@
 //! then transitions go up as credits allow and new actor weights come down. When the learner
 //! goes away the client reconnects with jittered exponential backoff and starts fresh episodes.
 
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::Arc;
 use std::time::Duration;
 
 use crl_proto::v1 as pb;
@@ -17,6 +19,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::StreamExt;
 
+use crate::metrics::WorkerMetrics;
 use crate::worker::{EpisodeSummary, RolloutWorker, TransitionBlock, WorkerConfig};
 
 /// How a worker process finds and talks to its learner.
@@ -36,6 +39,10 @@ pub struct ClientConfig {
     pub max_backoff: Duration,
     /// Give up after this many consecutive failed connects (0: never).
     pub max_retries: u32,
+    /// Counters for the worker's metrics page (`crl rollout-worker --metrics-listen`).
+    pub metrics: Arc<WorkerMetrics>,
+    /// Bearer token with the worker role, when the learner requires one.
+    pub token: Option<crl_proto::auth::Secret>,
 }
 
 /// Why a session ended.
@@ -89,18 +96,18 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
     if tx.send(pb::WorkerMessage { kind: Some(Up::Hello(hello)) }).await.is_err() {
         return SessionEnd::Lost("stream closed before hello".into(), false);
     }
-    let mut down = match client.worker_session(ReceiverStream::new(rx)).await {
+    let mut request = tonic::Request::new(ReceiverStream::new(rx));
+    if let Some(t) = &cfg.token {
+        t.attach(request.metadata_mut());
+    }
+    let mut down = match client.worker_session(request).await {
         Ok(r) => r.into_inner(),
-        Err(s) if s.code() == tonic::Code::InvalidArgument || s.code() == tonic::Code::AlreadyExists => {
-            return SessionEnd::Refused(s.message().to_string())
-        }
+        Err(s) if refusal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
         Err(s) => return SessionEnd::Lost(format!("session refused: {}", s.message()), false),
     };
     let welcome = match down.next().await {
         Some(Ok(pb::LearnerMessage { kind: Some(Down::Welcome(w)) })) => w,
-        Some(Err(s)) if s.code() == tonic::Code::InvalidArgument || s.code() == tonic::Code::AlreadyExists => {
-            return SessionEnd::Refused(s.message().to_string())
-        }
+        Some(Err(s)) if refusal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
         other => return SessionEnd::Lost(format!("expected a welcome, got {other:?}"), false),
     };
     // The learner sends the current policy right after the welcome; it fixes the actor's shape.
@@ -118,6 +125,9 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
     let mut pending_demo = false;
     let mut block = TransitionBlock::default();
     let mut episodes: Vec<EpisodeSummary> = Vec::new();
+    let m = &cfg.metrics;
+    m.sessions.fetch_add(1, Relaxed);
+    m.policy_version.store(first.version, Relaxed);
     tracing::info!(worker = cfg.worker_id, session, envs = worker.num_envs(), "session started");
     loop {
         // Take every message that is already there, then act if credits allow.
@@ -136,7 +146,7 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
                 Some(Ok(pb::LearnerMessage { kind })) => match kind {
                     Some(Down::Credits(c)) => credits += c.rows,
                     Some(Down::Policy(p)) => {
-                        if let Err(e) = adopt_policy(&mut worker, &p) {
+                        if let Err(e) = adopt_policy(&mut worker, &p, m) {
                             return SessionEnd::Refused(format!("policy version {}: {e}", p.version));
                         }
                     }
@@ -156,6 +166,9 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
             return SessionEnd::Refused(format!("worker step failed: {e}"));
         }
         credits = credits.saturating_sub(block.len() as u64);
+        m.env_steps.fetch_add(block.len() as u64, Relaxed);
+        m.episodes.fetch_add(episodes.len() as u64, Relaxed);
+        m.successes.fetch_add(episodes.iter().filter(|e| e.status == Status::Success).count() as u64, Relaxed);
         append(&mut pending, &block);
         if pending.len() >= rows_per_message {
             if let Err(e) = flush(&tx, &mut pending, pending_demo).await {
@@ -169,6 +182,13 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
             }
         }
     }
+}
+
+/// Codes that say the learner will not take this worker as it is (a bad hello, a taken id, a
+/// missing or wrong token): retrying cannot help.
+fn refusal(code: tonic::Code) -> bool {
+    use tonic::Code::*;
+    matches!(code, InvalidArgument | AlreadyExists | Unauthenticated | PermissionDenied)
 }
 
 /// The worker core for this session, from the learner's welcome and first policy. Each session
@@ -188,9 +208,18 @@ fn build_worker(cfg: &ClientConfig, w: &pb::Welcome, first: &pb::PolicyWeights, 
     Ok(worker)
 }
 
-fn adopt_policy(worker: &mut RolloutWorker, p: &pb::PolicyWeights) -> Result<(), String> {
+fn adopt_policy(worker: &mut RolloutWorker, p: &pb::PolicyWeights, m: &WorkerMetrics) -> Result<(), String> {
     let actor = ExportedActor::from_bytes(&p.safetensors)?;
-    worker.set_policy(&actor.weights, p.version).map(|_| ())
+    if !worker.set_policy(&actor.weights, p.version)? {
+        return Ok(());
+    }
+    m.policy_version.store(p.version, Relaxed);
+    if p.published_unix_micros > 0 {
+        let latency_us = crl_shared::unix_micros() - p.published_unix_micros;
+        m.broadcast_latency_us.store(latency_us, Relaxed);
+        tracing::debug!(version = p.version, latency_us, "adopted policy (latency exact on a shared clock)");
+    }
+    Ok(())
 }
 
 fn append(into: &mut TransitionBlock, b: &TransitionBlock) {
@@ -256,6 +285,8 @@ mod tests {
             initial_backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(2),
             max_retries: 0,
+            metrics: Default::default(),
+            token: None,
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for tries in 1..20 {

@@ -7,6 +7,7 @@
 //! learner.
 
 pub mod client;
+pub mod metrics;
 pub mod noise;
 pub mod worker;
 

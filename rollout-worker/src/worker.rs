@@ -298,14 +298,18 @@ impl RolloutWorker {
         out.labels.clear();
         let random = self.env_steps < self.cfg.random_steps;
         let demonstrating = self.is_demonstrating();
+        let learner_acts = !random && !demonstrating;
+        if learner_acts {
+            self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
+        }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
-            let teacher: &mut dyn Controller = match self.cfg.demonstrator {
-                Demonstrator::Baseline => &mut self.baseline,
-                Demonstrator::Oracle => &mut self.oracle,
-            };
             out.labels.resize(n * SECTIONS, 0.0);
-            teacher.act_batch(&envs, self.envs.obs(), &mut out.labels);
+            match self.cfg.demonstrator {
+                Demonstrator::Baseline => self.baseline.act_batch(&envs, self.envs.obs(), &mut out.labels),
+                // The learner's own (noise-free) action, for labels that follow its route choice.
+                Demonstrator::Oracle => self.oracle.label_batch(&envs, learner_acts.then_some(&self.actions[..]), &mut out.labels),
+            }
             for a in out.labels.iter_mut() {
                 *a = a.clamp(-1.0, 1.0);
             }
@@ -317,8 +321,6 @@ impl RolloutWorker {
         } else {
             if demonstrating {
                 self.actions.copy_from_slice(&out.labels);
-            } else {
-                self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
             }
             for (i, noise) in self.noise.iter_mut().enumerate() {
                 noise.perturb(&mut self.rng, &mut self.actions[i * SECTIONS..(i + 1) * SECTIONS], 1.0);

@@ -38,3 +38,10 @@ pub use config::{CollisionMode, EnvConfig, ObservationPreset, RewardConfig, Robo
 pub use env::{Env, Status, StepOutcome};
 pub use error::{ConfigError, EnvError};
 pub use scenario::{Scenario, ScenarioRegistry};
+
+/// Microseconds since the Unix epoch on this machine's clock (0 when the clock is set before
+/// it): the time stamp of a published policy, so a worker on the same clock measures the
+/// broadcast latency.
+pub fn unix_micros() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_micros() as i64)
+}

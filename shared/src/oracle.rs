@@ -41,15 +41,25 @@ pub struct OracleConfig {
     /// along the edge of the node margin), the mean is the net way it goes, which a network can
     /// learn; the switching actions themselves average to a standstill in a regression.
     pub horizon: u32,
+    /// When set, a label follows the learner's own action where routes are nearly as good: of
+    /// the clear moves within this many grid moves of the fewest left (and still closer to the
+    /// goal than here), the one closest in direction to the action the learner took. Where two
+    /// ways round an obstacle cost about the same, the teacher's rule flips between them across
+    /// a boundary in state space, and a regression learns their mean, which heads into the
+    /// obstacle; following the learner's side removes the flip. Unset: the fewest moves.
+    pub follow_learner: Option<u16>,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0, horizon: 1 }
+        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0, horizon: 1, follow_learner: None }
     }
 }
 
 const UNREACHED: u16 = u16::MAX;
+
+/// A candidate move: moves left from its end, the tip-goal distance there, its direction.
+type Move = (u16, f64, [f64; SECTIONS]);
 
 /// Nodes whose tip lies within this many metres beyond the goal radius keep only
 /// `NEAR_GOAL_MARGIN` (when the node margin is larger).
@@ -162,18 +172,29 @@ impl GridOracle {
     /// so the path runs parallel to a grid path instead of cutting its corners. Near the goal,
     /// or where no move leads anywhere, the [`finishing_action`] (a one-step search).
     pub fn action(&self, env: &Env) -> [f32; SECTIONS] {
+        self.action_following(env, None)
+    }
+
+    /// [`GridOracle::action`], or with `learner` (the learner's action at this state) and
+    /// `follow_learner` set, the near-best move closest to it.
+    pub fn action_following(&self, env: &Env, learner: Option<[f32; SECTIONS]>) -> [f32; SECTIONS] {
         let q = *env.q();
         let cfg = env.config();
         let r = &cfg.robot;
         let goal = env.episode().goal;
         let obstacles = &env.episode().obstacles;
         let here = self.dist[self.nearest(&q)];
-        let mut best: Option<(u16, f64, [f64; SECTIONS])> = None;
+        let follow = match (self.cfg.follow_learner, learner) {
+            (Some(slack), Some(a)) => unit(a).map(|a| (slack, a)),
+            _ => None,
+        };
+        let mut best: Option<Move> = None;
         // Off the free grid (the node margin blocks the nearest node), look up to three grid
         // steps out for the way back onto it.
         let reach = if here == UNREACHED { 3 } else { 1 };
         if env.error() > self.cfg.approach_radius && here != 0 {
             for steps in 1..=reach {
+                let mut options = Vec::new();
                 for dir in MOVES {
                     let len = steps as f64 * self.cfg.grid_step;
                     let end: Curvatures = std::array::from_fn(|s| (q[s] + dir[s] * len).clamp(r.k_min, r.k_max));
@@ -182,12 +203,32 @@ impl GridOracle {
                         continue;
                     }
                     let e = distance(&forward(&end, &r.section_lengths).point(), &goal);
-                    // The search checks nodes, not the way between them: refuse a move whose
-                    // first grid step would touch an obstacle.
-                    if best.is_none_or(|(bd, be, _)| (d, e) < (bd, be)) && self.move_is_clear(cfg, obstacles, &q, &dir) {
-                        best = Some((d, e, dir));
-                    }
+                    options.push((d, e, dir));
                 }
+                // The search checks nodes, not the way between them: refuse a move whose
+                // first grid step would touch an obstacle.
+                options.sort_by(|x, y| (x.0, x.1).partial_cmp(&(y.0, y.1)).unwrap_or(std::cmp::Ordering::Equal));
+                best = match follow {
+                    None => options.into_iter().find(|(_, _, dir)| self.move_is_clear(cfg, obstacles, &q, dir)),
+                    Some((slack, a)) => {
+                        let clear: Vec<_> = options.into_iter().filter(|(_, _, dir)| self.move_is_clear(cfg, obstacles, &q, dir)).collect();
+                        let fewest = clear.first().map(|o| o.0);
+                        fewest
+                            .and_then(|f| {
+                                let near_best =
+                                    clear.into_iter().filter(|o| o.0 <= f.saturating_add(slack) && (here == UNREACHED || o.0 < here));
+                                // Highest cosine with the learner's action; the sort above breaks ties.
+                                near_best.fold(None, |acc: Option<(Move, f64)>, o| {
+                                    let c = cosine(&o.2, &a);
+                                    match acc {
+                                        Some((_, bc)) if bc >= c - 1e-9 => acc,
+                                        _ => Some((o, c)),
+                                    }
+                                })
+                            })
+                            .map(|(o, _)| o)
+                    }
+                };
                 if best.is_some() {
                     break;
                 }
@@ -260,7 +301,13 @@ impl GridOracle {
     /// The mean of the next `horizon` actions of [`GridOracle::action`] along its own path from
     /// `env`'s state (fewer when the episode ends first).
     pub fn smoothed_action(&self, env: &Env) -> [f32; SECTIONS] {
-        let first = self.action(env);
+        self.smoothed_action_following(env, None)
+    }
+
+    /// [`GridOracle::smoothed_action`] with every action of the look-ahead following `learner`
+    /// (see [`OracleConfig::follow_learner`]), so the mean stays on the learner's side.
+    pub fn smoothed_action_following(&self, env: &Env, learner: Option<[f32; SECTIONS]>) -> [f32; SECTIONS] {
+        let first = self.action_following(env, learner);
         if self.cfg.horizon <= 1 {
             return first;
         }
@@ -273,7 +320,7 @@ impl GridOracle {
                 Ok(out) if !out.status.done() => {}
                 _ => break,
             }
-            a = self.action(&sim);
+            a = self.action_following(&sim, learner);
             for s in 0..SECTIONS {
                 sum[s] += a[s] as f64;
             }
@@ -293,6 +340,18 @@ impl GridOracle {
             clearance(cfg, obstacles, &qi) > FINISH_CLEARANCE
         })
     }
+}
+
+/// `v` scaled to unit length, or `None` when it is (nearly) zero.
+fn unit(v: [f32; SECTIONS]) -> Option<[f64; SECTIONS]> {
+    let n = v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+    (n > 1e-3).then(|| v.map(|x| x as f64 / n))
+}
+
+/// Cosine of the angle between `dir` and the unit vector `unit`.
+fn cosine(dir: &[f64; SECTIONS], unit: &[f64; SECTIONS]) -> f64 {
+    let n = dir.iter().map(|x| x * x).sum::<f64>().sqrt();
+    dir.iter().zip(unit).map(|(d, u)| d * u).sum::<f64>() / n
 }
 
 /// Clearance the finishing step and the grid moves keep beyond `d_col`, metres.
@@ -423,6 +482,14 @@ impl OracleController {
 
 impl Controller for OracleController {
     fn act_batch(&mut self, envs: &[&Env], _obs: &[f32], actions: &mut [f32]) {
+        self.label_batch(envs, None, actions);
+    }
+}
+
+impl OracleController {
+    /// Its actions for `envs`, as labels for a learner that took `learner` there (one row per
+    /// env; used when `follow_learner` is set, see [`OracleConfig::follow_learner`]).
+    pub fn label_batch(&mut self, envs: &[&Env], learner: Option<&[f32]>, actions: &mut [f32]) {
         self.solved.resize_with(envs.len().max(self.solved.len()), || None);
         for (slot, (env, out)) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)).enumerate() {
             let fresh = !matches!(&self.solved[slot], Some((e, _)) if e == env.episode());
@@ -430,7 +497,8 @@ impl Controller for OracleController {
                 self.solved[slot] = Some((env.episode().clone(), GridOracle::solve(env.config(), env.episode(), self.cfg)));
             }
             let (_, grid) = self.solved[slot].as_ref().expect("solved above");
-            out.copy_from_slice(&grid.smoothed_action(env));
+            let own = learner.map(|a| std::array::from_fn(|s| a[slot * SECTIONS + s]));
+            out.copy_from_slice(&grid.smoothed_action_following(env, own));
         }
     }
 }
@@ -481,6 +549,36 @@ mod tests {
             }
             assert!(successes >= 11, "{successes} of {seeds} episodes succeeded");
         }
+    }
+
+    /// A teacher that follows its learner's route choice must still lead to the goal, however
+    /// bad the learner: here one that always wants the opposite of the plain label. Every label
+    /// is a near-best move that makes progress, so the episode still ends at the goal, and the
+    /// labels do differ from the plain ones (the option changes something).
+    #[test]
+    fn labels_that_follow_a_contrary_learner_still_lead_to_the_goal_without_collision() {
+        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, follow_learner: Some(1), ..OracleConfig::default() };
+        let cfg = EnvConfig::default();
+        let (mut successes, mut differing) = (0, 0);
+        for seed in 0..6u64 {
+            let scenario = if seed % 2 == 0 { "medium" } else { "hard" };
+            let mut env = Env::new(cfg.clone(), ScenarioRegistry::default().get(scenario).unwrap().clone(), 7_000 + seed).unwrap();
+            let grid = GridOracle::solve(&cfg, env.episode(), oc);
+            let status = loop {
+                let plain = grid.action(&env);
+                let followed = grid.action_following(&env, Some(plain.map(|v| -v)));
+                differing += (followed != plain) as usize;
+                assert_eq!(grid.action_following(&env, None), plain, "no learner action: the plain rule");
+                let out = env.step(&followed).unwrap();
+                if out.status.done() {
+                    break out.status;
+                }
+            };
+            assert_ne!(status, crate::env::Status::Collision, "{scenario} seed {}", 7_000 + seed);
+            successes += (status == crate::env::Status::Success) as usize;
+        }
+        assert!(successes >= 5, "{successes} of 6 episodes succeeded");
+        assert!(differing > 0, "following the learner never changed a label");
     }
 
     #[test]

@@ -37,8 +37,14 @@ fn fresh_dir(prefix: &str) -> std::path::PathBuf {
 }
 
 fn worker(addr: &str, id: u64) -> Proc {
+    worker_with(addr, id, &[])
+}
+
+/// A worker process with extra command-line arguments.
+fn worker_with(addr: &str, id: u64, extra: &[&str]) -> Proc {
     let child = Command::new(binary("crl"))
         .args(["rollout-worker", "--learner", addr, "--id", &id.to_string()])
+        .args(extra)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -116,7 +122,8 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     ]);
     let mut client = connect(&addr).await;
     let w1 = worker(&addr, 1);
-    let _w2 = worker(&addr, 2);
+    let worker_metrics = format!("127.0.0.1:{}", free_port());
+    let _w2 = worker_with(&addr, 2, &["--metrics-listen", &worker_metrics]);
 
     // Both connect; updates run and new versions are published.
     let s =
@@ -176,6 +183,20 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
         .unwrap_or_else(|| panic!("no crl_updates_total in {page}"));
     assert!(updates >= after.updates as f64, "{updates} < {}", after.updates);
     assert!(page.contains("crl_worker_env_steps_per_second{worker=\"2\"}"), "{page}");
+    // So does the worker's own page: its steps, its one session, the version it acts with and
+    // how long that version took to arrive.
+    let page = http_get(&worker_metrics, "/metrics");
+    let value = |name: &str| -> f64 {
+        page.lines()
+            .find_map(|l| l.strip_prefix(name).and_then(|v| v.strip_prefix(' ')))
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or_else(|| panic!("no {name} in {page}"))
+    };
+    assert!(value("crl_worker_env_steps_total") > 0.0, "{page}");
+    assert_eq!(value("crl_worker_sessions_total"), 1.0, "{page}");
+    assert!(value("crl_worker_policy_version") > 0.0, "{page}");
+    let latency = value("crl_worker_broadcast_latency_seconds");
+    assert!(latency > 0.0 && latency < 10.0, "{page}");
 
     // A restarted worker reconnects under its id.
     let _w1 = worker(&addr, 1);
@@ -235,11 +256,15 @@ fn the_python_grpc_example_queries_a_real_learner() {
     }
     let dir = fresh_dir("crl-py");
     let listen = format!("127.0.0.1:{}", free_port());
-    let _learner = learner(&["--scenario", "medium", "--listen", &listen, "--runs-dir", dir.to_str().unwrap()]);
+    // With tokens, so the example's reader token (CRL_TOKEN) is exercised too.
+    let tokens = dir.join("tokens.txt");
+    std::fs::write(&tokens, "worker py-w\nreader py-r\n").unwrap();
+    let _learner =
+        learner(&["--scenario", "medium", "--listen", &listen, "--runs-dir", dir.to_str().unwrap(), "--tokens", tokens.to_str().unwrap()]);
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/query_learner.py");
     let deadline = Instant::now() + Duration::from_secs(60);
     let out = loop {
-        let out = Command::new("python3").arg(&script).arg(&listen).output().expect("python runs");
+        let out = Command::new("python3").arg(&script).arg(&listen).env("CRL_TOKEN", "py-r").output().expect("python runs");
         if out.status.success() || Instant::now() > deadline {
             break out;
         }
@@ -252,5 +277,95 @@ fn the_python_grpc_example_queries_a_real_learner() {
     assert_eq!(report["wrong_size_act"], "INVALID_ARGUMENT");
     assert_eq!(report["action"].as_array().unwrap().len(), 3);
     assert_eq!(report["task_action"].as_array().map(|a| a.len()), Some(3), "{report}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Runs `cmd` to its end (killed and failed after `secs`), with its output.
+fn run_to_end(cmd: &mut Command, secs: u64) -> std::process::Output {
+    let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("command starts");
+    let deadline = Instant::now() + Duration::from_secs(secs);
+    while child.try_wait().expect("wait").is_none() {
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("{cmd:?} still running after {secs} s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// `msg` as a request carrying `token`.
+fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
+    r
+}
+
+/// `--tokens`: every call needs a token of the right role. No token or an unknown one:
+/// UNAUTHENTICATED; the other role's: PERMISSION_DENIED. A worker without the worker token is
+/// refused and exits with the reason (and does not print the token it was given); with it, it
+/// trains; `crl query` with the reader token answers.
+#[tokio::test(flavor = "current_thread")]
+async fn a_learner_with_tokens_answers_only_the_right_role() {
+    let dir = fresh_dir("crl-auth");
+    let cfg = dir.join("small.toml");
+    std::fs::write(&cfg, SMALL_CONFIG).unwrap();
+    let tokens = dir.join("tokens.txt");
+    std::fs::write(&tokens, "# roles\nworker w-secret-1\nreader r-secret-2\n").unwrap();
+    let (worker_file, reader_file) = (dir.join("worker.token"), dir.join("reader.token"));
+    std::fs::write(&worker_file, "w-secret-1\n").unwrap();
+    std::fs::write(&reader_file, "r-secret-2\n").unwrap();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let addr = format!("http://{listen}");
+    let _learner = learner(&[
+        "--config",
+        cfg.to_str().unwrap(),
+        "--listen",
+        &listen,
+        "--runs-dir",
+        dir.to_str().unwrap(),
+        "--tokens",
+        tokens.to_str().unwrap(),
+    ]);
+    let mut c = connect(&addr).await;
+
+    let err = c.status(pb::StatusRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unauthenticated, "{err:?}");
+    assert!(err.message().contains("needs a reader token"), "{}", err.message());
+    let err = c.status(with_token(pb::StatusRequest {}, "guess")).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unauthenticated, "{err:?}");
+    let err = c.get_policy(with_token(pb::GetPolicyRequest {}, "w-secret-1")).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::PermissionDenied, "{err:?}");
+    assert!(c.status(with_token(pb::StatusRequest {}, "r-secret-2")).await.is_ok());
+
+    for (token_file, needle) in [(None, "needs a worker token"), (Some(&reader_file), "a reader token may not call WorkerSession")] {
+        let mut cmd = Command::new(binary("crl"));
+        cmd.args(["rollout-worker", "--learner", &addr, "--id", "5"]).env_remove("CRL_TOKEN");
+        if let Some(f) = token_file {
+            cmd.arg("--token-file").arg(f);
+        }
+        let out = run_to_end(&mut cmd, 30);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "a refused worker exits with an error: {stderr}");
+        assert!(stderr.contains(needle), "{stderr}");
+        assert!(!stderr.contains("r-secret-2"), "the token was printed: {stderr}");
+    }
+
+    let _w = worker_with(&addr, 1, &["--token-file", worker_file.to_str().unwrap()]);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let s = c.status(with_token(pb::StatusRequest {}, "r-secret-2")).await.expect("status").into_inner();
+        if s.updates >= 50 && s.workers.len() == 1 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "the worker with the worker token never trained: {s:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let out = run_to_end(
+        Command::new(binary("crl")).args(["query", "--learner", &addr, "--token-file", reader_file.to_str().unwrap(), "status"]),
+        30,
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("\"updates\""));
     let _ = std::fs::remove_dir_all(&dir);
 }

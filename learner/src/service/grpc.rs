@@ -19,23 +19,31 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::state::{Inbound, Shared, WorkerInfo};
 use super::validate;
+use crl_proto::auth::{Role, Tokens};
 
 /// The service.
 pub struct LearnerService {
     shared: Arc<Shared>,
+    tokens: Tokens,
 }
 
 impl LearnerService {
-    /// Serves `shared`.
-    pub fn new(shared: Arc<Shared>) -> Self {
-        Self { shared }
+    /// Serves `shared` to callers holding one of `tokens` (everyone when it is open).
+    pub fn new(shared: Arc<Shared>, tokens: Tokens) -> Self {
+        Self { shared, tokens }
     }
 }
 
 type BoxStream<T> = Pin<Box<dyn Stream<Item = Result<T, Status>> + Send>>;
 
 fn policy_message(p: &super::state::Published) -> pb::LearnerMessage {
-    pb::LearnerMessage { kind: Some(Down::Policy(pb::PolicyWeights { version: p.version, safetensors: p.bytes.as_ref().clone() })) }
+    pb::LearnerMessage {
+        kind: Some(Down::Policy(pb::PolicyWeights {
+            version: p.version,
+            safetensors: p.bytes.as_ref().clone(),
+            published_unix_micros: p.published_unix_micros,
+        })),
+    }
 }
 
 /// An environment standing at the start of the episode `t` describes (validated first).
@@ -59,6 +67,7 @@ impl pb::learner_server::Learner for LearnerService {
     type WorkerSessionStream = BoxStream<pb::LearnerMessage>;
 
     async fn worker_session(&self, req: Request<Streaming<pb::WorkerMessage>>) -> Result<Response<Self::WorkerSessionStream>, Status> {
+        self.tokens.check(req.metadata(), Role::Worker, "WorkerSession")?;
         let shared = self.shared.clone();
         let Some(inbox) = shared.inbox.clone().filter(|_| shared.training()) else {
             return Err(Status::failed_precondition(
@@ -188,6 +197,7 @@ impl pb::learner_server::Learner for LearnerService {
     }
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        self.tokens.check(req.metadata(), Role::Reader, "Act")?;
         let s = &self.shared;
         let (obs, rows) = match req.into_inner().input {
             Some(pb::act_request::Input::Observations(o)) => {
@@ -202,7 +212,8 @@ impl pb::learner_server::Learner for LearnerService {
         Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions }))
     }
 
-    async fn get_policy(&self, _req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+    async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+        self.tokens.check(req.metadata(), Role::Reader, "GetPolicy")?;
         let s = &self.shared;
         let p = s.current();
         Ok(Response::new(pb::Policy {
@@ -217,7 +228,8 @@ impl pb::learner_server::Learner for LearnerService {
 
     type WatchPolicyStream = BoxStream<pb::PolicyVersion>;
 
-    async fn watch_policy(&self, _req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
+    async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
+        self.tokens.check(req.metadata(), Role::Reader, "WatchPolicy")?;
         let mut rx = self.shared.policy.subscribe();
         let mut stopping = self.shared.stopping.subscribe();
         let shared = self.shared.clone();
@@ -243,6 +255,7 @@ impl pb::learner_server::Learner for LearnerService {
     }
 
     async fn rollout(&self, req: Request<pb::RolloutRequest>) -> Result<Response<pb::RolloutResponse>, Status> {
+        self.tokens.check(req.metadata(), Role::Reader, "Rollout")?;
         let s = &self.shared;
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
@@ -264,7 +277,8 @@ impl pb::learner_server::Learner for LearnerService {
         Ok(Response::new(pb::RolloutResponse { version: p.version, status: status_name(status).into(), steps }))
     }
 
-    async fn status(&self, _req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
+    async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
+        self.tokens.check(req.metadata(), Role::Reader, "Status")?;
         let s = &self.shared;
         let c = s.counters.lock().unwrap().clone();
         let workers = s

@@ -19,6 +19,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
+use crl_proto::auth::Tokens;
 use crl_proto::v1 as pb;
 use crl_shared::export::ExportedActor;
 use crl_shared::network::Mlp;
@@ -69,14 +70,17 @@ fn shared_state(cfg: &TrainConfig, scenario: Scenario, first: Published, inbox: 
 }
 
 /// Serves the Learner service, health and reflection on `listen` until `stop` resolves.
-async fn serve(shared: Arc<Shared>, listen: SocketAddr, stop: impl std::future::Future<Output = ()> + Send) -> Result<()> {
+async fn serve(shared: Arc<Shared>, listen: SocketAddr, tokens: Tokens, stop: impl std::future::Future<Output = ()> + Send) -> Result<()> {
+    if tokens.is_open() {
+        tracing::warn!(%listen, "no tokens configured: anyone who reaches this address may train and query (see --tokens)");
+    }
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<pb::learner_server::LearnerServer<grpc::LearnerService>>().await;
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("reflection service")?;
-    let learner = pb::learner_server::LearnerServer::new(grpc::LearnerService::new(shared))
+    let learner = pb::learner_server::LearnerServer::new(grpc::LearnerService::new(shared, tokens))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(64 << 20);
     tracing::info!(%listen, "learner listening");
@@ -101,6 +105,8 @@ pub struct ServeOptions {
     /// Where the learner checkpoints (every `schedule.checkpoint_every` updates, on SIGTERM or
     /// Ctrl-C, and at the end).
     pub checkpoint: Option<PathBuf>,
+    /// Bearer tokens by role (open when empty).
+    pub tokens: Tokens,
 }
 
 /// A fresh learner's state: a new core, zero counters.
@@ -172,8 +178,9 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     };
     if let Some(addr) = opts.metrics_listen {
         let m = shared.clone();
+        let page: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(move || metrics::render(&m));
         rt.spawn(async move {
-            if let Err(e) = metrics::serve(m, addr).await {
+            if let Err(e) = crl_rollout_worker::metrics::serve(addr, page).await {
                 tracing::error!(%addr, error = %e, "metrics server stopped");
             }
         });
@@ -188,7 +195,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     };
     rt.block_on(async {
         tokio::select! {
-            served = serve(shared.clone(), opts.listen, stop) => served,
+            served = serve(shared.clone(), opts.listen, opts.tokens.clone(), stop) => served,
             _ = deadline => Ok(()),
         }
     })?;
@@ -198,13 +205,13 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
 }
 
 /// Serves a committed policy file (no training) until Ctrl-C.
-pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr) -> Result<()> {
+pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, tokens: Tokens) -> Result<()> {
     let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let cfg = TrainConfig { env: actor.env.clone(), scenario: scenario.name.clone(), ..TrainConfig::default() };
     let first = Published::new(net, actor.version, &cfg.env, &scenario.name)?;
     let shared = shared_state(&cfg, scenario, first, None);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    rt.block_on(serve(shared, listen, async {
+    rt.block_on(serve(shared, listen, tokens, async {
         let _ = tokio::signal::ctrl_c().await;
     }))
 }

@@ -21,14 +21,17 @@ pub struct Published {
     pub actor: Mlp,
     /// The same as safetensors bytes (`continuum-rl.actor.v1`), for workers and `GetPolicy`.
     pub bytes: Arc<Vec<u8>>,
+    /// When packing began, microseconds since the Unix epoch (for the broadcast latency).
+    pub published_unix_micros: i64,
 }
 
 impl Published {
     /// Packs `actor` as version `version`.
     pub fn new(actor: Mlp, version: u64, env: &EnvConfig, scenario: &str) -> anyhow::Result<Self> {
+        let published_unix_micros = crl_shared::unix_micros();
         let exported = ExportedActor { weights: actor.to_weights()?, env: env.clone(), scenario: scenario.into(), version };
         let bytes = exported.to_bytes().map_err(anyhow::Error::msg)?;
-        Ok(Self { version, actor, bytes: Arc::new(bytes) })
+        Ok(Self { version, actor, bytes: Arc::new(bytes), published_unix_micros })
     }
 }
 

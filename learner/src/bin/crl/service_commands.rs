@@ -26,6 +26,10 @@ pub struct LearnerArgs {
     /// Also serve Prometheus metrics over HTTP on this address (e.g. 0.0.0.0:9464).
     #[arg(long)]
     metrics_listen: Option<SocketAddr>,
+    /// Bearer tokens: a file of `worker TOKEN` / `reader TOKEN` lines (default: the
+    /// CRL_WORKER_TOKEN and CRL_READER_TOKEN variables; with neither, the learner is open).
+    #[arg(long, value_name = "FILE")]
+    tokens: Option<PathBuf>,
     /// Keep the run in this directory, resuming from its `learner-checkpoint.safetensors` when
     /// it has one (what a restarted container does); without it, each start is a new run under
     /// `--runs-dir`.
@@ -46,6 +50,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     if a.run.resume.is_some() || a.run.export.is_some() {
         bail!("`crl learner` does not take --resume or --export; use --run-dir DIR to resume, and find the final actor in the run directory as policy.safetensors");
     }
+    let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
     let (snap, run_path, run) = match &a.run_dir {
         Some(dir) if dir.join(LEARNER_CHECKPOINT).exists() => {
             let path = dir.join(LEARNER_CHECKPOINT);
@@ -79,6 +84,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         metrics_listen: a.metrics_listen,
         exit_when_done: a.exit_when_done,
         checkpoint: Some(run_path.join(LEARNER_CHECKPOINT)),
+        tokens,
     };
     let (shared, ended) = crl_learner::service::train(snap, opts, Box::new(run))?;
     let p = shared.current();
@@ -98,6 +104,10 @@ pub struct ServeArgs {
     /// Scenario whose obstacle count tasks must match (default: the one the actor was trained on).
     #[arg(long)]
     scenario: Option<String>,
+    /// Bearer tokens, as for `crl learner --tokens` (readers query; no one may open a worker
+    /// session on a served policy anyway).
+    #[arg(long, value_name = "FILE")]
+    tokens: Option<PathBuf>,
 }
 
 pub fn serve(a: ServeArgs) -> Result<()> {
@@ -106,7 +116,8 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let reg = crl_shared::ScenarioRegistry::default();
     let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
     eprintln!("crl: serving {} (version {}) on {}", a.policy.display(), actor.version, a.listen);
-    crl_learner::service::serve_policy(actor, scenario, a.listen)
+    let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
+    crl_learner::service::serve_policy(actor, scenario, a.listen, tokens)
 }
 
 #[derive(Debug, Args)]
@@ -127,6 +138,14 @@ pub struct WorkerArgs {
     /// Give up after this many consecutive failed connects (0: never).
     #[arg(long, default_value_t = 0)]
     max_retries: u32,
+    /// Also serve this worker's Prometheus metrics over HTTP on this address (e.g.
+    /// 0.0.0.0:9465): env steps, episodes, sessions, policy version, broadcast latency.
+    #[arg(long)]
+    metrics_listen: Option<std::net::SocketAddr>,
+    /// File holding this worker's bearer token (default: the CRL_TOKEN variable; with neither,
+    /// no token is sent).
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<PathBuf>,
 }
 
 /// A worker id from the host name and the process id: containers all run their worker as
@@ -139,16 +158,28 @@ fn default_worker_id() -> u64 {
 
 pub fn rollout_worker(a: WorkerArgs) -> Result<()> {
     init_tracing();
+    let worker_id = a.id.unwrap_or_else(default_worker_id);
+    let metrics = std::sync::Arc::new(crl_rollout_worker::metrics::WorkerMetrics::default());
     let cfg = crl_rollout_worker::client::ClientConfig {
         learner: a.learner,
-        worker_id: a.id.unwrap_or_else(default_worker_id),
+        worker_id,
         num_envs: a.num_envs,
         scenario: a.scenario,
         initial_backoff: Duration::from_millis(200),
         max_backoff: Duration::from_secs(10),
         max_retries: a.max_retries,
+        metrics: metrics.clone(),
+        token: crl_proto::auth::Secret::for_client(a.token_file.as_deref()).map_err(anyhow::Error::msg)?,
     };
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    if let Some(addr) = a.metrics_listen {
+        let page: std::sync::Arc<dyn Fn() -> String + Send + Sync> = std::sync::Arc::new(move || metrics.render(worker_id));
+        rt.spawn(async move {
+            if let Err(e) = crl_rollout_worker::metrics::serve(addr, page).await {
+                tracing::error!(%addr, error = %e, "metrics server stopped");
+            }
+        });
+    }
     match rt.block_on(crl_rollout_worker::client::run(cfg)) {
         Ok(reason) => {
             eprintln!("crl: worker stopped: {reason}");
@@ -163,6 +194,9 @@ pub struct QueryArgs {
     /// Learner address.
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     learner: String,
+    /// File holding a reader token (default: the CRL_TOKEN variable; with neither, none is sent).
+    #[arg(long, value_name = "FILE")]
+    token_file: Option<PathBuf>,
     #[command(subcommand)]
     what: Query,
 }
@@ -210,11 +244,21 @@ async fn health_check(addr: &str, timeout: f64) -> Result<()> {
     }
 }
 
+/// `msg` as a request carrying `token`, when there is one.
+fn authed<T>(msg: T, token: &Option<crl_proto::auth::Secret>) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(msg);
+    if let Some(t) = token {
+        t.attach(r.metadata_mut());
+    }
+    r
+}
+
 pub fn query(a: QueryArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     if let Query::Health { timeout } = a.what {
         return rt.block_on(health_check(&a.learner, timeout));
     }
+    let token = crl_proto::auth::Secret::for_client(a.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     rt.block_on(async {
         let mut c = pb::learner_client::LearnerClient::connect(a.learner.clone())
             .await
@@ -223,7 +267,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
         let fail = |s: tonic::Status| anyhow::anyhow!("{:?}: {}", s.code(), s.message());
         match a.what {
             Query::Status => {
-                let s = c.status(pb::StatusRequest {}).await.map_err(fail)?.into_inner();
+                let s = c.status(authed(pb::StatusRequest {}, &token)).await.map_err(fail)?.into_inner();
                 let workers: Vec<_> = s
                     .workers
                     .iter()
@@ -248,11 +292,11 @@ pub fn query(a: QueryArgs) -> Result<()> {
             }
             Query::Act { obs } => {
                 let req = pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: obs })) };
-                let r = c.act(req).await.map_err(fail)?.into_inner();
+                let r = c.act(authed(req, &token)).await.map_err(fail)?.into_inner();
                 println!("{}", serde_json::json!({"version": r.version, "action": r.actions}));
             }
             Query::Policy { out } => {
-                let p = c.get_policy(pb::GetPolicyRequest {}).await.map_err(fail)?.into_inner();
+                let p = c.get_policy(authed(pb::GetPolicyRequest {}, &token)).await.map_err(fail)?.into_inner();
                 std::fs::write(&out, &p.safetensors).with_context(|| format!("cannot write {}", out.display()))?;
                 eprintln!("crl: policy version {} ({} bytes) written to {}", p.version, p.safetensors.len(), out.display());
             }
