@@ -36,6 +36,13 @@ fn fresh_dir(prefix: &str) -> std::path::PathBuf {
     dir
 }
 
+/// A learner with configuration `cfg` listening on `listen`, its runs under `dir`, plus `extra`.
+fn learner_in(dir: &std::path::Path, cfg: &std::path::Path, listen: &str, extra: &[&str]) -> Proc {
+    let mut args = vec!["--config", cfg.to_str().unwrap(), "--listen", listen, "--runs-dir", dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    learner(&args)
+}
+
 fn worker(addr: &str, id: u64) -> Proc {
     worker_with(addr, id, &[])
 }
@@ -110,16 +117,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let listen = format!("127.0.0.1:{port}");
     let addr = format!("http://{listen}");
     let metrics = format!("127.0.0.1:{}", free_port());
-    let _learner = learner(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--listen",
-        &listen,
-        "--runs-dir",
-        dir.to_str().unwrap(),
-        "--metrics-listen",
-        &metrics,
-    ]);
+    let _learner = learner_in(&dir, &cfg, &listen, &["--metrics-listen", &metrics]);
     let mut client = connect(&addr).await;
     let w1 = worker(&addr, 1);
     let worker_metrics = format!("127.0.0.1:{}", free_port());
@@ -317,16 +315,7 @@ async fn a_learner_with_tokens_answers_only_the_right_role() {
     std::fs::write(&reader_file, "r-secret-2\n").unwrap();
     let listen = format!("127.0.0.1:{}", free_port());
     let addr = format!("http://{listen}");
-    let _learner = learner(&[
-        "--config",
-        cfg.to_str().unwrap(),
-        "--listen",
-        &listen,
-        "--runs-dir",
-        dir.to_str().unwrap(),
-        "--tokens",
-        tokens.to_str().unwrap(),
-    ]);
+    let _learner = learner_in(&dir, &cfg, &listen, &["--tokens", tokens.to_str().unwrap()]);
     let mut c = connect(&addr).await;
 
     let err = c.status(pb::StatusRequest {}).await.unwrap_err();
