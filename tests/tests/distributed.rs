@@ -181,6 +181,9 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
         .unwrap_or_else(|| panic!("no crl_updates_total in {page}"));
     assert!(updates >= after.updates as f64, "{updates} < {}", after.updates);
     assert!(page.contains("crl_worker_env_steps_per_second{worker=\"2\"}"), "{page}");
+    for name in ["crl_samples_per_second ", "crl_episode_return ", "crl_policy_lag ", "crl_replay_size "] {
+        assert!(page.contains(name), "no {name}in {page}");
+    }
     // So does the worker's own page: its steps, its one session, the version it acts with and
     // how long that version took to arrive.
     let page = http_get(&worker_metrics, "/metrics");

@@ -59,7 +59,7 @@ pub fn run(
         0 => u64::MAX,
         every => (p.env_steps / every + 1) * every,
     };
-    let mut rate_mark = (Instant::now(), p.updates, p.env_steps);
+    let mut rate_mark = (Instant::now(), p.updates, p.env_steps, core.samples);
     let mut saw_policy_rows = cfg.worker.demo_steps == 0 || p.env_steps > cfg.worker.demo_steps;
     loop {
         // Everything that has arrived, then updates while the band allows.
@@ -130,7 +130,8 @@ pub fn run(
             if dt >= 1.0 {
                 c.updates_per_s = (p.updates - rate_mark.1) as f64 / dt;
                 c.inserts_per_s = (p.env_steps - rate_mark.2) as f64 / dt;
-                rate_mark = (Instant::now(), p.updates, p.env_steps);
+                c.samples_per_s = (core.samples - rate_mark.3) as f64 / dt;
+                rate_mark = (Instant::now(), p.updates, p.env_steps, core.samples);
             }
         }
         p.wall_s = start.elapsed().as_secs_f64();
@@ -178,11 +179,14 @@ fn handle(
             }
         }
         Inbound::Episodes { worker, episodes } => {
+            let mut c = shared.counters.lock().unwrap();
             for e in &episodes {
+                c.episode_return = if p.episodes == 0 { e.episode_return } else { 0.99 * c.episode_return + 0.01 * e.episode_return };
                 p.episodes += 1;
                 p.successes += (e.status == Status::Success) as u64;
                 obs.episode(p, e);
             }
+            drop(c);
             if let Some(w) = shared.workers.lock().unwrap().get_mut(&worker) {
                 w.episodes += episodes.len() as u64;
             }

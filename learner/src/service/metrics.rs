@@ -17,10 +17,12 @@ pub fn render(s: &Shared) -> String {
     metric("crl_replay_size", "gauge", "Transitions held in the replay buffer.", c.replay_size as f64);
     metric("crl_updates_per_second", "gauge", "Updates per second over the last second or so.", c.updates_per_s);
     metric("crl_inserts_per_second", "gauge", "Inserts per second over the last second or so.", c.inserts_per_s);
+    metric("crl_samples_per_second", "gauge", "Transitions sampled into batches per second over the last second or so.", c.samples_per_s);
     metric("crl_policy_version", "gauge", "Newest published policy version.", s.current().version as f64);
     metric("crl_policy_lag", "gauge", "Moving average of learner version minus acting version.", c.policy_lag);
     metric("crl_episodes_total", "counter", "Training episodes finished.", c.episodes as f64);
     metric("crl_successes_total", "counter", "Training episodes that reached the goal.", c.successes as f64);
+    metric("crl_episode_return", "gauge", "Moving average of the training episodes' returns (weight 0.01 each).", c.episode_return);
     if let Some((_, e)) = &c.last_evaluation {
         metric("crl_eval_success", "gauge", "Success rate of the last evaluation.", e.success.rate);
     }

@@ -91,10 +91,14 @@ pub struct Counters {
     pub successes: u64,
     /// Moving average of (learner version - acting version) over received batches.
     pub policy_lag: f64,
+    /// Moving average (weight 0.01 per episode) of the training episodes' returns.
+    pub episode_return: f64,
     /// Rates over the last second or so.
     pub updates_per_s: f64,
     /// Inserts per second.
     pub inserts_per_s: f64,
+    /// Transitions sampled into update batches per second.
+    pub samples_per_s: f64,
     /// Last evaluation with its env-step count.
     pub last_evaluation: Option<(u64, Summary)>,
 }
