@@ -15,8 +15,18 @@ pub fn write_metric(out: &mut String, name: &str, kind: &str, help: &str, value:
     let _ = writeln!(out, "# HELP {name} {help}\n# TYPE {name} {kind}\n{name} {value}");
 }
 
+/// Serves `render()` on `addr` from a task on `rt`, logging why if the server stops.
+pub fn spawn(rt: &tokio::runtime::Runtime, addr: SocketAddr, render: impl Fn() -> String + Send + Sync + 'static) {
+    let render: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(render);
+    rt.spawn(async move {
+        if let Err(e) = serve(addr, render).await {
+            tracing::error!(%addr, error = %e, "metrics server stopped");
+        }
+    });
+}
+
 /// Answers every HTTP request on `addr` with `render()` until the task is dropped.
-pub async fn serve(addr: SocketAddr, render: Arc<dyn Fn() -> String + Send + Sync>) -> std::io::Result<()> {
+async fn serve(addr: SocketAddr, render: Arc<dyn Fn() -> String + Send + Sync>) -> std::io::Result<()> {
     let listener = tokio::net::TcpListener::bind(addr).await?;
     tracing::info!(%addr, "metrics on http://{addr}/metrics");
     loop {

@@ -179,14 +179,16 @@ fn handle(
             }
         }
         Inbound::Episodes { worker, episodes } => {
-            let mut c = shared.counters.lock().unwrap();
+            // The average is updated here only, so it can be read, advanced and stored back
+            // without holding the counters while the run directory writes its rows.
+            let mut mean = shared.counters.lock().unwrap().episode_return;
             for e in &episodes {
-                c.episode_return = if p.episodes == 0 { e.episode_return } else { 0.99 * c.episode_return + 0.01 * e.episode_return };
+                mean = if p.episodes == 0 { e.episode_return } else { 0.99 * mean + 0.01 * e.episode_return };
                 p.episodes += 1;
                 p.successes += (e.status == Status::Success) as u64;
                 obs.episode(p, e);
             }
-            drop(c);
+            shared.counters.lock().unwrap().episode_return = mean;
             if let Some(w) = shared.workers.lock().unwrap().get_mut(&worker) {
                 w.episodes += episodes.len() as u64;
             }

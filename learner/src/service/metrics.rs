@@ -1,5 +1,5 @@
 //! The learner's Prometheus page: its counters and rates, per-worker rates, policy lag, and the
-//! last evaluation (served by `crl_rollout_worker::metrics::serve`, the worker's responder too).
+//! last evaluation (served by `crl_rollout_worker::metrics::spawn`, as the worker's page is).
 
 use std::fmt::Write as _;
 

@@ -178,12 +178,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     };
     if let Some(addr) = opts.metrics_listen {
         let m = shared.clone();
-        let page: Arc<dyn Fn() -> String + Send + Sync> = Arc::new(move || metrics::render(&m));
-        rt.spawn(async move {
-            if let Err(e) = crl_rollout_worker::metrics::serve(addr, page).await {
-                tracing::error!(%addr, error = %e, "metrics server stopped");
-            }
-        });
+        crl_rollout_worker::metrics::spawn(&rt, addr, move || metrics::render(&m));
     }
     // A graceful shutdown waits for every connection to finish; a client that never closes its
     // own would hold the process forever, so a stop gets a few seconds, then the process goes.

@@ -173,12 +173,7 @@ pub fn rollout_worker(a: WorkerArgs) -> Result<()> {
     };
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     if let Some(addr) = a.metrics_listen {
-        let page: std::sync::Arc<dyn Fn() -> String + Send + Sync> = std::sync::Arc::new(move || metrics.render(worker_id));
-        rt.spawn(async move {
-            if let Err(e) = crl_rollout_worker::metrics::serve(addr, page).await {
-                tracing::error!(%addr, error = %e, "metrics server stopped");
-            }
-        });
+        crl_rollout_worker::metrics::spawn(&rt, addr, move || metrics.render(worker_id));
     }
     match rt.block_on(crl_rollout_worker::client::run(cfg)) {
         Ok(reason) => {
