@@ -82,6 +82,7 @@ fn start_learner(cfg: TrainConfig) -> String {
         exit_when_done: false,
         checkpoint: None,
         tokens: crl_proto::auth::Tokens::open(),
+        limits: Default::default(),
     };
     let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
     std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));

@@ -9,12 +9,11 @@
 //! `nstep_pending` (steps held back for n-step targets), `cloned`, `actor_frozen_until`,
 //! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning).
 //!
-//! Files are written to a temporary name, flushed and renamed, so a crash mid-write leaves the
-//! previous checkpoint intact.
+//! `checksum` is a CRC-32 over every tensor and every other metadata entry, so a flipped bit is
+//! refused like a torn file (files from before it existed load without one). Writing, keeping
+//! the last K and falling back to an older file are `checkpoint_store`'s job.
 
 use std::collections::HashMap;
-use std::io::Write;
-use std::path::Path;
 
 use anyhow::{anyhow, Context, Result};
 use candle_core::{Device, Tensor};
@@ -26,6 +25,7 @@ use crl_shared::Scenario;
 
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
+use crate::checkpoint_store::CheckpointStore;
 use crate::ddpg::{network_specs, Ddpg};
 use crate::optim::AdamState;
 use crate::trainer::{Progress, Trainer, WORKER_ID};
@@ -91,6 +91,42 @@ fn core_parts(
     Ok((tensors, meta))
 }
 
+/// CRC-32 over the metadata (sorted, `checksum` left out) and the tensors (sorted by name: name,
+/// shape, little-endian values), as lowercase hex.
+fn content_checksum(tensors: &[NamedTensor], meta: &HashMap<String, String>) -> String {
+    let mut h = crc32fast::Hasher::new();
+    let mut field = |b: &[u8]| {
+        h.update(&(b.len() as u64).to_le_bytes());
+        h.update(b);
+    };
+    let mut keys: Vec<&String> = meta.keys().filter(|k| *k != "checksum").collect();
+    keys.sort();
+    for k in keys {
+        field(k.as_bytes());
+        field(meta[k].as_bytes());
+    }
+    let mut order: Vec<&NamedTensor> = tensors.iter().collect();
+    order.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut buf = Vec::with_capacity(1 << 16);
+    for (name, shape, values) in order {
+        field(name.as_bytes());
+        let dims: Vec<u8> = shape.iter().flat_map(|d| (*d as u64).to_le_bytes()).collect();
+        field(&dims);
+        for chunk in values.chunks(1 << 14) {
+            buf.clear();
+            buf.extend(chunk.iter().flat_map(|v| v.to_le_bytes()));
+            field(&buf);
+        }
+    }
+    format!("{:08x}", h.finalize())
+}
+
+/// Seals a checkpoint: adds its checksum and serialises it.
+fn encode(tensors: &[NamedTensor], mut meta: HashMap<String, String>) -> Result<Vec<u8>> {
+    meta.insert("checksum".into(), content_checksum(tensors, &meta));
+    to_safetensors(tensors, meta).map_err(|e| anyhow!(e))
+}
+
 /// A decoded checkpoint file: its tensors by name and its metadata.
 struct Parts {
     tensors: Vec<NamedTensor>,
@@ -100,6 +136,12 @@ struct Parts {
 impl Parts {
     fn decode(bytes: &[u8], format: &str) -> Result<Self> {
         let (tensors, meta) = from_safetensors(bytes).map_err(|e| anyhow!(e))?;
+        if let Some(want) = meta.get("checksum") {
+            let got = content_checksum(&tensors, &meta);
+            if &got != want {
+                return Err(anyhow!("checksum mismatch (file says {want}, content gives {got}): the file is corrupt"));
+            }
+        }
         let parts = Self { tensors, meta };
         let found = parts.get("format")?;
         if found != format {
@@ -178,7 +220,7 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
     meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
-    to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
+    encode(&tensors, meta)
 }
 
 /// Rebuilds a trainer from checkpoint bytes, validating every part.
@@ -221,7 +263,7 @@ pub struct LearnerSnapshot {
 /// Serialises a gRPC learner's state.
 pub fn learner_to_bytes(cfg: &TrainConfig, scenario: &Scenario, core: &LearnerCore, progress: &Progress) -> Result<Vec<u8>> {
     let (tensors, meta) = core_parts(LEARNER_CHECKPOINT_FORMAT, cfg, scenario, core, progress)?;
-    to_safetensors(&tensors, meta).map_err(|e| anyhow!(e))
+    encode(&tensors, meta)
 }
 
 /// Rebuilds a gRPC learner's state from checkpoint bytes.
@@ -236,27 +278,17 @@ pub fn learner_from_bytes(bytes: &[u8]) -> Result<LearnerSnapshot> {
     Ok(LearnerSnapshot { cfg, scenario, core, progress })
 }
 
-/// Writes `bytes` to `path` atomically: temporary file, flush and sync, rename.
-pub fn write_atomically(bytes: &[u8], path: &Path) -> Result<()> {
-    let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+/// File stem of a local run's checkpoints in its run directory.
+pub const LOCAL_STEM: &str = "checkpoint";
+/// File stem of a gRPC learner's checkpoints in its run directory.
+pub const LEARNER_STEM: &str = "learner-checkpoint";
+
+/// Loads the newest usable local-run checkpoint in `store` (falling back past corrupt ones).
+pub fn load(store: &CheckpointStore) -> Result<Trainer> {
+    match store.load_newest(from_bytes)? {
+        Some((t, _)) => Ok(t),
+        None => Err(anyhow!("no checkpoint to resume from: {} does not exist", store.newest_path().display())),
     }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move checkpoint into {}", path.display()))?;
-    Ok(())
-}
-
-/// Writes a local run's checkpoint atomically.
-pub fn save(t: &Trainer, path: &Path) -> Result<()> {
-    write_atomically(&to_bytes(t)?, path)
-}
-
-/// Reads a checkpoint file.
-pub fn load(path: &Path) -> Result<Trainer> {
-    let bytes = std::fs::read(path).with_context(|| format!("cannot read checkpoint {}", path.display()))?;
-    from_bytes(&bytes).with_context(|| format!("checkpoint {} is not usable", path.display()))
 }
 
 #[cfg(test)]
@@ -330,11 +362,29 @@ mod tests {
         let err = from_bytes(&bytes[..bytes.len() / 2]).err().unwrap().to_string();
         assert!(err.contains("safetensors"), "{err}");
         let (mut tensors, mut meta) = from_safetensors(&bytes).unwrap();
+        meta.remove("checksum"); // so the edits below reach the checks after it
         meta.insert("format".into(), "something-else".into());
         assert!(from_bytes(&to_safetensors(&tensors, meta.clone()).unwrap()).err().unwrap().to_string().contains("format"));
         meta.insert("format".into(), CHECKPOINT_FORMAT.into());
         tensors.retain(|t| t.0 != "critic.l1.bias");
         let err = from_bytes(&to_safetensors(&tensors, meta).unwrap()).err().unwrap().to_string();
         assert!(err.contains("critic.l1.bias"), "{err}");
+    }
+
+    #[test]
+    fn a_flipped_value_fails_the_checksum() {
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
+        for _ in 0..25 {
+            a.step(&mut Quiet).unwrap();
+        }
+        let bytes = to_bytes(&a).unwrap();
+        assert!(from_bytes(&bytes).is_ok());
+        // Flip one bit in the last value of the data section: still valid safetensors.
+        let mut bad = bytes.clone();
+        let last = bad.len() - 1;
+        bad[last] ^= 0x01;
+        let err = from_bytes(&bad).err().unwrap().to_string();
+        assert!(err.contains("checksum mismatch"), "{err}");
     }
 }

@@ -33,6 +33,9 @@ pub struct ScheduleConfig {
     pub eval_seed: u64,
     /// Write a checkpoint every this many updates (0: only at the end).
     pub checkpoint_every: u64,
+    /// Checkpoints kept on disk: the newest and the ones before it, for falling back past a
+    /// corrupt file (at least 1).
+    pub keep_checkpoints: usize,
     /// Behaviour-cloning steps of the actor on the replay (the baseline's demonstrations) when
     /// the worker's demonstration phase ends (0: none).
     pub bc_updates: u64,
@@ -69,6 +72,7 @@ impl Default for ScheduleConfig {
             final_eval_episodes: 100,
             eval_seed: 1_000_000,
             checkpoint_every: 0,
+            keep_checkpoints: 3,
             bc_updates: 0,
             critic_warmup_updates: 0,
             label_capacity: 1_000_000,
@@ -166,6 +170,9 @@ impl TrainConfig {
         }
         if s.publish_every == 0 {
             return bad("schedule.publish_every", "must be at least 1, got 0".into());
+        }
+        if s.keep_checkpoints == 0 {
+            return bad("schedule.keep_checkpoints", "must be at least 1 (the newest), got 0".into());
         }
         if s.min_replay > s.replay_capacity {
             return bad(

@@ -5,6 +5,7 @@
 //! environments beyond the transitions they send.
 
 pub mod checkpoint;
+pub mod checkpoint_store;
 pub mod config;
 pub mod core;
 pub mod ddpg;

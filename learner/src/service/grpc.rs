@@ -12,12 +12,13 @@ use crl_shared::network::act_batch;
 use crl_shared::{Env, Status as EpStatus};
 use pb::learner_message::Kind as Down;
 use pb::worker_message::Kind as Up;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, OwnedSemaphorePermit, Semaphore};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::state::{Inbound, Shared, WorkerInfo};
+use super::Limits;
 use super::validate;
 use crl_proto::auth::{Role, Tokens};
 
@@ -25,12 +26,34 @@ use crl_proto::auth::{Role, Tokens};
 pub struct LearnerService {
     shared: Arc<Shared>,
     tokens: Tokens,
+    max_workers: usize,
+    /// One permit per query (`Act`, `GetPolicy`, `Rollout`, `Status`) in flight.
+    queries: Arc<Semaphore>,
+    /// One permit per open `WatchPolicy` stream.
+    watchers: Arc<Semaphore>,
 }
 
 impl LearnerService {
-    /// Serves `shared` to callers holding one of `tokens` (everyone when it is open).
-    pub fn new(shared: Arc<Shared>, tokens: Tokens) -> Self {
-        Self { shared, tokens }
+    /// Serves `shared` to callers holding one of `tokens` (everyone when it is open), within
+    /// `limits`.
+    pub fn new(shared: Arc<Shared>, tokens: Tokens, limits: Limits) -> Self {
+        Self {
+            shared,
+            tokens,
+            max_workers: limits.max_workers,
+            queries: Arc::new(Semaphore::new(limits.max_queries)),
+            watchers: Arc::new(Semaphore::new(limits.max_watchers)),
+        }
+    }
+
+    /// A query slot, or RESOURCE_EXHAUSTED when `max_queries` are already in flight (refused at
+    /// once rather than queued, so a flood cannot grow memory; clients retry with backoff).
+    fn query_slot(&self, call: &str) -> Result<OwnedSemaphorePermit, Status> {
+        self.queries.clone().try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted(format!(
+                "{call}: this learner already answers its limit of concurrent queries (--max-queries); retry with backoff"
+            ))
+        })
     }
 }
 
@@ -97,6 +120,12 @@ impl pb::learner_server::Learner for LearnerService {
             if w.contains_key(&id) {
                 return Err(Status::already_exists(format!("worker id {id} is already connected; give each worker its own --id")));
             }
+            if w.len() >= self.max_workers {
+                return Err(Status::resource_exhausted(format!(
+                    "this learner already has {} workers, its limit (--max-workers); this worker will retry",
+                    w.len()
+                )));
+            }
             w.insert(id, WorkerInfo { num_envs, since: Some(Instant::now()), ..WorkerInfo::default() });
         }
         tracing::info!(worker = id, num_envs, "worker connected");
@@ -155,6 +184,11 @@ impl pb::learner_server::Learner for LearnerService {
                                 }
                             }
                             Some(Ok(pb::WorkerMessage { kind: Some(Up::Episodes(e)) })) => {
+                                if let Err(s) = validate::episodes(&e) {
+                                    tracing::warn!(worker = id, error = %s.message(), "refused episode summaries");
+                                    let _ = tx.send(Err(s)).await;
+                                    break;
+                                }
                                 let episodes = e.episodes.into_iter().map(|e| EpisodeSummary {
                                     worker_id: id, episode_id: e.episode_id, episode_return: e.episode_return,
                                     length: e.length, status: parse_status(&e.status),
@@ -198,6 +232,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Act")?;
+        let _slot = self.query_slot("Act")?;
         let s = &self.shared;
         let (obs, rows) = match req.into_inner().input {
             Some(pb::act_request::Input::Observations(o)) => {
@@ -214,6 +249,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "GetPolicy")?;
+        let _slot = self.query_slot("GetPolicy")?;
         let s = &self.shared;
         let p = s.current();
         Ok(Response::new(pb::Policy {
@@ -230,11 +266,15 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "WatchPolicy")?;
+        let slot = self.watchers.clone().try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted("WatchPolicy: this learner already serves its limit of policy watchers (--max-watchers)")
+        })?;
         let mut rx = self.shared.policy.subscribe();
         let mut stopping = self.shared.stopping.subscribe();
         let shared = self.shared.clone();
         let (tx, out) = mpsc::channel(4);
         tokio::spawn(async move {
+            let _slot = slot; // held for the stream's life
             loop {
                 let v = rx.borrow_and_update().version;
                 let updates = shared.counters.lock().unwrap().updates;
@@ -256,6 +296,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn rollout(&self, req: Request<pb::RolloutRequest>) -> Result<Response<pb::RolloutResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Rollout")?;
+        let _slot = self.query_slot("Rollout")?;
         let s = &self.shared;
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
@@ -279,6 +320,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Status")?;
+        let _slot = self.query_slot("Status")?;
         let s = &self.shared;
         let c = s.counters.lock().unwrap().clone();
         let workers = s

@@ -4,7 +4,6 @@
 //! and finishes with a final evaluation. It owns all training state; the async handlers only see
 //! what it publishes.
 
-use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -17,6 +16,7 @@ use tokio::sync::mpsc::Receiver;
 
 use super::state::{Inbound, Published, Shared};
 use crate::checkpoint::LearnerSnapshot;
+use crate::checkpoint_store::CheckpointStore;
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
 use crate::trainer::{Progress, TrainObserver};
@@ -37,7 +37,7 @@ pub fn run(
     shared: Arc<Shared>,
     mut inbox: Receiver<Inbound>,
     obs: &mut dyn TrainObserver,
-    checkpoint: Option<PathBuf>,
+    checkpoint: Option<CheckpointStore>,
 ) -> Result<Ended> {
     crate::fused::flush_denormals();
     let LearnerSnapshot { cfg, scenario, mut core, progress: mut p } = snap;
@@ -47,8 +47,8 @@ pub fn run(
     let save = |core: &LearnerCore, p: &Progress, obs: &mut dyn TrainObserver| -> Result<()> {
         obs.flush()?;
         match &checkpoint {
-            Some(path) => {
-                crate::checkpoint::write_atomically(&crate::checkpoint::learner_to_bytes(&cfg, &scenario, core, p)?, path)?;
+            Some(store) => {
+                let path = store.save(&crate::checkpoint::learner_to_bytes(&cfg, &scenario, core, p)?)?;
                 tracing::info!(updates = p.updates, env_steps = p.env_steps, path = %path.display(), "checkpoint written");
                 Ok(())
             }

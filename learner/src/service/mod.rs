@@ -15,7 +15,6 @@ pub mod state;
 pub mod validate;
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
@@ -28,6 +27,7 @@ use crl_shared::Scenario;
 use tokio::sync::{mpsc, watch, Notify};
 
 use crate::checkpoint::LearnerSnapshot;
+use crate::checkpoint_store::CheckpointStore;
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
 use crate::trainer::TrainObserver;
@@ -69,8 +69,32 @@ fn shared_state(cfg: &TrainConfig, scenario: Scenario, first: Published, inbox: 
     })
 }
 
+/// How much one learner takes on at once; over a bound a caller gets RESOURCE_EXHAUSTED at
+/// once, never a queue that grows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Worker sessions open at once.
+    pub max_workers: usize,
+    /// Queries (`Act`, `GetPolicy`, `Rollout`, `Status`) in flight at once.
+    pub max_queries: usize,
+    /// `WatchPolicy` streams open at once.
+    pub max_watchers: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { max_workers: 256, max_queries: 128, max_watchers: 64 }
+    }
+}
+
 /// Serves the Learner service, health and reflection on `listen` until `stop` resolves.
-async fn serve(shared: Arc<Shared>, listen: SocketAddr, tokens: Tokens, stop: impl std::future::Future<Output = ()> + Send) -> Result<()> {
+async fn serve(
+    shared: Arc<Shared>,
+    listen: SocketAddr,
+    tokens: Tokens,
+    limits: Limits,
+    stop: impl std::future::Future<Output = ()> + Send,
+) -> Result<()> {
     if tokens.is_open() {
         tracing::warn!(%listen, "no tokens configured: anyone who reaches this address may train and query (see --tokens)");
     }
@@ -80,7 +104,7 @@ async fn serve(shared: Arc<Shared>, listen: SocketAddr, tokens: Tokens, stop: im
         .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .context("reflection service")?;
-    let learner = pb::learner_server::LearnerServer::new(grpc::LearnerService::new(shared, tokens))
+    let learner = pb::learner_server::LearnerServer::new(grpc::LearnerService::new(shared, tokens, limits))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(64 << 20);
     tracing::info!(%listen, "learner listening");
@@ -104,9 +128,11 @@ pub struct ServeOptions {
     pub exit_when_done: bool,
     /// Where the learner checkpoints (every `schedule.checkpoint_every` updates, on SIGTERM or
     /// Ctrl-C, and at the end).
-    pub checkpoint: Option<PathBuf>,
+    pub checkpoint: Option<CheckpointStore>,
     /// Bearer tokens by role (open when empty).
     pub tokens: Tokens,
+    /// Bounds on workers and queries.
+    pub limits: Limits,
 }
 
 /// A fresh learner's state: a new core, zero counters.
@@ -190,7 +216,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     };
     rt.block_on(async {
         tokio::select! {
-            served = serve(shared.clone(), opts.listen, opts.tokens.clone(), stop) => served,
+            served = serve(shared.clone(), opts.listen, opts.tokens.clone(), opts.limits, stop) => served,
             _ = deadline => Ok(()),
         }
     })?;
@@ -200,13 +226,13 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
 }
 
 /// Serves a committed policy file (no training) until Ctrl-C.
-pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, tokens: Tokens) -> Result<()> {
+pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, tokens: Tokens, limits: Limits) -> Result<()> {
     let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let cfg = TrainConfig { env: actor.env.clone(), scenario: scenario.name.clone(), ..TrainConfig::default() };
     let first = Published::new(net, actor.version, &cfg.env, &scenario.name)?;
     let shared = shared_state(&cfg, scenario, first, None);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    rt.block_on(serve(shared, listen, tokens, async {
+    rt.block_on(serve(shared, listen, tokens, limits, async {
         let _ = tokio::signal::ctrl_c().await;
     }))
 }

@@ -11,6 +11,8 @@ use tonic::Status;
 
 /// Largest number of rows one `Act` may ask for.
 pub const MAX_ACT_ROWS: usize = 4096;
+/// Largest number of transitions one message may carry (a worker sends `rows_per_message`).
+pub const MAX_BATCH_ROWS: usize = 16_384;
 /// Largest number of env instances one worker may run.
 pub const MAX_NUM_ENVS: u32 = 4096;
 
@@ -29,6 +31,9 @@ fn finite(name: &str, v: &[f32]) -> Result<(), Status> {
 /// per-step blocks of `num_envs` rows.
 pub fn transitions(b: pb::TransitionBatch, worker: u64, num_envs: usize, obs_dim: usize) -> Result<Vec<TransitionBlock>, Status> {
     let rows = b.rewards.len();
+    if rows > MAX_BATCH_ROWS {
+        return Err(bad(format!("a transition batch may hold at most {MAX_BATCH_ROWS} rows, got {rows}; send smaller batches")));
+    }
     if rows == 0 || !rows.is_multiple_of(num_envs) {
         return Err(bad(format!("a transition batch must hold a positive multiple of num_envs = {num_envs} rows, got {rows}")));
     }
@@ -75,6 +80,22 @@ pub fn transitions(b: pb::TransitionBatch, worker: u64, num_envs: usize, obs_dim
             }
         })
         .collect())
+}
+
+/// Checks a worker's episode summaries: a bounded count, finite returns, a known status.
+pub fn episodes(e: &pb::EpisodeSummaries) -> Result<(), Status> {
+    if e.episodes.len() > MAX_BATCH_ROWS {
+        return Err(bad(format!("one message may summarise at most {MAX_BATCH_ROWS} episodes, got {}", e.episodes.len())));
+    }
+    for (i, s) in e.episodes.iter().enumerate() {
+        if !s.episode_return.is_finite() {
+            return Err(bad(format!("episodes[{i}].episode_return is {}; it must be a finite number", s.episode_return)));
+        }
+        if !["success", "collision", "timeout"].contains(&s.status.as_str()) {
+            return Err(bad(format!("episodes[{i}].status is {:?}; expected \"success\", \"collision\" or \"timeout\"", s.status)));
+        }
+    }
+    Ok(())
 }
 
 /// Checks `Act`'s observation batch.

@@ -11,7 +11,10 @@ use clap::{Args, Subcommand};
 use crl_proto::v1 as pb;
 
 use crate::train_commands::{load_actor, start_run, FreshRun, TrainArgs};
+use crl_learner::checkpoint::LEARNER_STEM;
+use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::RunDir;
+use crl_learner::service::Limits;
 
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -30,15 +33,36 @@ pub struct LearnerArgs {
     /// CRL_WORKER_TOKEN and CRL_READER_TOKEN variables; with neither, the learner is open).
     #[arg(long, value_name = "FILE")]
     tokens: Option<PathBuf>,
-    /// Keep the run in this directory, resuming from its `learner-checkpoint.safetensors` when
-    /// it has one (what a restarted container does); without it, each start is a new run under
+    /// Keep the run in this directory, resuming from its newest usable checkpoint
+    /// (`learner-checkpoint.safetensors`, else the older generations kept beside it) when it has
+    /// one (what a restarted container does); without it, each start is a new run under
     /// `--runs-dir`.
     #[arg(long, value_name = "DIR")]
     run_dir: Option<PathBuf>,
+    #[command(flatten)]
+    limits: LimitArgs,
 }
 
-/// File name of the gRPC learner's checkpoint in its run directory.
-const LEARNER_CHECKPOINT: &str = "learner-checkpoint.safetensors";
+/// Bounds on what one server takes on at once (over them: RESOURCE_EXHAUSTED).
+#[derive(Debug, Args)]
+struct LimitArgs {
+    /// Worker sessions open at once.
+    #[arg(long, default_value_t = Limits::default().max_workers)]
+    max_workers: usize,
+    /// Queries (Act, GetPolicy, Rollout, Status) in flight at once.
+    #[arg(long, default_value_t = Limits::default().max_queries)]
+    max_queries: usize,
+    /// WatchPolicy streams open at once.
+    #[arg(long, default_value_t = Limits::default().max_watchers)]
+    max_watchers: usize,
+}
+
+impl LimitArgs {
+    fn limits(&self) -> Limits {
+        Limits { max_workers: self.max_workers, max_queries: self.max_queries, max_watchers: self.max_watchers }
+    }
+}
+
 
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
@@ -51,23 +75,22 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         bail!("`crl learner` does not take --resume or --export; use --run-dir DIR to resume, and find the final actor in the run directory as policy.safetensors");
     }
     let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
-    let (snap, run_path, run) = match &a.run_dir {
-        Some(dir) if dir.join(LEARNER_CHECKPOINT).exists() => {
-            let path = dir.join(LEARNER_CHECKPOINT);
-            let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-            let mut snap = crl_learner::checkpoint::learner_from_bytes(&bytes)
-                .with_context(|| format!("checkpoint {} is not usable", path.display()))?;
+    let resumable = a.run_dir.as_deref().map(|d| CheckpointStore::new(d, LEARNER_STEM, 1)).filter(CheckpointStore::exists);
+    let (snap, run_path, run) = match (&a.run_dir, resumable) {
+        (Some(dir), Some(store)) => {
+            let (mut snap, path) = store.load_newest(crl_learner::checkpoint::learner_from_bytes)?.expect("the store has files");
             a.run.apply_budget(&mut snap.cfg.schedule);
             eprintln!(
-                "crl: learner resuming {} at {} env steps, {} updates",
+                "crl: learner resuming {} from {} at {} env steps, {} updates",
                 dir.display(),
+                path.display(),
                 snap.progress.env_steps,
                 snap.progress.updates
             );
             let run = RunDir::open(dir, true)?;
             (snap, dir.clone(), run)
         }
-        pinned => {
+        (pinned, _) => {
             let FreshRun { cfg, scenario, path, run } = start_run(&a.run, pinned.as_deref())?;
             (crl_learner::service::fresh(cfg, scenario)?, path, run)
         }
@@ -83,8 +106,9 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         listen: a.listen,
         metrics_listen: a.metrics_listen,
         exit_when_done: a.exit_when_done,
-        checkpoint: Some(run_path.join(LEARNER_CHECKPOINT)),
+        checkpoint: Some(CheckpointStore::new(&run_path, LEARNER_STEM, snap.cfg.schedule.keep_checkpoints)),
         tokens,
+        limits: a.limits.limits(),
     };
     let (shared, ended) = crl_learner::service::train(snap, opts, Box::new(run))?;
     let p = shared.current();
@@ -108,6 +132,8 @@ pub struct ServeArgs {
     /// session on a served policy anyway).
     #[arg(long, value_name = "FILE")]
     tokens: Option<PathBuf>,
+    #[command(flatten)]
+    limits: LimitArgs,
 }
 
 pub fn serve(a: ServeArgs) -> Result<()> {
@@ -117,7 +143,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
     eprintln!("crl: serving {} (version {}) on {}", a.policy.display(), actor.version, a.listen);
     let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
-    crl_learner::service::serve_policy(actor, scenario, a.listen, tokens)
+    crl_learner::service::serve_policy(actor, scenario, a.listen, tokens, a.limits.limits())
 }
 
 #[derive(Debug, Args)]

@@ -6,6 +6,8 @@ use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
+use crl_learner::checkpoint::LOCAL_STEM;
+use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
@@ -110,7 +112,7 @@ impl ProgressBar {
 struct Observers<'a> {
     run: &'a mut RunDir,
     bar: ProgressBar,
-    checkpoint: PathBuf,
+    checkpoint: CheckpointStore,
 }
 
 impl TrainObserver for Observers<'_> {
@@ -133,7 +135,7 @@ impl TrainObserver for Observers<'_> {
     }
     fn checkpoint(&mut self, t: &Trainer) -> Result<()> {
         self.run.flush()?;
-        crl_learner::checkpoint::save(t, &self.checkpoint)
+        self.checkpoint.save(&crl_learner::checkpoint::to_bytes(t)?).map(drop)
     }
 }
 
@@ -184,7 +186,7 @@ pub(crate) fn start_run(a: &TrainArgs, pinned: Option<&Path>) -> Result<FreshRun
 pub fn train(a: TrainArgs) -> Result<()> {
     let (mut trainer, run_path, mut run) = match &a.resume {
         Some(dir) => {
-            let mut trainer = crl_learner::checkpoint::load(&dir.join("checkpoint.safetensors"))?;
+            let mut trainer = crl_learner::checkpoint::load(&CheckpointStore::new(dir, LOCAL_STEM, 1))?;
             a.apply_budget(&mut trainer.cfg.schedule);
             eprintln!("crl: resuming {} at {} env steps, {} updates", dir.display(), trainer.progress.env_steps, trainer.progress.updates);
             let run = RunDir::open(dir, true)?;
@@ -205,7 +207,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
         last_eval: None,
         total_steps: cfg.schedule.total_env_steps,
     };
-    let mut obs = Observers { run: &mut run, bar, checkpoint: run_path.join("checkpoint.safetensors") };
+    let store = CheckpointStore::new(&run_path, LOCAL_STEM, cfg.schedule.keep_checkpoints);
+    let mut obs = Observers { run: &mut run, bar, checkpoint: store.clone() };
     let summary = trainer.run(&mut obs)?;
     obs.bar.print(&trainer.progress, true);
     if obs.bar.tty {
@@ -225,7 +228,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     let report = json!({ "progress": trainer.progress, "final_evaluation": summary });
     std::fs::write(run_path.join("final_eval.json"), serde_json::to_string_pretty(&report)?)?;
-    crl_learner::checkpoint::save(&trainer, &run_path.join("checkpoint.safetensors"))?;
+    store.save(&crl_learner::checkpoint::to_bytes(&trainer)?)?;
     match crl_learner::figures::write_run_figures(&run_path, &actor, trainer.scenario(), cfg.schedule.eval_seed) {
         Ok(files) => eprintln!("crl: figures in {}", files[0].parent().map(|p| p.display().to_string()).unwrap_or_default()),
         // Figures are a convenience; a missing font must not throw away a finished run.

@@ -1,0 +1,181 @@
+//! Property tests over bad input: every request type the learner decodes, every check it runs on
+//! them, the configuration and scenario files, checkpoints and exported actors. Whatever the
+//! bytes, the answer is a value or an error, never a panic; a refusal carries INVALID_ARGUMENT.
+//! The case counts keep the whole file to a few seconds (CI runs it on every change).
+
+use crl_learner::service::validate;
+use crl_proto::v1 as pb;
+use crl_shared::{EnvConfig, ScenarioRegistry};
+use prost::Message;
+use proptest::prelude::*;
+
+fn config() -> ProptestConfig {
+    ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() }
+}
+
+/// Floats that include every value a hostile or broken client could send.
+fn any_f32() -> impl Strategy<Value = f32> {
+    prop_oneof![
+        4 => -2.0f32..2.0,
+        1 => Just(f32::NAN),
+        1 => Just(f32::INFINITY),
+        1 => Just(f32::NEG_INFINITY),
+        1 => Just(f32::MAX),
+        1 => any::<f32>(),
+    ]
+}
+
+fn floats(max: usize) -> impl Strategy<Value = Vec<f32>> {
+    proptest::collection::vec(any_f32(), 0..max)
+}
+
+prop_compose! {
+    fn batch()(rows in 0usize..12, obs in floats(200), next_obs in floats(200), actions in floats(40),
+               rewards in floats(14), labels in floats(40), ids in proptest::collection::vec(any::<u64>(), 0..14),
+               terminal in proptest::collection::vec(any::<bool>(), 0..14)) -> pb::TransitionBatch {
+        pb::TransitionBatch {
+            policy_version: rows as u64,
+            episode_ids: ids,
+            obs,
+            actions,
+            rewards,
+            next_obs,
+            truncated: terminal.clone(),
+            terminal,
+            labels,
+            demonstration: false,
+        }
+    }
+}
+
+/// A well-formed batch of `rows` rows, so mutations start from something that passes.
+fn good_batch(rows: usize, obs_dim: usize) -> pb::TransitionBatch {
+    pb::TransitionBatch {
+        policy_version: 1,
+        episode_ids: vec![0; rows],
+        obs: vec![0.1; rows * obs_dim],
+        actions: vec![0.5; rows * 3],
+        rewards: vec![-1.0; rows],
+        next_obs: vec![0.2; rows * obs_dim],
+        terminal: vec![false; rows],
+        truncated: vec![false; rows],
+        labels: vec![],
+        demonstration: false,
+    }
+}
+
+proptest! {
+    #![proptest_config(config())]
+
+    #[test]
+    fn any_transition_batch_is_split_or_refused_with_invalid_argument(b in batch(), num_envs in 1usize..5, obs_dim in 1usize..12) {
+        match validate::transitions(b, 1, num_envs, obs_dim) {
+            Ok(blocks) => {
+                for blk in &blocks {
+                    prop_assert_eq!(blk.len(), num_envs);
+                    prop_assert!(blk.obs.iter().chain(&blk.next_obs).chain(&blk.actions).chain(&blk.rewards).all(|v| v.is_finite()));
+                    prop_assert!(blk.actions.iter().all(|a| a.abs() <= 1.0));
+                }
+            }
+            Err(s) => prop_assert_eq!(s.code(), tonic::Code::InvalidArgument),
+        }
+    }
+
+    #[test]
+    fn one_bad_value_in_a_good_batch_is_always_caught(field in 0usize..4, at in 0usize..1000, v in prop_oneof![Just(f32::NAN), Just(f32::INFINITY), Just(-f32::INFINITY)]) {
+        let mut b = good_batch(8, 5);
+        let target = match field { 0 => &mut b.obs, 1 => &mut b.next_obs, 2 => &mut b.actions, _ => &mut b.rewards };
+        let i = at % target.len();
+        target[i] = v;
+        let err = validate::transitions(b, 1, 4, 5).unwrap_err();
+        prop_assert_eq!(err.code(), tonic::Code::InvalidArgument);
+        prop_assert!(err.message().contains(&format!("[{i}] is")), "{}", err.message());
+    }
+
+    #[test]
+    fn arbitrary_bytes_decode_to_a_request_or_an_error_and_validation_never_panics(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
+        let env = EnvConfig::default();
+        let reg = ScenarioRegistry::default();
+        let scenario = reg.get("medium").unwrap();
+        if let Ok(m) = pb::WorkerMessage::decode(bytes.as_slice()) {
+            match m.kind {
+                Some(pb::worker_message::Kind::Transitions(b)) => { let _ = validate::transitions(b, 0, 2, 7); }
+                Some(pb::worker_message::Kind::Episodes(e)) => { let _ = validate::episodes(&e); }
+                _ => {}
+            }
+        }
+        if let Ok(r) = pb::ActRequest::decode(bytes.as_slice()) {
+            match r.input {
+                Some(pb::act_request::Input::Observations(o)) => { let _ = validate::observations(&o, 7); }
+                Some(pb::act_request::Input::Task(t)) => { let _ = validate::task(&t, &env, scenario); }
+                None => {}
+            }
+        }
+        if let Ok(r) = pb::RolloutRequest::decode(bytes.as_slice()) {
+            if let Some(t) = r.task { let _ = validate::task(&t, &env, scenario); }
+        }
+        let _ = pb::GetPolicyRequest::decode(bytes.as_slice());
+        let _ = pb::WatchPolicyRequest::decode(bytes.as_slice());
+        let _ = pb::StatusRequest::decode(bytes.as_slice());
+    }
+
+    #[test]
+    fn any_observation_batch_is_accepted_only_when_its_size_and_values_fit(rows in 0u32..6000, values in floats(64), obs_dim in 1usize..16) {
+        let o = pb::Observations { rows, values };
+        match validate::observations(&o, obs_dim) {
+            Ok(n) => {
+                prop_assert_eq!(n * obs_dim, o.values.len());
+                prop_assert!(o.values.iter().all(|v| v.is_finite()));
+            }
+            Err(s) => prop_assert_eq!(s.code(), tonic::Code::InvalidArgument),
+        }
+    }
+
+    #[test]
+    fn any_episode_summary_is_accepted_only_when_finite_with_a_known_status(ret in prop_oneof![Just(f64::NAN), Just(f64::INFINITY), -1e9f64..1e9], status in "success|collision|timeout|running|") {
+        let e = pb::EpisodeSummaries { episodes: vec![pb::EpisodeSummary { episode_id: 1, episode_return: ret, length: 3, status: status.clone() }] };
+        let ok = ret.is_finite() && ["success", "collision", "timeout"].contains(&status.as_str());
+        prop_assert_eq!(validate::episodes(&e).is_ok(), ok);
+    }
+
+    #[test]
+    fn config_and_scenario_text_parses_or_is_refused(text in "\\PC{0,200}") {
+        let _ = crl_learner::TrainConfig::from_toml_str(&text);
+        let _ = EnvConfig::from_toml_str(&text);
+        let _ = ScenarioRegistry::default().load_toml_str(&text);
+    }
+
+    #[test]
+    fn a_valid_config_with_one_field_replaced_parses_or_names_the_problem(line in 0usize..40, value in prop_oneof![
+        Just("-1".to_string()), Just("nan".to_string()), Just("inf".to_string()), Just("1e300".to_string()),
+        Just("\"x\"".to_string()), Just("[]".to_string()), Just("0".to_string()), Just("18446744073709551615".to_string()),
+    ]) {
+        let text = toml::to_string(&crl_learner::TrainConfig::default()).unwrap();
+        let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+        let keyed: Vec<usize> = (0..lines.len()).filter(|i| lines[*i].contains(" = ")).collect();
+        let i = keyed[line % keyed.len()];
+        let key = lines[i].split(" = ").next().unwrap().to_string();
+        lines[i] = format!("{key} = {value}");
+        if let Err(e) = crl_learner::TrainConfig::from_toml_str(&lines.join("\n")) {
+            prop_assert!(!e.is_empty());
+        }
+    }
+
+    #[test]
+    fn a_damaged_exported_actor_loads_or_is_refused(cut in 0usize..4000, flip in 0usize..4000, byte in any::<u8>()) {
+        let mut bytes = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../policies/easy.safetensors")).unwrap();
+        let f = flip % bytes.len();
+        bytes[f] ^= byte;
+        bytes.truncate(bytes.len() - cut.min(bytes.len()));
+        let _ = crl_shared::export::ExportedActor::from_bytes(&bytes);
+        let _ = crl_learner::checkpoint::learner_from_bytes(&bytes);
+    }
+}
+
+#[test]
+fn an_oversized_batch_is_refused_before_it_is_split() {
+    let rows = validate::MAX_BATCH_ROWS + 4;
+    let err = validate::transitions(good_batch(rows, 2), 1, 4, 2).unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument);
+    assert!(err.message().contains("at most"), "{}", err.message());
+}
