@@ -23,9 +23,9 @@ use crl_shared::network::Mlp;
 use crl_shared::seeds::RngState;
 use crl_shared::Scenario;
 
+use crate::checkpoint_store::CheckpointStore;
 use crate::config::TrainConfig;
 use crate::core::LearnerCore;
-use crate::checkpoint_store::CheckpointStore;
 use crate::ddpg::{network_specs, Ddpg};
 use crate::optim::AdamState;
 use crate::trainer::{Progress, Trainer, WORKER_ID};

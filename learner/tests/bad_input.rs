@@ -6,8 +6,8 @@
 use crl_learner::service::validate;
 use crl_proto::v1 as pb;
 use crl_shared::{EnvConfig, ScenarioRegistry};
-use prost::Message;
 use proptest::prelude::*;
+use prost::Message;
 
 fn config() -> ProptestConfig {
     ProptestConfig { cases: 512, failure_persistence: None, ..ProptestConfig::default() }

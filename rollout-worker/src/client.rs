@@ -61,11 +61,13 @@ pub enum SessionEnd {
 pub async fn run(cfg: ClientConfig) -> Result<String, String> {
     let mut session = 0u64;
     let mut failures = 0u32;
+    let mut had_session = false;
     loop {
-        match run_session(&cfg, session).await {
+        match run_session(&cfg, session, had_session).await {
             SessionEnd::Shutdown(reason) => return Ok(reason),
             SessionEnd::Refused(reason) => return Err(reason),
             SessionEnd::Lost(reason, started) => {
+                had_session |= started;
                 failures = if started { 1 } else { failures + 1 };
                 if cfg.max_retries > 0 && failures > cfg.max_retries {
                     return Err(format!("gave up after {} failed connects to {}: {reason}", cfg.max_retries, cfg.learner));
@@ -85,12 +87,28 @@ pub fn backoff(cfg: &ClientConfig, tries: u32, rng: &mut impl Rng) -> Duration {
     cap.mul_f64(rng.random::<f64>()).max(Duration::from_millis(10))
 }
 
-/// One session: connect, hello, then act and stream until it ends.
-async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
-    let mut client = match LearnerClient::connect(cfg.learner.clone()).await {
-        Ok(c) => c.max_decoding_message_size(64 << 20),
+/// HTTP/2 pings on the session's connection: a learner that stops answering them (a network cut,
+/// a dead host) ends the session within interval + timeout, and the worker reconnects.
+const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
+const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// One session: connect, hello, then act and stream until it ends. `had_session`: an earlier
+/// session of this worker ran, so the learner may still hold it for a while (a cut connection
+/// is noticed only when its keepalive fails) and a taken id is worth retrying.
+async fn run_session(cfg: &ClientConfig, session: u64, had_session: bool) -> SessionEnd {
+    let endpoint = match tonic::transport::Endpoint::from_shared(cfg.learner.clone()) {
+        Ok(e) => e
+            .connect_timeout(Duration::from_secs(5))
+            .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
+            .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+            .keep_alive_while_idle(true),
+        Err(e) => return SessionEnd::Refused(format!("bad learner address {:?}: {e}", cfg.learner)),
+    };
+    let mut client = match endpoint.connect().await {
+        Ok(ch) => LearnerClient::new(ch).max_decoding_message_size(64 << 20),
         Err(e) => return SessionEnd::Lost(format!("cannot connect: {e}"), false),
     };
+    let fatal = |code: tonic::Code| refusal(code) && !(had_session && code == tonic::Code::AlreadyExists);
     let (tx, rx) = mpsc::channel::<pb::WorkerMessage>(16);
     let hello = pb::Hello { worker_id: cfg.worker_id, scenario: cfg.scenario.clone(), num_envs: cfg.num_envs };
     if tx.send(pb::WorkerMessage { kind: Some(Up::Hello(hello)) }).await.is_err() {
@@ -102,12 +120,12 @@ async fn run_session(cfg: &ClientConfig, session: u64) -> SessionEnd {
     }
     let mut down = match client.worker_session(request).await {
         Ok(r) => r.into_inner(),
-        Err(s) if refusal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
+        Err(s) if fatal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
         Err(s) => return SessionEnd::Lost(format!("session refused: {}", s.message()), false),
     };
     let welcome = match down.next().await {
         Some(Ok(pb::LearnerMessage { kind: Some(Down::Welcome(w)) })) => w,
-        Some(Err(s)) if refusal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
+        Some(Err(s)) if fatal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
         other => return SessionEnd::Lost(format!("expected a welcome, got {other:?}"), false),
     };
     // The learner sends the current policy right after the welcome; it fixes the actor's shape.

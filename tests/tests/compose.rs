@@ -1,6 +1,6 @@
 //! The compose deployment for real: images built from a clean state, a learner and rollout
-//! workers in containers, scaled, one worker stopped, the learner restarted, Act queried from
-//! outside, and everything torn down.
+//! workers in containers, scaled, one worker stopped, another cut off the network and
+//! reconnected, the learner restarted, Act queried from outside, and everything torn down.
 //!
 //! It needs a Docker engine, so it is ignored by a plain `cargo test`; `.ci/run` runs it with
 //! `--ignored` where `docker info` answers and reports it as skipped where it does not.
@@ -130,6 +130,16 @@ async fn the_compose_stack_trains_scales_survives_restarts_and_tears_down_cleanl
     assert!(Command::new("docker").args(["stop", "-t", "2", &victim]).status().unwrap().success());
     let before = wait_for(&addr, "3 workers after the stop", 120, |s| s.workers.len() == 3).await;
     let before = wait_for(&addr, "training to go on", 120, |s| s.updates >= before.updates + 50).await;
+
+    // Another worker cut off the network (`docker network disconnect`): the learner's HTTP/2
+    // keepalive drops its session; connected again, the worker finds the learner on its own.
+    let cut = ids.lines().nth(1).expect("a second worker").trim().to_string();
+    let network = format!("{}_default", stack.project);
+    let docker_ok = |args: &[&str]| assert!(Command::new("docker").args(args).status().unwrap().success(), "docker {args:?}");
+    docker_ok(&["network", "disconnect", &network, &cut]);
+    wait_for(&addr, "the cut-off worker dropped", 120, |s| s.workers.len() == 2).await;
+    docker_ok(&["network", "connect", &network, &cut]);
+    wait_for(&addr, "the cut-off worker back", 180, |s| s.workers.len() == 3).await;
 
     // The learner restarted: it resumes from its checkpoint at no lower a version, and the
     // workers reconnect.

@@ -1,111 +1,12 @@
 //! Distributed training end to end: a real `crl learner` and real `crl rollout-worker`
 //! processes on loopback, and a real gRPC client.
 
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use crl_proto::v1 as pb;
 use crl_tests::binary;
-use pb::learner_client::LearnerClient;
-
-/// Kills the process when the test ends, pass or fail.
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-/// A `crl learner` process with these arguments, its output discarded.
-fn learner(args: &[&str]) -> Proc {
-    let child =
-        Command::new(binary("crl")).arg("learner").args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("learner starts");
-    Proc(child)
-}
-
-/// An empty scratch directory for one test.
-fn fresh_dir(prefix: &str) -> std::path::PathBuf {
-    let dir = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-/// A learner with configuration `cfg` listening on `listen`, its runs under `dir`, plus `extra`.
-fn learner_in(dir: &std::path::Path, cfg: &std::path::Path, listen: &str, extra: &[&str]) -> Proc {
-    let mut args = vec!["--config", cfg.to_str().unwrap(), "--listen", listen, "--runs-dir", dir.to_str().unwrap()];
-    args.extend_from_slice(extra);
-    learner(&args)
-}
-
-fn worker(addr: &str, id: u64) -> Proc {
-    worker_with(addr, id, &[])
-}
-
-/// A worker process with extra command-line arguments.
-fn worker_with(addr: &str, id: u64, extra: &[&str]) -> Proc {
-    let child = Command::new(binary("crl"))
-        .args(["rollout-worker", "--learner", addr, "--id", &id.to_string()])
-        .args(extra)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("worker starts");
-    Proc(child)
-}
-
-fn http_get(addr: &str, path: &str) -> String {
-    use std::io::{Read, Write};
-    let mut s = std::net::TcpStream::connect(addr).expect("metrics port answers");
-    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    out
-}
-
-async fn status(c: &mut LearnerClient<tonic::transport::Channel>) -> pb::StatusResponse {
-    c.status(pb::StatusRequest {}).await.expect("status answers").into_inner()
-}
-
-/// Polls `status` until `done` holds or the deadline passes.
-async fn wait_for(
-    c: &mut LearnerClient<tonic::transport::Channel>,
-    what: &str,
-    done: impl Fn(&pb::StatusResponse) -> bool,
-) -> pb::StatusResponse {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        let s = status(c).await;
-        if done(&s) {
-            return s;
-        }
-        assert!(Instant::now() < deadline, "timed out waiting for {what}; last status {s:?}");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
-}
-
-/// A client, once the learner listens.
-async fn connect(addr: &str) -> LearnerClient<tonic::transport::Channel> {
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        match LearnerClient::connect(addr.to_string()).await {
-            Ok(c) => return c,
-            Err(e) => {
-                assert!(Instant::now() < deadline, "learner never listened: {e}");
-                tokio::time::sleep(Duration::from_millis(100)).await;
-            }
-        }
-    }
-}
-
-/// A small, fast configuration: A1 networks, 4 instances per worker.
-const SMALL_CONFIG: &str = "[ddpg]\nactor_architecture = \"A1\"\ncritic_architecture = \"A1\"\n[worker]\nnum_envs = 4\n\
-     [schedule]\ntotal_env_steps = 1000000\nmin_replay = 256\npublish_every = 20\neval_every_env_steps = 0\nfinal_eval_episodes = 2\n";
+use crl_tests::local_cluster::*;
 
 #[tokio::test(flavor = "current_thread")]
 async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_bad_requests() {
@@ -187,12 +88,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     // So does the worker's own page: its steps, its one session, the version it acts with and
     // how long that version took to arrive.
     let page = http_get(&worker_metrics, "/metrics");
-    let value = |name: &str| -> f64 {
-        page.lines()
-            .find_map(|l| l.strip_prefix(name).and_then(|v| v.strip_prefix(' ')))
-            .and_then(|v| v.trim().parse().ok())
-            .unwrap_or_else(|| panic!("no {name} in {page}"))
-    };
+    let value = |name: &str| metric(&page, name).unwrap_or_else(|| panic!("no {name} in {page}"));
     assert!(value("crl_worker_env_steps_total") > 0.0, "{page}");
     assert_eq!(value("crl_worker_sessions_total"), 1.0, "{page}");
     assert!(value("crl_worker_policy_version") > 0.0, "{page}");
@@ -279,27 +175,6 @@ fn the_python_grpc_example_queries_a_real_learner() {
     assert_eq!(report["action"].as_array().unwrap().len(), 3);
     assert_eq!(report["task_action"].as_array().map(|a| a.len()), Some(3), "{report}");
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// Runs `cmd` to its end (killed and failed after `secs`), with its output.
-fn run_to_end(cmd: &mut Command, secs: u64) -> std::process::Output {
-    let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("command starts");
-    let deadline = Instant::now() + Duration::from_secs(secs);
-    while child.try_wait().expect("wait").is_none() {
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("{cmd:?} still running after {secs} s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    child.wait_with_output().expect("output")
-}
-
-/// `msg` as a request carrying `token`.
-fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
-    let mut r = tonic::Request::new(msg);
-    r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
-    r
 }
 
 /// `--tokens`: every call needs a token of the right role. No token or an unknown one:

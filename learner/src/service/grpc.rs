@@ -18,8 +18,8 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::state::{Inbound, Shared, WorkerInfo};
-use super::Limits;
 use super::validate;
+use super::Limits;
 use crl_proto::auth::{Role, Tokens};
 
 /// The service.

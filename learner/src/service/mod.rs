@@ -109,6 +109,10 @@ async fn serve(
         .max_encoding_message_size(64 << 20);
     tracing::info!(%listen, "learner listening");
     tonic::transport::Server::builder()
+        // A worker cut off the network stops answering pings; its session (and its id and
+        // worker slot) is released instead of held open forever.
+        .http2_keepalive_interval(Some(std::time::Duration::from_secs(5)))
+        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(learner)

@@ -30,3 +30,5 @@ pub fn binary(name: &str) -> PathBuf {
 pub fn crl(args: &[&str]) -> Output {
     Command::new(binary("crl")).args(args).output().expect("crl starts")
 }
+
+pub mod local_cluster;
