@@ -81,8 +81,7 @@ fn start_learner(cfg: TrainConfig) -> String {
         metrics_listen: None,
         exit_when_done: false,
         checkpoint: None,
-        tokens: crl_proto::auth::Tokens::open(),
-        limits: Default::default(),
+        access: Default::default(),
     };
     let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
     std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));

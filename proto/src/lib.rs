@@ -1,9 +1,11 @@
 //! The wire contract between the learner, the rollout workers and policy clients: the code
 //! generated from `continuum_rl/v1/learner.proto`. It knows nothing of training; the learner and
 //! worker crates convert between these messages and their own types at the edge. `auth` is how
-//! a bearer token travels with a call and which calls each role may make.
+//! a bearer token travels with a call and which calls each role may make; `tls` sets up TLS for
+//! servers and clients.
 
 pub mod auth;
+pub mod tls;
 
 /// Package `continuum_rl.v1`.
 #[allow(missing_docs, clippy::all)]

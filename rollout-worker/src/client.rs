@@ -43,6 +43,8 @@ pub struct ClientConfig {
     pub metrics: Arc<WorkerMetrics>,
     /// Bearer token with the worker role, when the learner requires one.
     pub token: Option<crl_proto::auth::Secret>,
+    /// TLS settings, when the learner serves TLS (its address is then https://).
+    pub tls: Option<tonic::transport::ClientTlsConfig>,
 }
 
 /// Why a session ended.
@@ -96,13 +98,13 @@ const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
 /// session of this worker ran, so the learner may still hold it for a while (a cut connection
 /// is noticed only when its keepalive fails) and a taken id is worth retrying.
 async fn run_session(cfg: &ClientConfig, session: u64, had_session: bool) -> SessionEnd {
-    let endpoint = match tonic::transport::Endpoint::from_shared(cfg.learner.clone()) {
+    let endpoint = match crl_proto::tls::endpoint(&cfg.learner, cfg.tls.as_ref()) {
         Ok(e) => e
             .connect_timeout(Duration::from_secs(5))
             .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
             .keep_alive_timeout(KEEPALIVE_TIMEOUT)
             .keep_alive_while_idle(true),
-        Err(e) => return SessionEnd::Refused(format!("bad learner address {:?}: {e}", cfg.learner)),
+        Err(e) => return SessionEnd::Refused(e),
     };
     let mut client = match endpoint.connect().await {
         Ok(ch) => LearnerClient::new(ch).max_decoding_message_size(64 << 20),
@@ -305,6 +307,7 @@ mod tests {
             max_retries: 0,
             metrics: Default::default(),
             token: None,
+            tls: None,
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for tries in 1..20 {

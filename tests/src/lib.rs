@@ -16,6 +16,18 @@ pub fn binary(name: &str) -> PathBuf {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
         cmd.current_dir(&root).args(["build", "--quiet", "--bins", "-p", "crl-learner"]);
+        // Cargo gives this test process the variables of its own package; ring's build script
+        // watches CARGO_MANIFEST_DIR, so passing them on would rebuild the TLS stack (and all
+        // above it) whenever a test and a plain `cargo build` take turns.
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy();
+            if ["CARGO_MANIFEST_", "CARGO_PKG_", "CARGO_CRATE_", "CARGO_BIN_", "CARGO_PRIMARY_PACKAGE", "CARGO_TARGET_TMPDIR"]
+                .iter()
+                .any(|p| k.starts_with(p))
+            {
+                cmd.env_remove(k.as_ref());
+            }
+        }
         if profile == "release" {
             cmd.arg("--release");
         }

@@ -236,3 +236,73 @@ async fn a_learner_with_tokens_answers_only_the_right_role() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("\"updates\""));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `deploy/make-test-cert.sh DIR`: a test CA and a server certificate for 127.0.0.1.
+fn test_certs(dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/make-test-cert.sh");
+    let out = Command::new(script).arg(dir).output().expect("make-test-cert.sh runs (it needs openssl)");
+    assert!(out.status.success(), "make-test-cert.sh: {}", String::from_utf8_lossy(&out.stderr));
+    (dir.join("ca.pem"), dir.join("server.pem"), dir.join("server.key"))
+}
+
+/// A client of `url` trusting `ca`, connected on first use, so a failed handshake shows as the
+/// call's status.
+fn tls_client(url: &str, ca: &std::path::Path) -> pb::learner_client::LearnerClient<tonic::transport::Channel> {
+    let tls = crl_proto::tls::client_config(ca, None).unwrap();
+    pb::learner_client::LearnerClient::new(crl_proto::tls::endpoint(url, Some(&tls)).unwrap().connect_lazy())
+}
+
+/// `--tls-cert/--tls-key`: the learner speaks only TLS. A worker trusting its CA trains over
+/// https://, `crl query --tls-ca` answers; a plaintext client is cut off (a transport error)
+/// and a TLS client that trusts another CA is refused with UNAVAILABLE; a certificate that is not PEM stops the learner
+/// at start with the file named.
+#[tokio::test(flavor = "current_thread")]
+async fn a_learner_with_tls_answers_only_clients_that_trust_its_certificate() {
+    let dir = fresh_dir("crl-tls");
+    let (ca, cert, key) = test_certs(&dir.join("certs"));
+    let (other_ca, _, _) = test_certs(&dir.join("other"));
+    let cfg = dir.join("small.toml");
+    std::fs::write(&cfg, SMALL_CONFIG).unwrap();
+    let port = free_port();
+    let listen = format!("127.0.0.1:{port}");
+    let url = format!("https://127.0.0.1:{port}");
+    let _learner = learner_in(&dir, &cfg, &listen, &["--tls-cert", cert.to_str().unwrap(), "--tls-key", key.to_str().unwrap()]);
+    let _w = worker_with(&url, 1, &["--tls-ca", ca.to_str().unwrap()]);
+    let mut c = tls_client(&url, &ca);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while c.status(pb::StatusRequest {}).await.is_err() {
+        assert!(Instant::now() < deadline, "the TLS learner never answered");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    wait_for(&mut c, "the TLS worker training", |s| s.workers.iter().any(|w| w.worker_id == 1 && w.transitions > 0) && s.updates >= 50)
+        .await;
+
+    let plain = tonic::transport::Endpoint::from_shared(format!("http://{listen}")).unwrap().connect_lazy();
+    let err = pb::learner_client::LearnerClient::new(plain).status(pb::StatusRequest {}).await.unwrap_err();
+    // The server answers a request that is not a TLS handshake with a TLS alert and hangs up;
+    // depending on when the client reads, tonic reports that as UNKNOWN ("transport error"),
+    // INTERNAL ("h2 protocol error": the alert read as a frame) or UNAVAILABLE. Never an answer.
+    let transport = [tonic::Code::Unknown, tonic::Code::Internal, tonic::Code::Unavailable];
+    assert!(transport.contains(&err.code()), "plaintext to the TLS port: {err:?}");
+    let err = tls_client(&url, &other_ca).status(pb::StatusRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::Unavailable, "a client that trusts another CA: {err:?}");
+    assert!(format!("{err:?}").to_lowercase().contains("certificate"), "{err:?}");
+
+    let out = run_to_end(Command::new(binary("crl")).args(["query", "--learner", &url, "--tls-ca", ca.to_str().unwrap(), "status"]), 60);
+    assert!(out.status.success(), "crl query over TLS: {}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(s["training"], true);
+    let out = run_to_end(Command::new(binary("crl")).args(["query", "--learner", &url, "status"]), 60);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--tls-ca"), "https:// without a CA is refused");
+
+    let junk = dir.join("junk.pem");
+    std::fs::write(&junk, "not a certificate").unwrap();
+    let args = ["learner", "--config", cfg.to_str().unwrap(), "--listen", &format!("127.0.0.1:{}", free_port())];
+    let out = run_to_end(
+        Command::new(binary("crl")).args(args).args(["--tls-cert", junk.to_str().unwrap(), "--tls-key", key.to_str().unwrap()]),
+        60,
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("junk.pem") && stderr.contains("not PEM"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -87,14 +87,20 @@ impl Default for Limits {
     }
 }
 
+/// Who may call and over what: tokens, TLS, bounds.
+#[derive(Clone, Default)]
+pub struct Access {
+    /// Bearer tokens by role (open when empty).
+    pub tokens: Tokens,
+    /// TLS settings (plaintext when absent).
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    /// Bounds on workers and queries.
+    pub limits: Limits,
+}
+
 /// Serves the Learner service, health and reflection on `listen` until `stop` resolves.
-async fn serve(
-    shared: Arc<Shared>,
-    listen: SocketAddr,
-    tokens: Tokens,
-    limits: Limits,
-    stop: impl std::future::Future<Output = ()> + Send,
-) -> Result<()> {
+async fn serve(shared: Arc<Shared>, listen: SocketAddr, access: Access, stop: impl std::future::Future<Output = ()> + Send) -> Result<()> {
+    let Access { tokens, tls, limits } = access;
     if tokens.is_open() {
         tracing::warn!(%listen, "no tokens configured: anyone who reaches this address may train and query (see --tokens)");
     }
@@ -107,8 +113,12 @@ async fn serve(
     let learner = pb::learner_server::LearnerServer::new(grpc::LearnerService::new(shared, tokens, limits))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(64 << 20);
-    tracing::info!(%listen, "learner listening");
-    tonic::transport::Server::builder()
+    tracing::info!(%listen, tls = tls.is_some(), "learner listening");
+    let mut server = tonic::transport::Server::builder();
+    if let Some(t) = tls {
+        server = server.tls_config(t).context("TLS settings")?;
+    }
+    server
         // A worker cut off the network stops answering pings; its session (and its id and
         // worker slot) is released instead of held open forever.
         .http2_keepalive_interval(Some(std::time::Duration::from_secs(5)))
@@ -133,10 +143,8 @@ pub struct ServeOptions {
     /// Where the learner checkpoints (every `schedule.checkpoint_every` updates, on SIGTERM or
     /// Ctrl-C, and at the end).
     pub checkpoint: Option<CheckpointStore>,
-    /// Bearer tokens by role (open when empty).
-    pub tokens: Tokens,
-    /// Bounds on workers and queries.
-    pub limits: Limits,
+    /// Tokens, TLS and bounds.
+    pub access: Access,
 }
 
 /// A fresh learner's state: a new core, zero counters.
@@ -220,7 +228,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     };
     rt.block_on(async {
         tokio::select! {
-            served = serve(shared.clone(), opts.listen, opts.tokens.clone(), opts.limits, stop) => served,
+            served = serve(shared.clone(), opts.listen, opts.access.clone(), stop) => served,
             _ = deadline => Ok(()),
         }
     })?;
@@ -230,13 +238,13 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
 }
 
 /// Serves a committed policy file (no training) until Ctrl-C.
-pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, tokens: Tokens, limits: Limits) -> Result<()> {
+pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, access: Access) -> Result<()> {
     let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let cfg = TrainConfig { env: actor.env.clone(), scenario: scenario.name.clone(), ..TrainConfig::default() };
     let first = Published::new(net, actor.version, &cfg.env, &scenario.name)?;
     let shared = shared_state(&cfg, scenario, first, None);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
-    rt.block_on(serve(shared, listen, tokens, limits, async {
+    rt.block_on(serve(shared, listen, access, async {
         let _ = tokio::signal::ctrl_c().await;
     }))
 }

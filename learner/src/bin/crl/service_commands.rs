@@ -14,7 +14,7 @@ use crate::train_commands::{load_actor, start_run, FreshRun, TrainArgs};
 use crl_learner::checkpoint::LEARNER_STEM;
 use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::RunDir;
-use crl_learner::service::Limits;
+use crl_learner::service::{Access, Limits};
 
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -29,10 +29,6 @@ pub struct LearnerArgs {
     /// Also serve Prometheus metrics over HTTP on this address (e.g. 0.0.0.0:9464).
     #[arg(long)]
     metrics_listen: Option<SocketAddr>,
-    /// Bearer tokens: a file of `worker TOKEN` / `reader TOKEN` lines (default: the
-    /// CRL_WORKER_TOKEN and CRL_READER_TOKEN variables; with neither, the learner is open).
-    #[arg(long, value_name = "FILE")]
-    tokens: Option<PathBuf>,
     /// Keep the run in this directory, resuming from its newest usable checkpoint
     /// (`learner-checkpoint.safetensors`, else the older generations kept beside it) when it has
     /// one (what a restarted container does); without it, each start is a new run under
@@ -40,12 +36,22 @@ pub struct LearnerArgs {
     #[arg(long, value_name = "DIR")]
     run_dir: Option<PathBuf>,
     #[command(flatten)]
-    limits: LimitArgs,
+    access: AccessArgs,
 }
 
-/// Bounds on what one server takes on at once (over them: RESOURCE_EXHAUSTED).
+/// Who may call a server and how much it takes on at once (over a bound: RESOURCE_EXHAUSTED).
 #[derive(Debug, Args)]
-struct LimitArgs {
+struct AccessArgs {
+    /// Bearer tokens: a file of `worker TOKEN` / `reader TOKEN` lines (default: the
+    /// CRL_WORKER_TOKEN and CRL_READER_TOKEN variables; with neither, the server is open).
+    #[arg(long, value_name = "FILE")]
+    tokens: Option<PathBuf>,
+    /// Serve TLS with this certificate chain (PEM; with --tls-key). Clients then use https://.
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The TLS certificate's private key (PEM, PKCS#8 or RSA).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
     /// Worker sessions open at once.
     #[arg(long, default_value_t = Limits::default().max_workers)]
     max_workers: usize,
@@ -57,10 +63,46 @@ struct LimitArgs {
     max_watchers: usize,
 }
 
-impl LimitArgs {
-    fn limits(&self) -> Limits {
-        Limits { max_workers: self.max_workers, max_queries: self.max_queries, max_watchers: self.max_watchers }
+impl AccessArgs {
+    fn access(&self) -> Result<Access> {
+        let tokens = crl_proto::auth::Tokens::load(self.tokens.as_deref()).map_err(anyhow::Error::msg)?;
+        let tls = match (&self.tls_cert, &self.tls_key) {
+            (Some(cert), Some(key)) => {
+                let cfg = crl_proto::tls::server_config(cert, key).map_err(anyhow::Error::msg)?;
+                Some(crl_proto::tls::check_server_config(cfg, cert, key).map_err(anyhow::Error::msg)?)
+            }
+            _ => None,
+        };
+        let limits = Limits { max_workers: self.max_workers, max_queries: self.max_queries, max_watchers: self.max_watchers };
+        Ok(Access { tokens, tls, limits })
     }
+}
+
+/// How a client reaches a server over TLS.
+#[derive(Debug, Args)]
+struct ClientTlsArgs {
+    /// Trust this CA certificate (PEM) and talk TLS; the address must then be https://.
+    #[arg(long, value_name = "FILE")]
+    tls_ca: Option<PathBuf>,
+    /// Name to check the server's certificate against (default: the address's host).
+    #[arg(long, value_name = "NAME", requires = "tls_ca")]
+    tls_domain: Option<String>,
+}
+
+impl ClientTlsArgs {
+    fn config(&self) -> Result<Option<tonic::transport::ClientTlsConfig>> {
+        self.tls_ca
+            .as_deref()
+            .map(|ca| crl_proto::tls::client_config(ca, self.tls_domain.as_deref()))
+            .transpose()
+            .map_err(anyhow::Error::msg)
+    }
+}
+
+/// A connected channel to `url` (TLS when `tls` is given).
+async fn channel(url: &str, tls: Option<&tonic::transport::ClientTlsConfig>) -> Result<tonic::transport::Channel> {
+    let endpoint = crl_proto::tls::endpoint(url, tls).map_err(anyhow::Error::msg)?;
+    endpoint.connect().await.with_context(|| format!("cannot reach the learner at {url}"))
 }
 
 fn init_tracing() {
@@ -73,7 +115,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     if a.run.resume.is_some() || a.run.export.is_some() {
         bail!("`crl learner` does not take --resume or --export; use --run-dir DIR to resume, and find the final actor in the run directory as policy.safetensors");
     }
-    let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
+    let access = a.access.access()?;
     let resumable = a.run_dir.as_deref().map(|d| CheckpointStore::new(d, LEARNER_STEM, 1)).filter(CheckpointStore::exists);
     let (snap, run_path, run) = match (&a.run_dir, resumable) {
         (Some(dir), Some(store)) => {
@@ -106,8 +148,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         metrics_listen: a.metrics_listen,
         exit_when_done: a.exit_when_done,
         checkpoint: Some(CheckpointStore::new(&run_path, LEARNER_STEM, snap.cfg.schedule.keep_checkpoints)),
-        tokens,
-        limits: a.limits.limits(),
+        access,
     };
     let (shared, ended) = crl_learner::service::train(snap, opts, Box::new(run))?;
     let p = shared.current();
@@ -127,12 +168,10 @@ pub struct ServeArgs {
     /// Scenario whose obstacle count tasks must match (default: the one the actor was trained on).
     #[arg(long)]
     scenario: Option<String>,
-    /// Bearer tokens, as for `crl learner --tokens` (readers query; no one may open a worker
+    /// Tokens, TLS and bounds as for `crl learner` (readers query; no one may open a worker
     /// session on a served policy anyway).
-    #[arg(long, value_name = "FILE")]
-    tokens: Option<PathBuf>,
     #[command(flatten)]
-    limits: LimitArgs,
+    access: AccessArgs,
 }
 
 pub fn serve(a: ServeArgs) -> Result<()> {
@@ -141,8 +180,7 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     let reg = crl_shared::ScenarioRegistry::default();
     let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
     eprintln!("crl: serving {} (version {}) on {}", a.policy.display(), actor.version, a.listen);
-    let tokens = crl_proto::auth::Tokens::load(a.tokens.as_deref()).map_err(anyhow::Error::msg)?;
-    crl_learner::service::serve_policy(actor, scenario, a.listen, tokens, a.limits.limits())
+    crl_learner::service::serve_policy(actor, scenario, a.listen, a.access.access()?)
 }
 
 #[derive(Debug, Args)]
@@ -171,6 +209,8 @@ pub struct WorkerArgs {
     /// no token is sent).
     #[arg(long, value_name = "FILE")]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: ClientTlsArgs,
 }
 
 /// A worker id from the host name and the process id: containers all run their worker as
@@ -195,6 +235,7 @@ pub fn rollout_worker(a: WorkerArgs) -> Result<()> {
         max_retries: a.max_retries,
         metrics: metrics.clone(),
         token: crl_proto::auth::Secret::for_client(a.token_file.as_deref()).map_err(anyhow::Error::msg)?,
+        tls: a.tls.config()?,
     };
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     if let Some(addr) = a.metrics_listen {
@@ -217,6 +258,8 @@ pub struct QueryArgs {
     /// File holding a reader token (default: the CRL_TOKEN variable; with neither, none is sent).
     #[arg(long, value_name = "FILE")]
     token_file: Option<PathBuf>,
+    #[command(flatten)]
+    tls: ClientTlsArgs,
     #[command(subcommand)]
     what: Query,
 }
@@ -245,10 +288,10 @@ enum Query {
 }
 
 /// `grpc.health.v1.Health/Check` for the Learner service.
-async fn health_check(addr: &str, timeout: f64) -> Result<()> {
+async fn health_check(addr: &str, tls: Option<&tonic::transport::ClientTlsConfig>, timeout: f64) -> Result<()> {
     use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
     let check = async {
-        let channel = tonic::transport::Endpoint::from_shared(addr.to_string())?.connect().await?;
+        let channel = channel(addr, tls).await?;
         let service = "continuum_rl.v1.Learner".to_string();
         let r = HealthClient::new(channel).check(HealthCheckRequest { service }).await?.into_inner();
         anyhow::Ok(r.status())
@@ -275,15 +318,13 @@ fn authed<T>(msg: T, token: &Option<crl_proto::auth::Secret>) -> tonic::Request<
 
 pub fn query(a: QueryArgs) -> Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let tls = a.tls.config()?;
     if let Query::Health { timeout } = a.what {
-        return rt.block_on(health_check(&a.learner, timeout));
+        return rt.block_on(health_check(&a.learner, tls.as_ref(), timeout));
     }
     let token = crl_proto::auth::Secret::for_client(a.token_file.as_deref()).map_err(anyhow::Error::msg)?;
     rt.block_on(async {
-        let mut c = pb::learner_client::LearnerClient::connect(a.learner.clone())
-            .await
-            .with_context(|| format!("cannot reach the learner at {}", a.learner))?
-            .max_decoding_message_size(64 << 20);
+        let mut c = pb::learner_client::LearnerClient::new(channel(&a.learner, tls.as_ref()).await?).max_decoding_message_size(64 << 20);
         let fail = |s: tonic::Status| anyhow::anyhow!("{:?}: {}", s.code(), s.message());
         match a.what {
             Query::Status => {
