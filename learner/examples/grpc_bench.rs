@@ -1,6 +1,7 @@
 //! Learner ingest capacity, Act latency and weight broadcast over real gRPC on loopback.
 //!
-//! Run: `cargo run --release -p crl-learner --example grpc_bench`
+//! Run: `cargo run --release -p crl-learner --example grpc_bench [SECTION...]`, sections
+//! `ingest`, `broadcast`, `load`, `queries` (default: all).
 //!
 //! Starts a learner in this process (paper networks, `easy`, replay ratio 0 so it only
 //! ingests), then for 1, 2, 4 and 8 synthetic producers (worker sessions streaming valid
@@ -10,6 +11,12 @@
 //! and, for 1, 2 and 4 producers, the weight broadcast latency: from the moment the learner
 //! starts packing a version to the moment a producer has unpacked it into an actor, as a worker
 //! does (one clock, so the difference is exact).
+//!
+//! `load`: 32 producers against one ingesting learner for 30 s (`LOAD_SECS`), transitions/s and this
+//! process's resident memory every 5 s (the replay fills in the first seconds, then memory must
+//! stay flat). `queries`: 1, 8 and 64 concurrent clients, each on its own connection, calling
+//! batch-1 `Act` for 5 s: calls/s and latency p50/p99. The learner shares this process (and the
+//! two cores) with the clients, so the memory figure includes both.
 
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
@@ -102,50 +109,148 @@ fn percentile(sorted: &[f64], p: usize) -> f64 {
     sorted.get((sorted.len() * p / 100).min(sorted.len().saturating_sub(1))).copied().unwrap_or(f64::NAN)
 }
 
+/// This process's resident memory in MiB (Linux).
+fn rss_mib() -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let kib: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(f64::NAN);
+    kib / 1024.0
+}
+
+/// 32 producers for `LOAD_SECS` (default 30) s: inserts/s and memory per 5 s window.
+async fn load(addr: &str) {
+    let secs: u64 = std::env::var("LOAD_SECS").ok().and_then(|v| v.parse().ok()).unwrap_or(30);
+    let mut client = connect(addr).await;
+    let stop = Instant::now() + Duration::from_secs(secs);
+    let tasks: Vec<_> = (0..32u64).map(|i| tokio::spawn(producer(addr.to_string(), 1000 + i, stop, None))).collect();
+    let mut last = (Instant::now(), client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts);
+    for window in 1..=secs / 5 {
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        let s = client.status(pb::StatusRequest {}).await.unwrap().into_inner();
+        let rate = (s.inserts - last.1) as f64 / last.0.elapsed().as_secs_f64();
+        println!(
+            "load, 32 producers, {:>2}-{:>2} s: {:>9.0} transitions/s, {} workers connected, replay {}, RSS {:.0} MiB",
+            (window - 1) * 5,
+            window * 5,
+            rate,
+            s.workers.len(),
+            s.replay_size,
+            rss_mib()
+        );
+        last = (Instant::now(), s.inserts);
+    }
+    for t in tasks {
+        let _ = t.await;
+    }
+}
+
+/// `n` concurrent clients calling batch-1 `Act` for 5 s.
+async fn queries(addr: &str, n: usize, obs_dim: usize) {
+    let req =
+        pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })) };
+    let stop = Instant::now() + Duration::from_secs(5);
+    let t0 = Instant::now();
+    let tasks: Vec<_> = (0..n)
+        .map(|_| {
+            let (addr, req) = (addr.to_string(), req.clone());
+            tokio::spawn(async move {
+                let mut c = connect(&addr).await;
+                let (mut lat, mut refused) = (Vec::new(), 0u64);
+                while Instant::now() < stop {
+                    let t = Instant::now();
+                    match c.act(req.clone()).await {
+                        Ok(_) => lat.push(t.elapsed().as_secs_f64() * 1e6),
+                        Err(_) => refused += 1,
+                    }
+                }
+                (lat, refused)
+            })
+        })
+        .collect();
+    let (mut lat, mut refused) = (Vec::new(), 0);
+    for t in tasks {
+        let (l, r) = t.await.unwrap();
+        lat.extend(l);
+        refused += r;
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    println!(
+        "queries, {n:>2} concurrent clients, Act batch 1: {:>6.0} calls/s, p50 {:>6.0} us, p99 {:>6.0} us, {refused} refused",
+        lat.len() as f64 / secs,
+        percentile(&lat, 50),
+        percentile(&lat, 99)
+    );
+}
+
 fn main() {
+    let sections: Vec<String> = std::env::args().skip(1).collect();
+    let want = |s: &str| sections.is_empty() || sections.iter().any(|x| x == s);
     let mut cfg = TrainConfig::default();
     cfg.schedule.updates_per_env_step = 0.0;
     cfg.schedule.total_env_steps = u64::MAX / 2;
     cfg.schedule.eval_every_env_steps = 0;
     cfg.schedule.replay_capacity = 200_000;
-    let addr = start_learner(cfg.clone());
+    // BENCH_LEARNER=http://host:port: a learner in another process (so its memory can be read
+    // apart from the producers'), for `load` and `queries`.
+    let addr = std::env::var("BENCH_LEARNER").unwrap_or_else(|_| start_learner(cfg.clone()));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
-    rt.block_on(async {
-        let mut client = connect(&addr).await;
-        let mut next_id = 1;
-        for n in [1u64, 2, 4, 8] {
-            let before = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
-            let t0 = Instant::now();
-            let stop = t0 + Duration::from_secs(3);
-            let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop, None))).collect();
-            next_id += n;
-            for t in tasks {
-                let _ = t.await;
+    if want("load") {
+        rt.block_on(load(&addr));
+    }
+    if want("queries") {
+        rt.block_on(async {
+            let obs_dim = connect(&addr).await.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
+            for n in [1, 8, 64] {
+                queries(&addr, n, obs_dim).await;
             }
-            let after = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
-            let rate = (after - before) as f64 / t0.elapsed().as_secs_f64();
-            println!("ingest, {n} producer(s) x 8 envs, 64-row batches  {:>10.0} transitions/s", rate);
-            tokio::time::sleep(Duration::from_millis(500)).await;
-        }
-        let obs_dim = client.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
-        let req =
-            pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })) };
-        let mut lat = Vec::new();
-        let t0 = Instant::now();
-        for _ in 0..2000 {
-            let t = Instant::now();
-            client.act(req.clone()).await.unwrap();
-            lat.push(t.elapsed().as_secs_f64() * 1e6);
-        }
-        let total = t0.elapsed().as_secs_f64();
-        lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        println!(
-            "Act, batch 1, sequential: p50 {:.0} us, p99 {:.0} us, {:.0} calls/s",
-            percentile(&lat, 50),
-            percentile(&lat, 99),
-            2000.0 / total
-        );
-    });
+        });
+    }
+    if want("ingest") {
+        rt.block_on(async {
+            let mut client = connect(&addr).await;
+            let mut next_id = 1;
+            for n in [1u64, 2, 4, 8] {
+                let before = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
+                let t0 = Instant::now();
+                let stop = t0 + Duration::from_secs(3);
+                let tasks: Vec<_> = (0..n).map(|i| tokio::spawn(producer(addr.clone(), next_id + i, stop, None))).collect();
+                next_id += n;
+                for t in tasks {
+                    let _ = t.await;
+                }
+                let after = client.status(pb::StatusRequest {}).await.unwrap().into_inner().inserts;
+                let rate = (after - before) as f64 / t0.elapsed().as_secs_f64();
+                println!("ingest, {n} producer(s) x 8 envs, 64-row batches  {:>10.0} transitions/s", rate);
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            let obs_dim = client.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
+            let req = pb::ActRequest {
+                input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })),
+            };
+            let mut lat = Vec::new();
+            let t0 = Instant::now();
+            for _ in 0..2000 {
+                let t = Instant::now();
+                client.act(req.clone()).await.unwrap();
+                lat.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+            let total = t0.elapsed().as_secs_f64();
+            lat.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            println!(
+                "Act, batch 1, sequential: p50 {:.0} us, p99 {:.0} us, {:.0} calls/s",
+                percentile(&lat, 50),
+                percentile(&lat, 99),
+                2000.0 / total
+            );
+        });
+    }
+    if !want("broadcast") {
+        return;
+    }
     // Broadcast: a learner that trains and publishes every 10 updates (configs/distributed-easy.toml).
     cfg.schedule.updates_per_env_step = 1.0;
     cfg.schedule.publish_every = 10;

@@ -54,7 +54,7 @@ impl CheckpointStore {
                 Some((g, e.path()))
             })
             .collect();
-        out.sort_by(|a, b| b.0.cmp(&a.0));
+        out.sort_by_key(|g| std::cmp::Reverse(g.0));
         out
     }
 

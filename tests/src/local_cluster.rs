@@ -169,3 +169,64 @@ pub fn with_token<T>(msg: T, token: &str) -> tonic::Request<T> {
     r.metadata_mut().insert("authorization", format!("Bearer {token}").parse().unwrap());
     r
 }
+
+/// A gRPC codec that sends bytes as they are and reads the answer as bytes: how a test puts a
+/// garbage message on the wire where a protobuf one belongs.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RawCodec;
+
+/// The encoder and decoder of [`RawCodec`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RawBytes;
+
+impl tonic::codec::Encoder for RawBytes {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(&mut self, item: Vec<u8>, dst: &mut tonic::codec::EncodeBuf<'_>) -> Result<(), tonic::Status> {
+        bytes::BufMut::put_slice(dst, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawBytes {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(&mut self, src: &mut tonic::codec::DecodeBuf<'_>) -> Result<Option<Vec<u8>>, tonic::Status> {
+        let n = bytes::Buf::remaining(src);
+        Ok(Some(bytes::Buf::copy_to_bytes(src, n).to_vec()))
+    }
+}
+
+impl tonic::codec::Codec for RawCodec {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawBytes;
+    type Decoder = RawBytes;
+    fn encoder(&mut self) -> RawBytes {
+        RawBytes
+    }
+    fn decoder(&mut self) -> RawBytes {
+        RawBytes
+    }
+}
+
+/// Calls the unary method `path` (e.g. `/continuum_rl.v1.Learner/Act`) with `body` as the raw
+/// message bytes.
+pub async fn raw_unary(addr: &str, path: &'static str, body: Vec<u8>) -> Result<Vec<u8>, tonic::Status> {
+    let channel = tonic::transport::Endpoint::from_shared(addr.to_string()).unwrap().connect_lazy();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.map_err(|e| tonic::Status::unavailable(e.to_string()))?;
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static(path);
+    grpc.unary(tonic::Request::new(body), path, RawCodec).await.map(tonic::Response::into_inner)
+}
+
+/// Opens a worker session that sends only `hello`; the learner's answer to it.
+pub async fn hello_only(
+    c: &mut LearnerClient<tonic::transport::Channel>,
+    hello: pb::Hello,
+) -> Result<tonic::Streaming<pb::LearnerMessage>, tonic::Status> {
+    let first = pb::WorkerMessage { kind: Some(pb::worker_message::Kind::Hello(hello)) };
+    // The stream stays open (pending) after the hello, as a real worker's does.
+    let up = tokio_stream::StreamExt::chain(tokio_stream::iter(vec![first]), tokio_stream::pending());
+    c.worker_session(up).await.map(tonic::Response::into_inner)
+}

@@ -306,3 +306,61 @@ async fn a_learner_with_tls_answers_only_clients_that_trust_its_certificate() {
     assert!(!out.status.success() && stderr.contains("junk.pem") && stderr.contains("not PEM"), "{stderr}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Every kind of bad input, against a learner with room for one worker and one policy watcher:
+/// each gets its status code, and training goes on with the one good worker.
+#[tokio::test(flavor = "current_thread")]
+async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
+    use tonic::Code;
+    let dir = fresh_dir("crl-bad");
+    let cfg = dir.join("small.toml");
+    std::fs::write(&cfg, SMALL_CONFIG).unwrap();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let addr = format!("http://{listen}");
+    let _learner = learner_in(&dir, &cfg, &listen, &["--max-workers", "1", "--max-watchers", "1"]);
+    let mut c = connect(&addr).await;
+    let _w = worker(&addr, 1);
+    let before = wait_for(&mut c, "the one worker training", |s| s.workers.len() == 1 && s.updates >= 20).await;
+    let obs_dim = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
+    let act = |rows: u32, values: Vec<f32>| pb::ActRequest {
+        input: Some(pb::act_request::Input::Observations(pb::Observations { rows, values })),
+    };
+    let mut inf = vec![0.0; obs_dim];
+    inf[1] = f32::INFINITY;
+    let cases: Vec<(&str, pb::ActRequest, Code)> = vec![
+        ("wrong size", act(1, vec![0.0; obs_dim - 1]), Code::InvalidArgument),
+        ("NaN", act(1, vec![f32::NAN; obs_dim]), Code::InvalidArgument),
+        ("inf", act(1, inf), Code::InvalidArgument),
+        ("too many rows", act(1 << 20, vec![]), Code::InvalidArgument),
+        ("empty", pb::ActRequest { input: None }, Code::InvalidArgument),
+        // Over the 4 MiB message bound: tonic refuses it before decoding.
+        ("huge", act(300_000, vec![0.0; 300_000 * obs_dim]), Code::OutOfRange),
+    ];
+    for (what, req, code) in cases {
+        let err = c.act(req).await.expect_err(what);
+        assert_eq!(err.code(), code, "{what}: {err:?}");
+    }
+    let err = c.rollout(pb::RolloutRequest { task: None, max_steps: 5 }).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "rollout without a task: {err:?}");
+    // Bytes that are no protobuf message at all: tonic's decoder refuses them (INTERNAL,
+    // "failed to decode Protobuf message") before any handler runs.
+    let err = raw_unary(&addr, "/continuum_rl.v1.Learner/Act", vec![0xff; 64]).await.unwrap_err();
+    assert_eq!(err.code(), Code::Internal, "garbage: {err:?}");
+    assert!(err.message().contains("decode"), "{err:?}");
+
+    let hello = |id: u64, scenario: &str| pb::Hello { worker_id: id, scenario: scenario.into(), num_envs: 2 };
+    let err = hello_only(&mut c, hello(9, "no-such-scenario")).await.unwrap_err();
+    assert_eq!(err.code(), Code::InvalidArgument, "unknown scenario: {err:?}");
+    let err = hello_only(&mut c, hello(1, "")).await.unwrap_err();
+    assert_eq!(err.code(), Code::AlreadyExists, "a taken worker id: {err:?}");
+    let err = hello_only(&mut c, hello(2, "")).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "a second worker over --max-workers 1: {err:?}");
+    let _watching = c.watch_policy(pb::WatchPolicyRequest {}).await.expect("one watcher fits");
+    let err = c.watch_policy(pb::WatchPolicyRequest {}).await.unwrap_err();
+    assert_eq!(err.code(), Code::ResourceExhausted, "a second watcher over --max-watchers 1: {err:?}");
+
+    let after = wait_for(&mut c, "training on", |s| s.updates >= before.updates + 100).await;
+    assert_eq!(after.workers.len(), 1, "only the good worker is connected: {after:?}");
+    assert_eq!(after.workers[0].worker_id, 1);
+    let _ = std::fs::remove_dir_all(&dir);
+}

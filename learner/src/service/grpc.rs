@@ -27,10 +27,34 @@ pub struct LearnerService {
     shared: Arc<Shared>,
     tokens: Tokens,
     max_workers: usize,
-    /// One permit per query (`Act`, `GetPolicy`, `Rollout`, `Status`) in flight.
-    queries: Arc<Semaphore>,
-    /// One permit per open `WatchPolicy` stream.
-    watchers: Arc<Semaphore>,
+    /// One per query (`Act`, `GetPolicy`, `Rollout`, `Status`) in flight.
+    queries: Slots,
+    /// One per open `WatchPolicy` stream.
+    watchers: Slots,
+}
+
+/// A fixed number of slots; over it a caller is refused at once with RESOURCE_EXHAUSTED rather
+/// than queued, so a flood cannot grow memory (clients retry with backoff).
+#[derive(Debug, Clone)]
+pub struct Slots {
+    free: Arc<Semaphore>,
+    /// The flag that sets the bound, for the message.
+    flag: &'static str,
+}
+
+impl Slots {
+    /// `n` slots, bounded by the command-line flag `flag`.
+    pub fn new(n: usize, flag: &'static str) -> Self {
+        Self { free: Arc::new(Semaphore::new(n)), flag }
+    }
+
+    /// A slot for `call`, held until the permit drops.
+    pub fn take(&self, call: &str) -> Result<OwnedSemaphorePermit, Status> {
+        self.free
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| Status::resource_exhausted(format!("{call}: this server is at its limit ({}); retry with backoff", self.flag)))
+    }
 }
 
 impl LearnerService {
@@ -41,19 +65,9 @@ impl LearnerService {
             shared,
             tokens,
             max_workers: limits.max_workers,
-            queries: Arc::new(Semaphore::new(limits.max_queries)),
-            watchers: Arc::new(Semaphore::new(limits.max_watchers)),
+            queries: Slots::new(limits.max_queries, "--max-queries concurrent queries"),
+            watchers: Slots::new(limits.max_watchers, "--max-watchers policy watchers"),
         }
-    }
-
-    /// A query slot, or RESOURCE_EXHAUSTED when `max_queries` are already in flight (refused at
-    /// once rather than queued, so a flood cannot grow memory; clients retry with backoff).
-    fn query_slot(&self, call: &str) -> Result<OwnedSemaphorePermit, Status> {
-        self.queries.clone().try_acquire_owned().map_err(|_| {
-            Status::resource_exhausted(format!(
-                "{call}: this learner already answers its limit of concurrent queries (--max-queries); retry with backoff"
-            ))
-        })
     }
 }
 
@@ -232,7 +246,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn act(&self, req: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Act")?;
-        let _slot = self.query_slot("Act")?;
+        let _slot = self.queries.take("Act")?;
         let s = &self.shared;
         let (obs, rows) = match req.into_inner().input {
             Some(pb::act_request::Input::Observations(o)) => {
@@ -249,7 +263,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "GetPolicy")?;
-        let _slot = self.query_slot("GetPolicy")?;
+        let _slot = self.queries.take("GetPolicy")?;
         let s = &self.shared;
         let p = s.current();
         Ok(Response::new(pb::Policy {
@@ -266,9 +280,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn watch_policy(&self, req: Request<pb::WatchPolicyRequest>) -> Result<Response<Self::WatchPolicyStream>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "WatchPolicy")?;
-        let slot = self.watchers.clone().try_acquire_owned().map_err(|_| {
-            Status::resource_exhausted("WatchPolicy: this learner already serves its limit of policy watchers (--max-watchers)")
-        })?;
+        let slot = self.watchers.take("WatchPolicy")?;
         let mut rx = self.shared.policy.subscribe();
         let mut stopping = self.shared.stopping.subscribe();
         let shared = self.shared.clone();
@@ -296,7 +308,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn rollout(&self, req: Request<pb::RolloutRequest>) -> Result<Response<pb::RolloutResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Rollout")?;
-        let _slot = self.query_slot("Rollout")?;
+        let _slot = self.queries.take("Rollout")?;
         let s = &self.shared;
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
@@ -320,7 +332,7 @@ impl pb::learner_server::Learner for LearnerService {
 
     async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {
         self.tokens.check(req.metadata(), Role::Reader, "Status")?;
-        let _slot = self.query_slot("Status")?;
+        let _slot = self.queries.take("Status")?;
         let s = &self.shared;
         let c = s.counters.lock().unwrap().clone();
         let workers = s
@@ -360,5 +372,22 @@ impl pb::learner_server::Learner for LearnerService {
             last_evaluation,
             policy_lag: c.policy_lag,
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Slots;
+
+    #[test]
+    fn slots_refuse_over_the_bound_at_once_and_free_on_drop() {
+        let slots = Slots::new(2, "--max-queries concurrent queries");
+        let a = slots.take("Act").unwrap();
+        let _b = slots.take("Act").unwrap();
+        let err = slots.take("Rollout").unwrap_err();
+        assert_eq!(err.code(), tonic::Code::ResourceExhausted);
+        assert!(err.message().contains("Rollout") && err.message().contains("--max-queries"), "{}", err.message());
+        drop(a);
+        assert!(slots.take("Act").is_ok(), "a freed slot is taken again");
     }
 }
