@@ -81,8 +81,12 @@ impl CheckpointStore {
             let next = self.generations().first().map_or(1, |g| g.0 + 1);
             let old = self.generation_path(next);
             // A hard link keeps the fixed name in place until the rename below replaces it.
+            // Where links are not supported, a synced copy renamed into place (never torn).
             if std::fs::hard_link(&newest, &old).is_err() {
-                std::fs::copy(&newest, &old).with_context(|| format!("cannot keep {} as {}", newest.display(), old.display()))?;
+                let copying = old.with_extension("copying");
+                std::fs::copy(&newest, &copying).with_context(|| format!("cannot keep {} as {}", newest.display(), old.display()))?;
+                std::fs::File::open(&copying)?.sync_all()?;
+                std::fs::rename(&copying, &old)?;
             }
         }
         std::fs::rename(&tmp, &newest).with_context(|| format!("cannot move checkpoint into {}", newest.display()))?;
@@ -94,18 +98,19 @@ impl CheckpointStore {
     }
 
     /// Loads the newest checkpoint that `decode` accepts. A file it refuses is logged, renamed
-    /// to `*.corrupt` once an older one loads; `Ok(None)` when there are none at all, an
+    /// to `*.corrupt` once an older one loads; a file that cannot be read at all (permissions,
+    /// an I/O error) stops the load instead, since its content may be fine; `Ok(None)` when there are none at all, an
     /// error naming every refusal when none is usable.
     pub fn load_newest<T>(&self, decode: impl Fn(&[u8]) -> Result<T>) -> Result<Option<(T, PathBuf)>> {
         let mut refused: Vec<(PathBuf, String)> = Vec::new();
         for path in self.candidates() {
-            let outcome = std::fs::read(&path).map_err(anyhow::Error::from).and_then(|b| decode(&b));
-            match outcome {
+            let bytes = std::fs::read(&path).with_context(|| format!("cannot read the checkpoint {}", path.display()))?;
+            match decode(&bytes) {
                 Ok(t) => {
                     // Only with a good one found are the bad ones set aside: were none usable,
                     // a restart must not quietly begin a new run over them.
                     for (bad, _) in &refused {
-                        let aside = bad.with_extension("safetensors.corrupt");
+                        let aside = corrupt_name(bad);
                         let _ = std::fs::rename(bad, &aside);
                         eprintln!("crl: moved the unusable checkpoint {} to {}", bad.display(), aside.display());
                     }
@@ -128,6 +133,16 @@ impl CheckpointStore {
         let list: Vec<String> = refused.iter().map(|(p, e)| format!("{}: {e}", p.display())).collect();
         Err(anyhow!("no usable checkpoint in {} (the files are left as they are):\n  {}", self.dir.display(), list.join("\n  ")))
     }
+}
+
+/// Where an unusable checkpoint is set aside: `<file>.corrupt`, or `<file>.corrupt.N` when that
+/// is taken (an earlier one is never overwritten).
+fn corrupt_name(path: &Path) -> PathBuf {
+    let first = path.with_extension("safetensors.corrupt");
+    (1..)
+        .map(|n| if n == 1 { first.clone() } else { path.with_extension(format!("safetensors.corrupt.{n}")) })
+        .find(|p| !p.exists())
+        .unwrap_or(first)
 }
 
 /// Writes and syncs `bytes` to `path` (pausing halfway when the fault-injection variable asks).
@@ -201,6 +216,11 @@ mod tests {
         // The next save starts from the good generation; the corrupt one is never counted.
         store.save(b"ok:next").unwrap();
         assert_eq!(store.load_newest(decode).unwrap().unwrap().0, "next");
+        // A second corrupt newest does not overwrite the first one set aside.
+        std::fs::write(store.newest_path(), b"torn again").unwrap();
+        assert_eq!(store.load_newest(decode).unwrap().unwrap().0, "old");
+        assert_eq!(std::fs::read(dir.join("ck.safetensors.corrupt.2")).unwrap(), b"torn again");
+        assert_eq!(std::fs::read(dir.join("ck.safetensors.corrupt")).unwrap(), b"torn");
     }
 
     #[test]

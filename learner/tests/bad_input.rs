@@ -48,6 +48,30 @@ prop_compose! {
     }
 }
 
+prop_compose! {
+    /// A consistent batch: `steps` steps of `num_envs` rows with finite values in range.
+    fn consistent_batch()(steps in 1usize..4, num_envs in 1usize..4, obs_dim in 1usize..9)
+        (obs in proptest::collection::vec(-5.0f32..5.0, steps * num_envs * obs_dim),
+         next_obs in proptest::collection::vec(-5.0f32..5.0, steps * num_envs * obs_dim),
+         actions in proptest::collection::vec(-1.0f32..=1.0, steps * num_envs * 3),
+         rewards in proptest::collection::vec(-100.0f32..1.0, steps * num_envs),
+         terminal in proptest::collection::vec(any::<bool>(), steps * num_envs),
+         steps in Just(steps), num_envs in Just(num_envs), obs_dim in Just(obs_dim))
+        -> (pb::TransitionBatch, usize, usize, usize) {
+        let rows = steps * num_envs;
+        let b = pb::TransitionBatch {
+            policy_version: 2,
+            episode_ids: (0..rows as u64).collect(),
+            obs, actions, rewards, next_obs,
+            truncated: vec![false; rows],
+            terminal,
+            labels: vec![],
+            demonstration: false,
+        };
+        (b, steps, num_envs, obs_dim)
+    }
+}
+
 /// A well-formed batch of `rows` rows, so mutations start from something that passes.
 fn good_batch(rows: usize, obs_dim: usize) -> pb::TransitionBatch {
     pb::TransitionBatch {
@@ -78,6 +102,22 @@ proptest! {
                 }
             }
             Err(s) => prop_assert_eq!(s.code(), tonic::Code::InvalidArgument),
+        }
+    }
+
+    #[test]
+    fn a_consistent_batch_splits_into_its_steps_row_for_row((b, steps, num_envs, obs_dim) in consistent_batch()) {
+        let blocks = validate::transitions(b.clone(), 4, num_envs, obs_dim).unwrap();
+        prop_assert_eq!(blocks.len(), steps);
+        for (k, blk) in blocks.iter().enumerate() {
+            let (r0, r1) = (k * num_envs, (k + 1) * num_envs);
+            prop_assert_eq!(blk.worker_id, 4);
+            prop_assert_eq!(&blk.obs[..], &b.obs[r0 * obs_dim..r1 * obs_dim]);
+            prop_assert_eq!(&blk.next_obs[..], &b.next_obs[r0 * obs_dim..r1 * obs_dim]);
+            prop_assert_eq!(&blk.actions[..], &b.actions[r0 * 3..r1 * 3]);
+            prop_assert_eq!(&blk.rewards[..], &b.rewards[r0..r1]);
+            prop_assert_eq!(&blk.terminal[..], &b.terminal[r0..r1]);
+            prop_assert_eq!(&blk.episode_ids[..], &b.episode_ids[r0..r1]);
         }
     }
 
@@ -156,8 +196,9 @@ proptest! {
         let i = keyed[line % keyed.len()];
         let key = lines[i].split(" = ").next().unwrap().to_string();
         lines[i] = format!("{key} = {value}");
+        // Either it is a valid value for that field, or the error names the field.
         if let Err(e) = crl_learner::TrainConfig::from_toml_str(&lines.join("\n")) {
-            prop_assert!(!e.is_empty());
+            prop_assert!(e.contains(&key), "the error for `{key} = {value}` does not name it: {e}");
         }
     }
 
@@ -168,7 +209,45 @@ proptest! {
         bytes[f] ^= byte;
         bytes.truncate(bytes.len() - cut.min(bytes.len()));
         let _ = crl_shared::export::ExportedActor::from_bytes(&bytes);
-        let _ = crl_learner::checkpoint::learner_from_bytes(&bytes);
+    }
+}
+
+/// A small real learner checkpoint (fresh A1 networks, an empty replay).
+fn small_checkpoint() -> &'static [u8] {
+    static BYTES: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
+    BYTES.get_or_init(|| {
+        let cfg: crl_learner::TrainConfig = crl_learner::TrainConfig::from_toml_str(
+            "scenario = \"medium\"\n[ddpg]\nactor_architecture = \"A1\"\ncritic_architecture = \"A1\"\n[schedule]\nreplay_capacity = 64\nmin_replay = 8\n",
+        )
+        .unwrap();
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
+        crl_learner::checkpoint::learner_to_bytes(&snap.cfg, &snap.scenario, &snap.core, &snap.progress).unwrap()
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 128, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Any one byte changed in a checkpoint's data section is caught (a parse error or the
+    /// checksum); a change in its JSON header either fails to parse or changes nothing.
+    #[test]
+    fn any_changed_byte_in_a_checkpoint_is_caught(at in any::<usize>(), byte in 1u8..=255) {
+        let good = small_checkpoint();
+        let header_end = 8 + u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
+        let mut bytes = good.to_vec();
+        let i = at % bytes.len();
+        bytes[i] ^= byte;
+        if crl_learner::checkpoint::learner_from_bytes(&bytes).is_ok() {
+            prop_assert!(i < header_end, "byte {i} (data starts at {header_end}) changed and the checkpoint still loaded");
+        }
+    }
+
+    #[test]
+    fn a_cut_checkpoint_is_refused(keep in any::<usize>()) {
+        let good = small_checkpoint();
+        let n = keep % good.len();
+        prop_assert!(crl_learner::checkpoint::learner_from_bytes(&good[..n]).is_err());
     }
 }
 

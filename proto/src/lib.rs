@@ -7,6 +7,13 @@
 pub mod auth;
 pub mod tls;
 
+/// HTTP/2 keepalive of every long-lived connection (worker sessions, both ends): a ping this
+/// often, and the connection closed when one goes this long unanswered, so a peer cut off the
+/// network is noticed within their sum instead of never.
+pub const KEEPALIVE_INTERVAL: std::time::Duration = std::time::Duration::from_secs(5);
+/// See [`KEEPALIVE_INTERVAL`].
+pub const KEEPALIVE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// Package `continuum_rl.v1`.
 #[allow(missing_docs, clippy::all)]
 pub mod v1 {

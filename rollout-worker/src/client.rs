@@ -89,20 +89,17 @@ pub fn backoff(cfg: &ClientConfig, tries: u32, rng: &mut impl Rng) -> Duration {
     cap.mul_f64(rng.random::<f64>()).max(Duration::from_millis(10))
 }
 
-/// HTTP/2 pings on the session's connection: a learner that stops answering them (a network cut,
-/// a dead host) ends the session within interval + timeout, and the worker reconnects.
-const KEEPALIVE_INTERVAL: Duration = Duration::from_secs(5);
-const KEEPALIVE_TIMEOUT: Duration = Duration::from_secs(10);
-
-/// One session: connect, hello, then act and stream until it ends. `had_session`: an earlier
+/// One session: connect, hello, then act and stream until it ends. HTTP/2 pings on the
+/// connection (`crl_proto::KEEPALIVE_*`) end it when the learner stops answering (a network
+/// cut, a dead host), and the worker reconnects. `had_session`: an earlier
 /// session of this worker ran, so the learner may still hold it for a while (a cut connection
 /// is noticed only when its keepalive fails) and a taken id is worth retrying.
 async fn run_session(cfg: &ClientConfig, session: u64, had_session: bool) -> SessionEnd {
     let endpoint = match crl_proto::tls::endpoint(&cfg.learner, cfg.tls.as_ref()) {
         Ok(e) => e
             .connect_timeout(Duration::from_secs(5))
-            .http2_keep_alive_interval(KEEPALIVE_INTERVAL)
-            .keep_alive_timeout(KEEPALIVE_TIMEOUT)
+            .http2_keep_alive_interval(crl_proto::KEEPALIVE_INTERVAL)
+            .keep_alive_timeout(crl_proto::KEEPALIVE_TIMEOUT)
             .keep_alive_while_idle(true),
         Err(e) => return SessionEnd::Refused(e),
     };
@@ -123,6 +120,9 @@ async fn run_session(cfg: &ClientConfig, session: u64, had_session: bool) -> Ses
     let mut down = match client.worker_session(request).await {
         Ok(r) => r.into_inner(),
         Err(s) if fatal(s.code()) => return SessionEnd::Refused(s.message().to_string()),
+        // Our own old session, not yet noticed gone: retry, without counting it against
+        // `max_retries` (the learner frees the id within its keepalive timeout).
+        Err(s) if s.code() == tonic::Code::AlreadyExists => return SessionEnd::Lost(format!("session refused: {}", s.message()), true),
         Err(s) => return SessionEnd::Lost(format!("session refused: {}", s.message()), false),
     };
     let welcome = match down.next().await {
@@ -269,6 +269,11 @@ async fn flush(tx: &mpsc::Sender<pb::WorkerMessage>, b: &mut TransitionBlock, de
         demonstration,
     };
     tx.send(pb::WorkerMessage { kind: Some(Up::Transitions(batch)) }).await.map_err(|_| SessionEnd::Lost("learner went away".into(), true))
+}
+
+/// The status a wire name stands for ([`status_name`]'s inverse; `None` for an unknown name).
+pub fn status_from_name(name: &str) -> Option<Status> {
+    [Status::Success, Status::Collision, Status::Truncated, Status::Running].into_iter().find(|s| status_name(*s) == name)
 }
 
 /// The wire name of an episode's end.

@@ -355,9 +355,16 @@ async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
     assert_eq!(err.code(), Code::AlreadyExists, "a taken worker id: {err:?}");
     let err = hello_only(&mut c, hello(2, "")).await.unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "a second worker over --max-workers 1: {err:?}");
-    let _watching = c.watch_policy(pb::WatchPolicyRequest {}).await.expect("one watcher fits");
+    let watching = c.watch_policy(pb::WatchPolicyRequest {}).await.expect("one watcher fits");
     let err = c.watch_policy(pb::WatchPolicyRequest {}).await.unwrap_err();
     assert_eq!(err.code(), Code::ResourceExhausted, "a second watcher over --max-watchers 1: {err:?}");
+    // A watcher that goes away frees its slot (without waiting for the next policy version).
+    drop(watching);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while let Err(e) = c.watch_policy(pb::WatchPolicyRequest {}).await {
+        assert!(e.code() == Code::ResourceExhausted && Instant::now() < deadline, "the slot was never freed: {e:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
 
     let after = wait_for(&mut c, "training on", |s| s.updates >= before.updates + 100).await;
     assert_eq!(after.workers.len(), 1, "only the good worker is connected: {after:?}");

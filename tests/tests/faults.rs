@@ -8,7 +8,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use crl_learner::checkpoint::learner_from_bytes;
-use crl_learner::checkpoint_store::PAUSE_MID_WRITE_ENV;
+use crl_learner::checkpoint_store::{CheckpointStore, PAUSE_MID_WRITE_ENV};
 use crl_tests::local_cluster::*;
 
 fn saved_updates(path: &Path) -> u64 {
@@ -42,9 +42,8 @@ async fn a_learner_killed_halfway_through_a_checkpoint_restarts_from_the_last_go
     // is the second one, paused halfway.
     wait_until("a second checkpoint halfway written", 120, || newest.exists() && tmp.metadata().map(|m| m.len() > 0).unwrap_or(false));
     signal(first.0.id(), "-KILL");
-    let torn = std::fs::metadata(&tmp).unwrap().len();
-    let good = std::fs::metadata(&newest).unwrap().len();
-    assert!(torn < good, "the temporary file is torn: {torn} of {good} bytes");
+    let torn = learner_from_bytes(&std::fs::read(&tmp).unwrap());
+    assert!(torn.is_err(), "the temporary file is torn, so it does not load");
     let saved = saved_updates(&newest);
     assert_eq!(saved, 50, "the first checkpoint holds 50 updates");
     drop(first);
@@ -80,20 +79,16 @@ async fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumed() {
     signal(first.0.id(), "-TERM");
     assert!(first.0.wait().unwrap().success(), "SIGTERM: checkpoint and exit 0");
     let newest = run.join("learner-checkpoint.safetensors");
-    let generations: Vec<u64> = std::fs::read_dir(&run)
-        .unwrap()
-        .filter_map(|e| {
-            let n = e.ok()?.file_name().into_string().ok()?;
-            n.strip_prefix("learner-checkpoint.")?.strip_suffix(".safetensors")?.parse().ok()
-        })
-        .collect();
-    assert_eq!(generations.len(), 2, "keep_checkpoints = 3: the newest and two before it, got {generations:?}");
-    let previous = run.join(format!("learner-checkpoint.{}.safetensors", generations.iter().max().unwrap()));
+    let files = CheckpointStore::new(&run, "learner-checkpoint", 3).candidates();
+    assert_eq!(files.len(), 3, "keep_checkpoints = 3: the newest and two before it, got {files:?}");
+    assert_eq!(files[0], newest);
+    let previous = files[1].clone();
     let (latest, fallback) = (saved_updates(&newest), saved_updates(&previous));
-    assert!(fallback < latest, "{fallback} !< {latest}");
+    assert!(fallback <= latest, "{fallback} > {latest}");
+    // One bit of the last value (in the data section, so the file still parses).
     let mut bytes = std::fs::read(&newest).unwrap();
-    let mid = bytes.len() / 2;
-    bytes[mid] ^= 0x40;
+    let last = bytes.len() - 1;
+    bytes[last] ^= 0x40;
     std::fs::write(&newest, bytes).unwrap();
 
     let log = dir.join("restart.log");
@@ -149,9 +144,10 @@ async fn a_stalled_learner_holds_its_worker_in_bounded_memory_and_a_killed_worke
     let after = wait_for(&mut c, "training on after the stall", |s| s.updates >= before.updates + 200 && s.workers.len() == 1).await;
     assert!(after.inserts > before.inserts);
     drop(c);
+    let logged_before = std::fs::read_to_string(&log).unwrap().len();
     signal(w.0.id(), "-KILL");
     wait_until("the learner to log the lost session", 60, || {
-        std::fs::read_to_string(&log).map(|t| t.contains("worker session ended")).unwrap_or(false)
+        std::fs::read_to_string(&log).map(|t| t[logged_before..].contains("worker session ended")).unwrap_or(false)
     });
     drop(w);
     drop(l);

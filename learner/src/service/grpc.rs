@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crl_proto::v1 as pb;
-use crl_rollout_worker::client::status_name;
+use crl_rollout_worker::client::{status_from_name, status_name};
 use crl_rollout_worker::EpisodeSummary;
 use crl_shared::network::act_batch;
 use crl_shared::{Env, Status as EpStatus};
@@ -91,14 +91,6 @@ fn task_env(s: &Shared, t: &pb::Task) -> Result<Env, Status> {
     Ok(env)
 }
 
-fn parse_status(s: &str) -> EpStatus {
-    match s {
-        "success" => EpStatus::Success,
-        "collision" => EpStatus::Collision,
-        _ => EpStatus::Truncated,
-    }
-}
-
 #[tonic::async_trait]
 impl pb::learner_server::Learner for LearnerService {
     type WorkerSessionStream = BoxStream<pb::LearnerMessage>;
@@ -128,6 +120,7 @@ impl pb::learner_server::Learner for LearnerService {
         if num_envs > validate::MAX_NUM_ENVS {
             return Err(Status::invalid_argument(format!("num_envs must lie in 1..={}, got {num_envs}", validate::MAX_NUM_ENVS)));
         }
+        let steps_per_message = validate::steps_per_message(num_envs, shared.obs_dim, shared.steps_per_message)?;
         let id = hello.worker_id;
         {
             let mut w = shared.workers.lock().unwrap();
@@ -152,14 +145,14 @@ impl pb::learner_server::Learner for LearnerService {
             obs_dim: shared.obs_dim as u32,
             act_dim: crl_shared::kinematics::SECTIONS as u32,
             observation_layout: shared.layout.clone(),
-            rows_per_message: num_envs * shared.steps_per_message,
+            rows_per_message: num_envs * steps_per_message,
         };
         tokio::spawn(async move {
             let mut policy_rx = shared.policy.subscribe();
             let mut done_rx = shared.done.subscribe();
             let mut stopping_rx = shared.stopping.subscribe();
             let mut outstanding = 0u64;
-            let chunk = num_envs as u64 * shared.steps_per_message as u64;
+            let chunk = num_envs as u64 * steps_per_message as u64;
             let end = |reason: &str| tracing::info!(worker = id, reason, "worker session ended");
             let first = policy_rx.borrow_and_update().clone();
             if tx.send(Ok(pb::LearnerMessage { kind: Some(Down::Welcome(welcome)) })).await.is_err()
@@ -205,7 +198,7 @@ impl pb::learner_server::Learner for LearnerService {
                                 }
                                 let episodes = e.episodes.into_iter().map(|e| EpisodeSummary {
                                     worker_id: id, episode_id: e.episode_id, episode_return: e.episode_return,
-                                    length: e.length, status: parse_status(&e.status),
+                                    length: e.length, status: status_from_name(&e.status).unwrap_or(EpStatus::Truncated),
                                 }).collect();
                                 if inbox.send(Inbound::Episodes { worker: id, episodes }).await.is_err() {
                                     break;
@@ -295,6 +288,9 @@ impl pb::learner_server::Learner for LearnerService {
                 }
                 tokio::select! {
                     changed = rx.changed() => if changed.is_err() { break },
+                    // A client that went away frees its slot now, not at the next version
+                    // (which, serving a fixed policy, never comes).
+                    _ = tx.closed() => break,
                     // The stream would otherwise hold the server's graceful shutdown open.
                     _ = stopping.changed() => {
                         let _ = tx.send(Err(Status::unavailable("the learner is stopping"))).await;

@@ -44,8 +44,14 @@ pub fn run(
     let s = cfg.schedule.clone();
     // Wall time accumulates across restarts.
     let start = Instant::now() - std::time::Duration::from_secs_f64(p.wall_s);
+    // (updates, env steps) of the last checkpoint: a stop just after a periodic save would
+    // otherwise write the same state again and push an older generation out.
+    let last_saved = std::cell::Cell::new((p.updates, p.env_steps));
     let save = |core: &LearnerCore, p: &Progress, obs: &mut dyn TrainObserver| -> Result<()> {
         obs.flush()?;
+        if last_saved.replace((p.updates, p.env_steps)) == (p.updates, p.env_steps) && p.updates > 0 {
+            return Ok(());
+        }
         match &checkpoint {
             Some(store) => {
                 let path = store.save(&crate::checkpoint::learner_to_bytes(&cfg, &scenario, core, p)?)?;

@@ -121,8 +121,8 @@ async fn serve(shared: Arc<Shared>, listen: SocketAddr, access: Access, stop: im
     server
         // A worker cut off the network stops answering pings; its session (and its id and
         // worker slot) is released instead of held open forever.
-        .http2_keepalive_interval(Some(std::time::Duration::from_secs(5)))
-        .http2_keepalive_timeout(Some(std::time::Duration::from_secs(10)))
+        .http2_keepalive_interval(Some(crl_proto::KEEPALIVE_INTERVAL))
+        .http2_keepalive_timeout(Some(crl_proto::KEEPALIVE_TIMEOUT))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(learner)

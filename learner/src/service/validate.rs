@@ -3,6 +3,7 @@
 //! nothing it carried reaches the learner.
 
 use crl_proto::v1 as pb;
+use crl_rollout_worker::client::status_from_name;
 use crl_rollout_worker::TransitionBlock;
 use crl_shared::episode::Episode;
 use crl_shared::kinematics::{forward, SECTIONS};
@@ -13,6 +14,23 @@ use tonic::Status;
 pub const MAX_ACT_ROWS: usize = 4096;
 /// Largest number of transitions one message may carry (a worker sends `rows_per_message`).
 pub const MAX_BATCH_ROWS: usize = 16_384;
+
+/// Env steps per transition message for a worker of `num_envs` instances: up to `wanted`, as
+/// many as keep a message within [`MAX_BATCH_ROWS`] rows and half the message-size bound (the
+/// rest is headroom for protobuf's framing). A worker too wide for even one step per message is
+/// refused, with the largest width that fits.
+pub fn steps_per_message(num_envs: u32, obs_dim: usize, wanted: u32) -> Result<u32, Status> {
+    // obs, next_obs, action, label, reward as f32; episode id (up to 10 bytes); two flags.
+    let row_bytes = 4 * (2 * obs_dim + 2 * SECTIONS + 1) + 12;
+    let max_rows = MAX_BATCH_ROWS.min(super::MAX_MESSAGE_BYTES / 2 / row_bytes);
+    let steps = (max_rows / num_envs.max(1) as usize).min(wanted as usize) as u32;
+    if steps == 0 {
+        return Err(bad(format!(
+            "num_envs = {num_envs} is too wide for one message with obs_dim {obs_dim}; run at most {max_rows} instances per worker"
+        )));
+    }
+    Ok(steps)
+}
 /// Largest number of env instances one worker may run.
 pub const MAX_NUM_ENVS: u32 = 4096;
 
@@ -91,7 +109,7 @@ pub fn episodes(e: &pb::EpisodeSummaries) -> Result<(), Status> {
         if !s.episode_return.is_finite() {
             return Err(bad(format!("episodes[{i}].episode_return is {}; it must be a finite number", s.episode_return)));
         }
-        if !["success", "collision", "timeout"].contains(&s.status.as_str()) {
+        if !status_from_name(&s.status).is_some_and(|st| st.done()) {
             return Err(bad(format!("episodes[{i}].status is {:?}; expected \"success\", \"collision\" or \"timeout\"", s.status)));
         }
     }
@@ -189,6 +207,17 @@ mod tests {
         }
         let err = transitions(batch(6, 5), 0, 4, 5).unwrap_err();
         assert!(err.message().contains("multiple of num_envs = 4"), "{}", err.message());
+    }
+
+    #[test]
+    fn messages_are_as_long_as_the_bounds_allow_and_too_wide_a_worker_is_refused() {
+        assert_eq!(steps_per_message(4, 20, 8).unwrap(), 8, "small workers send the steps asked for");
+        let wide = steps_per_message(MAX_NUM_ENVS, 20, 8).unwrap();
+        assert!((1..8).contains(&wide), "{wide}");
+        let rows = MAX_NUM_ENVS as usize * wide as usize;
+        assert!(rows <= MAX_BATCH_ROWS && rows * (4 * (2 * 20 + 7) + 12) <= super::super::MAX_MESSAGE_BYTES / 2);
+        let err = steps_per_message(MAX_NUM_ENVS, 4000, 8).unwrap_err();
+        assert!(err.message().contains("too wide") && err.message().contains("at most"), "{}", err.message());
     }
 
     #[test]

@@ -52,15 +52,15 @@ struct AccessArgs {
     /// The TLS certificate's private key (PEM, PKCS#8 or RSA).
     #[arg(long, value_name = "FILE", requires = "tls_cert")]
     tls_key: Option<PathBuf>,
-    /// Worker sessions open at once.
-    #[arg(long, default_value_t = Limits::default().max_workers)]
-    max_workers: usize,
-    /// Queries (Act, GetPolicy, Rollout, Status) in flight at once.
-    #[arg(long, default_value_t = Limits::default().max_queries)]
-    max_queries: usize,
-    /// WatchPolicy streams open at once.
-    #[arg(long, default_value_t = Limits::default().max_watchers)]
-    max_watchers: usize,
+    /// Worker sessions open at once (1 to 1,000,000).
+    #[arg(long, default_value_t = Limits::default().max_workers as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    max_workers: u32,
+    /// Queries (Act, GetPolicy, Rollout, Status) in flight at once (1 to 1,000,000).
+    #[arg(long, default_value_t = Limits::default().max_queries as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    max_queries: u32,
+    /// WatchPolicy streams open at once (1 to 1,000,000).
+    #[arg(long, default_value_t = Limits::default().max_watchers as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    max_watchers: u32,
 }
 
 impl AccessArgs {
@@ -73,7 +73,11 @@ impl AccessArgs {
             }
             _ => None,
         };
-        let limits = Limits { max_workers: self.max_workers, max_queries: self.max_queries, max_watchers: self.max_watchers };
+        let limits = Limits {
+            max_workers: self.max_workers as usize,
+            max_queries: self.max_queries as usize,
+            max_watchers: self.max_watchers as usize,
+        };
         Ok(Access { tokens, tls, limits })
     }
 }
@@ -119,7 +123,9 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
     let resumable = a.run_dir.as_deref().map(|d| CheckpointStore::new(d, LEARNER_STEM, 1)).filter(CheckpointStore::exists);
     let (snap, run_path, run) = match (&a.run_dir, resumable) {
         (Some(dir), Some(store)) => {
-            let (mut snap, path) = store.load_newest(crl_learner::checkpoint::learner_from_bytes)?.expect("the store has files");
+            let (mut snap, path) = store
+                .load_newest(crl_learner::checkpoint::learner_from_bytes)?
+                .with_context(|| format!("the checkpoints in {} went away while the learner started", dir.display()))?;
             a.run.apply_budget(&mut snap.cfg.schedule);
             eprintln!(
                 "crl: learner resuming {} from {} at {} env steps, {} updates",
