@@ -30,6 +30,10 @@ use pb::learner_message::Kind as Down;
 use pb::worker_message::Kind as Up;
 use tokio_stream::StreamExt;
 
+// The allocator `crl` uses, so the in-process learner's memory behaves as the real one's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 struct Quiet;
 impl TrainObserver for Quiet {}
 
@@ -109,9 +113,11 @@ fn percentile(sorted: &[f64], p: usize) -> f64 {
     sorted.get((sorted.len() * p / 100).min(sorted.len().saturating_sub(1))).copied().unwrap_or(f64::NAN)
 }
 
-/// This process's resident memory in MiB (Linux).
+/// Resident memory in MiB (Linux) of this process, or of the learner named by
+/// `BENCH_LEARNER_PID` when it runs apart.
 fn rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let pid = std::env::var("BENCH_LEARNER_PID").unwrap_or_else(|_| "self".into());
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     let kib: f64 = status
         .lines()
         .find_map(|l| l.strip_prefix("VmRSS:"))
@@ -132,7 +138,7 @@ async fn load(addr: &str) {
         let s = client.status(pb::StatusRequest {}).await.unwrap().into_inner();
         let rate = (s.inserts - last.1) as f64 / last.0.elapsed().as_secs_f64();
         println!(
-            "load, 32 producers, {:>2}-{:>2} s: {:>9.0} transitions/s, {} workers connected, replay {}, RSS {:.0} MiB",
+            "load, 32 producers, {:>2}-{:>2} s: {:>9.0} transitions/s, {} workers connected, replay {}, learner RSS {:.1} MiB",
             (window - 1) * 5,
             window * 5,
             rate,
@@ -194,8 +200,9 @@ fn main() {
     cfg.schedule.total_env_steps = u64::MAX / 2;
     cfg.schedule.eval_every_env_steps = 0;
     cfg.schedule.replay_capacity = 200_000;
-    // BENCH_LEARNER=http://host:port: a learner in another process (so its memory can be read
-    // apart from the producers'), for `load` and `queries`.
+    // BENCH_LEARNER=http://host:port (and BENCH_LEARNER_PID): a learner in another process, so
+    // its memory is read apart from the producers' (`bench/ingest-only.toml`), for `load` and
+    // `queries`.
     let addr = std::env::var("BENCH_LEARNER").unwrap_or_else(|_| start_learner(cfg.clone()));
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     if want("load") {

@@ -10,6 +10,12 @@ mod train_commands;
 
 use std::process::ExitCode;
 
+// mimalloc rather than the system allocator: under 32 streaming workers glibc's malloc let the
+// learner's resident memory creep by about 0.2 MiB/s (freed memory it kept; the live heap was
+// flat), mimalloc holds it flat (docs/reliability.md, "Load").
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use clap::{Parser, Subcommand};
 
 /// Train and evaluate obstacle-avoiding controllers for a planar three-section continuum robot.
