@@ -15,6 +15,16 @@ fn saved_updates(path: &Path) -> u64 {
     learner_from_bytes(&std::fs::read(path).unwrap()).unwrap_or_else(|e| panic!("{}: {e:#}", path.display())).progress.updates
 }
 
+/// The bound every learner in these tests stays under after its fault (its replay holds a few
+/// thousand transitions; the networks, optimiser and buffers take the rest).
+const LEARNER_RSS_BOUND_KIB: u64 = 256 * 1024;
+
+fn assert_memory_bounded(p: &Proc, after: &str) {
+    let rss = rss_kib(p.0.id());
+    eprintln!("learner RSS after {after}: {rss} KiB");
+    assert!(rss < LEARNER_RSS_BOUND_KIB, "learner RSS {rss} KiB after {after}, over the {LEARNER_RSS_BOUND_KIB} KiB bound");
+}
+
 fn learner_args<'a>(cfg: &'a Path, listen: &'a str, run: &'a Path) -> [&'a str; 6] {
     ["--config", cfg.to_str().unwrap(), "--listen", listen, "--run-dir", run.to_str().unwrap()]
 }
@@ -49,7 +59,7 @@ async fn a_learner_killed_halfway_through_a_checkpoint_restarts_from_the_last_go
     drop(first);
 
     let log = dir.join("restart.log");
-    let _second = learner_logged(&learner_args(&cfg, &listen, &run), Some(&log), &[]);
+    let second = learner_logged(&learner_args(&cfg, &listen, &run), Some(&log), &[]);
     let mut c = connect(&addr).await;
     let s = status(&mut c).await;
     assert!(s.updates >= saved, "resumed at {} updates, checkpointed {saved}", s.updates);
@@ -57,6 +67,7 @@ async fn a_learner_killed_halfway_through_a_checkpoint_restarts_from_the_last_go
         t.workers.iter().any(|w| w.worker_id == 3 && w.transitions > 0) && t.updates >= saved + 100
     })
     .await;
+    assert_memory_bounded(&second, "a kill -9 mid-checkpoint and restart");
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("resuming") && text.contains("learner-checkpoint.safetensors at"), "{text}");
     let _ = std::fs::remove_dir_all(&dir);
@@ -92,11 +103,12 @@ async fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumed() {
     std::fs::write(&newest, bytes).unwrap();
 
     let log = dir.join("restart.log");
-    let _second = learner_logged(&learner_args(&cfg, &listen, &run), Some(&log), &[]);
+    let second = learner_logged(&learner_args(&cfg, &listen, &run), Some(&log), &[]);
     let mut c = connect(&addr).await;
     let s = status(&mut c).await;
     assert!(s.updates >= fallback, "resumed at {} updates; the fallback holds {fallback}", s.updates);
     wait_for(&mut c, "training on from the fallback", |t| t.updates >= fallback + 50).await;
+    assert_memory_bounded(&second, "a fall-back past a corrupt checkpoint");
     let text = std::fs::read_to_string(&log).unwrap();
     assert!(text.contains("checksum mismatch") && text.contains("fell back"), "{text}");
     let resumed = format!("from {} at", previous.display());
@@ -143,12 +155,14 @@ async fn a_stalled_learner_holds_its_worker_in_bounded_memory_and_a_killed_worke
     let mut c = connect(&addr).await;
     let after = wait_for(&mut c, "training on after the stall", |s| s.updates >= before.updates + 200 && s.workers.len() == 1).await;
     assert!(after.inserts > before.inserts);
+    assert_memory_bounded(&l, "a 6 s stall");
     drop(c);
     let logged_before = std::fs::read_to_string(&log).unwrap().len();
     signal(w.0.id(), "-KILL");
     wait_until("the learner to log the lost session", 60, || {
         std::fs::read_to_string(&log).map(|t| t[logged_before..].contains("worker session ended")).unwrap_or(false)
     });
+    assert_memory_bounded(&l, "a worker killed mid-stream");
     drop(w);
     drop(l);
     let _ = std::fs::remove_dir_all(&dir);
