@@ -67,6 +67,23 @@ impl Drop for Stack {
     }
 }
 
+/// A container's memory use in MiB, from `docker stats` ("97.5MiB / 23.4GiB").
+fn memory_mib(container: &str) -> f64 {
+    let out = Command::new("docker").args(["stats", "--no-stream", "--format", "{{.MemUsage}}", container]).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let used = text.split('/').next().unwrap_or("").trim();
+    let (num, unit) = used.split_at(used.find(|c: char| c.is_ascii_alphabetic()).unwrap_or(used.len()));
+    let value: f64 = num.trim().parse().unwrap_or_else(|_| panic!("docker stats gave {text:?}"));
+    value
+        * match unit {
+            "B" => 1.0 / (1024.0 * 1024.0),
+            "KiB" | "kB" => 1.0 / 1024.0,
+            "MiB" | "MB" => 1.0,
+            "GiB" | "GB" => 1024.0,
+            other => panic!("unknown unit {other:?} in docker stats {text:?}"),
+        }
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
@@ -136,10 +153,22 @@ async fn the_compose_stack_trains_scales_survives_restarts_and_tears_down_cleanl
     let cut = ids.lines().nth(1).expect("a second worker").trim().to_string();
     let network = format!("{}_default", stack.project);
     let docker_ok = |args: &[&str]| assert!(Command::new("docker").args(args).status().unwrap().success(), "docker {args:?}");
+    let learner_id = stack.run(&["ps", "-q", "learner"]).trim().to_string();
+    let ended_sessions = || {
+        let out = Command::new("docker").args(["logs", &learner_id]).output().unwrap();
+        let text = String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout);
+        text.matches("worker session ended").count()
+    };
+    let ended_before = ended_sessions();
     docker_ok(&["network", "disconnect", &network, &cut]);
     wait_for(&addr, "the cut-off worker dropped", 120, |s| s.workers.len() == 2).await;
     docker_ok(&["network", "connect", &network, &cut]);
     wait_for(&addr, "the cut-off worker back", 180, |s| s.workers.len() == 3).await;
+    // The learner's log says what happened, and its memory stays within the stated bound.
+    assert!(ended_sessions() > ended_before, "the learner's log does not mention the cut-off session");
+    let mem = memory_mib(&learner_id);
+    eprintln!("compose test: learner memory after the network cut {mem:.0} MiB");
+    assert!(mem < 1024.0, "learner memory {mem} MiB after the network cut, over the 1 GiB bound");
 
     // The learner restarted: it resumes from its checkpoint at no lower a version, and the
     // workers reconnect.
