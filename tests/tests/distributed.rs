@@ -134,11 +134,14 @@ async fn a_stopped_learner_resumes_from_its_checkpoint_and_its_worker_reconnects
     let s = status(&mut client).await;
     assert!(s.updates >= saved.progress.updates, "resumed at {} updates, saved {}", s.updates, saved.progress.updates);
     assert!(s.policy_version >= saved.progress.updates, "version {} below the saved {}", s.policy_version, saved.progress.updates);
-    let s = wait_for(&mut client, "the worker to reconnect and training to go on", |t| {
-        t.workers.iter().any(|w| w.worker_id == 7 && w.transitions > 0) && t.updates >= saved.progress.updates + 50
+    // The counters in Status are refreshed by the learner thread as it goes, so new inserts
+    // are waited for rather than asserted at the first status that shows updates.
+    wait_for(&mut client, "the worker to reconnect and training to go on", |t| {
+        t.workers.iter().any(|w| w.worker_id == 7 && w.transitions > 0)
+            && t.updates >= saved.progress.updates + 50
+            && t.inserts > saved.progress.env_steps
     })
     .await;
-    assert!(s.inserts > saved.progress.env_steps, "{s:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
