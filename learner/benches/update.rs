@@ -11,6 +11,10 @@ use crl_learner::ddpg::{Ddpg, DdpgConfig, UpdateKernel};
 use crl_learner::replay::Batch;
 use crl_shared::network::act_batch;
 
+// The allocator `crl` runs on (candle allocates a tensor per operation, so it matters).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn percentiles(mut v: Vec<f64>) -> (f64, f64) {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     (v[v.len() / 2], v[(v.len() * 9) / 10])
