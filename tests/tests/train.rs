@@ -107,13 +107,31 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
         assert!(String::from_utf8_lossy(&figs.stderr).contains("fonts-dejavu-core"));
     }
 
-    // A damaged checkpoint is refused with a reason and exit code 2.
-    let ck = run.join("checkpoint.safetensors");
-    let bytes = std::fs::read(&ck).unwrap();
-    std::fs::write(&ck, &bytes[..bytes.len() / 3]).unwrap();
+    // A damaged newest checkpoint: resuming falls back to the one kept before it, says so, and
+    // sets the bad file aside.
+    let cut_short = |path: &Path| {
+        let bytes = std::fs::read(path).unwrap();
+        std::fs::write(path, &bytes[..bytes.len() / 3]).unwrap();
+    };
+    cut_short(&run.join("checkpoint.safetensors"));
+    let back = crl(&["train", "--resume", run.to_str().unwrap(), "--steps", "450"]);
+    let said = String::from_utf8_lossy(&back.stderr);
+    assert!(back.status.success(), "{said}");
+    assert!(said.contains("is unusable") && said.contains("fell back to the older checkpoint"), "{said}");
+    assert!(run.join("checkpoint.safetensors.corrupt").exists());
+    // Every checkpoint damaged: refused with each file's reason and exit code 2.
+    let kept: Vec<PathBuf> = std::fs::read_dir(&run)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("checkpoint") && p.extension().is_some_and(|x| x == "safetensors"))
+        .collect();
+    assert!(kept.len() >= 2, "the newest and older generations are kept: {kept:?}");
+    kept.iter().for_each(|p| cut_short(p));
     let bad = crl(&["train", "--resume", run.to_str().unwrap()]);
     assert_eq!(bad.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("checkpoint"), "{}", String::from_utf8_lossy(&bad.stderr));
+    let said = String::from_utf8_lossy(&bad.stderr);
+    assert!(said.contains("no usable checkpoint"), "{said}");
+    assert_eq!(kept.iter().filter(|p| p.exists()).count(), kept.len(), "with none usable, nothing is moved");
     let bad = crl(&["eval", "--policy", cfg.to_str().unwrap()]);
     assert_eq!(bad.status.code(), Some(2));
     std::fs::remove_dir_all(&root).ok();
