@@ -326,17 +326,23 @@ mod tests {
         cfg
     }
 
+    /// A trainer of `tiny_config` on medium after `steps` steps.
+    fn trained(steps: usize) -> Trainer {
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let mut t = Trainer::new(tiny_config(), scenario).unwrap();
+        for _ in 0..steps {
+            t.step(&mut Quiet).unwrap();
+        }
+        t
+    }
+
     fn actor_values(t: &Trainer) -> Vec<f32> {
         t.core.agent.actor().to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
     }
 
     #[test]
     fn resuming_a_checkpoint_gives_the_same_next_updates_as_an_uninterrupted_run() {
-        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
-        for _ in 0..45 {
-            a.step(&mut Quiet).unwrap();
-        }
+        let mut a = trained(45);
         assert!(a.progress.updates > 0 && a.core.replay.inserts() > a.core.replay.capacity() as u64);
         let bytes = to_bytes(&a).unwrap();
         let mut b = from_bytes(&bytes).unwrap();
@@ -353,11 +359,7 @@ mod tests {
 
     #[test]
     fn a_corrupt_or_foreign_checkpoint_is_refused_with_a_reason() {
-        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
-        for _ in 0..25 {
-            a.step(&mut Quiet).unwrap();
-        }
+        let a = trained(25);
         let bytes = to_bytes(&a).unwrap();
         let err = from_bytes(&bytes[..bytes.len() / 2]).err().unwrap().to_string();
         assert!(err.contains("safetensors"), "{err}");
@@ -373,11 +375,7 @@ mod tests {
 
     #[test]
     fn a_flipped_value_fails_the_checksum() {
-        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let mut a = Trainer::new(tiny_config(), scenario).unwrap();
-        for _ in 0..25 {
-            a.step(&mut Quiet).unwrap();
-        }
+        let a = trained(25);
         let bytes = to_bytes(&a).unwrap();
         assert!(from_bytes(&bytes).is_ok());
         // Flip one bit in the last value of the data section: still valid safetensors.

@@ -4,7 +4,7 @@
 //! was checkpointed, memory stays within the stated bound, and the log says what happened.
 //! (A network cut between containers is in `compose.rs`.)
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use crl_learner::checkpoint::learner_from_bytes;
@@ -29,10 +29,22 @@ fn learner_args<'a>(cfg: &'a Path, listen: &'a str, run: &'a Path) -> [&'a str; 
     ["--config", cfg.to_str().unwrap(), "--listen", listen, "--run-dir", run.to_str().unwrap()]
 }
 
-fn small_config(dir: &Path) -> std::path::PathBuf {
+/// What every test here starts from: a scratch directory, a small configuration that
+/// checkpoints every 50 updates and keeps 3, a run directory and a free loopback address.
+struct Setup {
+    dir: PathBuf,
+    cfg: PathBuf,
+    run: PathBuf,
+    listen: String,
+    addr: String,
+}
+
+fn setup(name: &str) -> Setup {
+    let dir = fresh_dir(name);
     let cfg = dir.join("small.toml");
     std::fs::write(&cfg, format!("{SMALL_CONFIG}checkpoint_every = 50\nkeep_checkpoints = 3\n")).unwrap();
-    cfg
+    let listen = format!("127.0.0.1:{}", free_port());
+    Setup { run: dir.join("run"), addr: format!("http://{listen}"), dir, cfg, listen }
 }
 
 /// kill -9 while the second checkpoint is half written (a fault-injection pause holds it
@@ -40,11 +52,7 @@ fn small_config(dir: &Path) -> std::path::PathBuf {
 /// and its worker reconnects and training goes on.
 #[tokio::test(flavor = "current_thread")]
 async fn a_learner_killed_halfway_through_a_checkpoint_restarts_from_the_last_good_one() {
-    let dir = fresh_dir("crl-fault-torn");
-    let cfg = small_config(&dir);
-    let run = dir.join("run");
-    let listen = format!("127.0.0.1:{}", free_port());
-    let addr = format!("http://{listen}");
+    let Setup { dir, cfg, run, listen, addr } = setup("crl-fault-torn");
     let (newest, tmp) = (run.join("learner-checkpoint.safetensors"), run.join("learner-checkpoint.tmp"));
     let first = learner_logged(&learner_args(&cfg, &listen, &run), None, &[(PAUSE_MID_WRITE_ENV, "4000")]);
     let _w = worker(&addr, 3);
@@ -77,11 +85,7 @@ async fn a_learner_killed_halfway_through_a_checkpoint_restarts_from_the_last_go
 /// `.corrupt`, the learner resumes from the generation before and says so.
 #[tokio::test(flavor = "current_thread")]
 async fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumed() {
-    let dir = fresh_dir("crl-fault-corrupt");
-    let cfg = small_config(&dir);
-    let run = dir.join("run");
-    let listen = format!("127.0.0.1:{}", free_port());
-    let addr = format!("http://{listen}");
+    let Setup { dir, cfg, run, listen, addr } = setup("crl-fault-corrupt");
     let mut first = learner_logged(&learner_args(&cfg, &listen, &run), None, &[]);
     let mut c = connect(&addr).await;
     let _w = worker(&addr, 4);
@@ -123,11 +127,7 @@ async fn a_corrupt_newest_checkpoint_is_set_aside_and_the_one_before_resumed() {
 /// says the session ended.
 #[tokio::test(flavor = "current_thread")]
 async fn a_stalled_learner_holds_its_worker_in_bounded_memory_and_a_killed_worker_is_logged() {
-    let dir = fresh_dir("crl-fault-stall");
-    let cfg = small_config(&dir);
-    let run = dir.join("run");
-    let listen = format!("127.0.0.1:{}", free_port());
-    let addr = format!("http://{listen}");
+    let Setup { dir, cfg, run, listen, addr } = setup("crl-fault-stall");
     let log = dir.join("learner.log");
     let l = learner_logged(&learner_args(&cfg, &listen, &run), Some(&log), &[]);
     let metrics = format!("127.0.0.1:{}", free_port());
