@@ -47,6 +47,7 @@ fn main() {
         rewards: (0..n).map(|i| -(i as f32) / n as f32).collect(),
         next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.41).sin()).collect(),
         discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
+        ..Batch::default()
     };
     let mut medians = Vec::new();
     for (kernel, threads) in [(UpdateKernel::Candle, 1), (UpdateKernel::Fused, 1), (UpdateKernel::Fused, 2)] {

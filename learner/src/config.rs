@@ -81,6 +81,40 @@ impl Default for ScheduleConfig {
     }
 }
 
+/// Prioritised replay (Schaul et al. 2016, proportional) of the buffer the learner's loss
+/// samples: the replay for DDPG (priority: the TD error), the label buffer for DAgger (priority:
+/// the distance between the actor's action and the label). Off by default (the paper samples
+/// uniformly).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PriorityConfig {
+    /// Sample by priority instead of uniformly.
+    pub enabled: bool,
+    /// Priority exponent: `P(i) ~ (|error_i| + epsilon)^alpha` (0: uniform).
+    pub alpha: f64,
+    /// Importance-sampling exponent at the start; it rises linearly with the env steps to
+    /// `final_beta` at `schedule.total_env_steps` (1: full correction).
+    pub beta: f64,
+    /// Importance-sampling exponent at the end of the budget.
+    pub final_beta: f64,
+    /// Added to every error, so no slot's priority is zero.
+    pub epsilon: f64,
+}
+
+impl Default for PriorityConfig {
+    fn default() -> Self {
+        // Schaul et al.'s proportional variant: alpha 0.6, beta 0.4 annealed to 1.
+        Self { enabled: false, alpha: 0.6, beta: 0.4, final_beta: 1.0, epsilon: 1e-3 }
+    }
+}
+
+impl PriorityConfig {
+    /// The importance-sampling exponent after `done` (0..=1) of the budget.
+    pub fn beta_at(&self, done: f64) -> f64 {
+        self.beta + (self.final_beta - self.beta) * done.clamp(0.0, 1.0)
+    }
+}
+
 /// Which learner turns experience into the actor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -112,6 +146,8 @@ pub struct TrainConfig {
     pub worker: WorkerConfig,
     /// Acting/learning interleaving and budgets.
     pub schedule: ScheduleConfig,
+    /// How the learner's loss samples its buffer.
+    pub prioritized_replay: PriorityConfig,
 }
 
 impl Default for TrainConfig {
@@ -124,6 +160,7 @@ impl Default for TrainConfig {
             ddpg: DdpgConfig::default(),
             worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
             schedule: ScheduleConfig::default(),
+            prioritized_replay: PriorityConfig::default(),
         }
     }
 }
@@ -186,6 +223,18 @@ impl TrainConfig {
         if self.worker.label_actions && s.label_capacity == 0 {
             return bad("schedule.label_capacity", "must be at least 1 when worker.label_actions is on, got 0".into());
         }
+        let p = &self.prioritized_replay;
+        if !(p.alpha.is_finite() && p.alpha >= 0.0) {
+            return bad("prioritized_replay.alpha", format!("must be 0 or more, got {}", p.alpha));
+        }
+        for (f, v) in [("prioritized_replay.beta", p.beta), ("prioritized_replay.final_beta", p.final_beta)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(f, format!("must lie in [0, 1], got {v}"));
+            }
+        }
+        if !(p.epsilon.is_finite() && p.epsilon > 0.0) {
+            return bad("prioritized_replay.epsilon", format!("must be a positive number, got {}", p.epsilon));
+        }
         if self.learner == LearnerKind::Dagger && !self.worker.label_actions {
             return bad("learner", "\"dagger\" needs expert labels: set worker.label_actions = true".into());
         }
@@ -207,8 +256,20 @@ mod tests {
         assert!((s.lr_scale(1000) - 0.1).abs() < 1e-12);
         assert!((s.lr_scale(5000) - 0.1).abs() < 1e-12, "past the budget it stays at the final fraction");
         assert_eq!(ScheduleConfig::default().lr_scale(12_345), 1.0, "the default is the paper's constant rate");
+        let p = PriorityConfig::default();
+        assert_eq!((p.beta_at(0.0), p.beta_at(0.5), p.beta_at(2.0)), (0.4, 0.7, 1.0));
         let mut cfg = TrainConfig::default();
         cfg.schedule.final_lr_fraction = 0.0;
         assert!(cfg.validate().unwrap_err().contains("final_lr_fraction"));
+        for (edit, field) in [
+            ((|c: &mut PriorityConfig| c.alpha = -1.0) as fn(&mut PriorityConfig), "alpha"),
+            (|c| c.beta = 1.5, "beta"),
+            (|c| c.final_beta = f64::NAN, "final_beta"),
+            (|c| c.epsilon = 0.0, "epsilon"),
+        ] {
+            let mut cfg = TrainConfig::default();
+            edit(&mut cfg.prioritized_replay);
+            assert!(cfg.validate().unwrap_err().contains(&format!("prioritized_replay.{field}")), "{field}");
+        }
     }
 }

@@ -49,9 +49,15 @@ impl LearnerCore {
     /// A fresh core for observations of `obs_dim` entries.
     pub fn new(cfg: &TrainConfig, obs_dim: usize) -> Result<Self> {
         let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
-        let replay = ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS);
+        // Prioritised replay applies to the buffer the learner's own loss samples.
+        let p = &cfg.prioritized_replay;
+        let prioritize = |buffer: ReplayBuffer, learner: LearnerKind| match p.enabled && cfg.learner == learner {
+            true => buffer.with_priorities(p.alpha, p.epsilon),
+            false => buffer,
+        };
+        let replay = prioritize(ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS), LearnerKind::Ddpg);
         let demos = match (cfg.worker.label_actions, cfg.worker.demo_steps) {
-            (true, _) => Some(ReplayBuffer::new(cfg.schedule.label_capacity, obs_dim, SECTIONS)),
+            (true, _) => Some(prioritize(ReplayBuffer::new(cfg.schedule.label_capacity, obs_dim, SECTIONS), LearnerKind::Dagger)),
             (false, 0) => None,
             (false, steps) => Some(ReplayBuffer::new(steps as usize, obs_dim, SECTIONS)),
         };
@@ -142,6 +148,14 @@ impl LearnerCore {
         if self.cfg.schedule.final_lr_fraction < 1.0 {
             self.agent.scale_learning_rates(self.cfg.schedule.lr_scale(env_steps));
         }
+        if self.cfg.prioritized_replay.enabled {
+            let done = env_steps as f64 / self.cfg.schedule.total_env_steps.max(1) as f64;
+            let beta = self.cfg.prioritized_replay.beta_at(done);
+            self.replay.set_beta(beta);
+            if let Some(d) = self.demos.as_mut() {
+                d.set_beta(beta);
+            }
+        }
         match self.cfg.learner {
             LearnerKind::Dagger => self.imitation_update(),
             LearnerKind::Ddpg => self.ddpg_update(),
@@ -150,9 +164,10 @@ impl LearnerCore {
 
     /// One DAgger step: the actor regresses on a batch of expert labels.
     fn imitation_update(&mut self) -> Result<UpdateStats> {
-        let labels = self.demos.as_ref().filter(|d| !d.is_empty()).context("DAgger has no expert labels yet")?;
+        let labels = self.demos.as_mut().filter(|d| !d.is_empty()).context("DAgger has no expert labels yet")?;
         labels.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
         let bc_loss = self.agent.behaviour_clone(&self.demo_batch)?;
+        labels.update_priorities(&self.demo_batch, self.agent.label_errors());
         Ok(UpdateStats { actor_loss: bc_loss, ..UpdateStats::default() })
     }
 
@@ -167,6 +182,8 @@ impl LearnerCore {
             }
             _ => None,
         };
-        Ok(self.agent.step_with_demos(&self.batch, demos)?)
+        let stats = self.agent.step_with_demos(&self.batch, demos)?;
+        self.replay.update_priorities(&self.batch, self.agent.td_errors());
+        Ok(stats)
     }
 }

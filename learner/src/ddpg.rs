@@ -177,9 +177,17 @@ impl Ddpg {
         let q_next = self.critic_target.forward(&Tensor::cat(&[&next_obs, &next_actions], 1)?)?;
         let y = (rewards + (discount * q_next)?)?.detach();
 
-        // Eq. 20: critic regression onto y.
+        // Eq. 20: critic regression onto y, each row weighted by its importance-sampling weight
+        // under prioritised replay (1 when uniform).
         let q = self.critic.forward(&Tensor::cat(&[&obs, &actions], 1)?)?;
-        let critic_loss = (&q - &y)?.sqr()?.mean_all()?;
+        let td = (&q - &y)?;
+        let critic_loss = match b.weights.is_empty() {
+            true => td.sqr()?.mean_all()?,
+            false => {
+                self.scratch.td_errors = td.flatten_all()?.to_vec1()?;
+                (td.sqr()? * Tensor::from_slice(&b.weights, (n, 1), &self.device)?)?.mean_all()?
+            }
+        };
         let grads = critic_loss.backward()?;
         self.critic_opt.step(&grads)?;
 
@@ -203,6 +211,16 @@ impl Ddpg {
     /// One behaviour-cloning step of the actor toward the batch's actions (fused kernel).
     pub fn behaviour_clone(&mut self, b: &Batch) -> Result<f32> {
         self.with_fused_buffers(|agent, scratch, mm| agent.behaviour_clone_fused(b, scratch, mm))
+    }
+
+    /// Per-row `Q(s, a) - y` of the last fused critic step: what prioritised replay ranks by.
+    pub fn td_errors(&self) -> &[f32] {
+        &self.scratch.td_errors
+    }
+
+    /// Per-row `|mu(s) - a|` of the last behaviour-cloning step (DAgger's priorities).
+    pub fn label_errors(&self) -> &[f32] {
+        &self.scratch.label_errors
     }
 
     /// Runs `f` with the fused kernel's reused buffers and matrix engine (made on first use)
@@ -281,6 +299,7 @@ mod tests {
             rewards: vec![reward; n],
             next_obs: (0..n * obs_dim).map(|i| (i as f32 * 0.17).cos()).collect(),
             discount: vec![discount; n],
+            ..Batch::default()
         }
     }
 

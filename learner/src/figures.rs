@@ -214,6 +214,57 @@ pub fn episode_states(path: &Path, title: &str, t: &Trace) -> Result<()> {
     Ok(())
 }
 
+/// One line of a [`time_to_success`] panel: its label and `(wall seconds, success rate)` points.
+pub type SuccessCurve = (String, Vec<(f64, f64)>);
+
+/// Evaluation success against training wall time, one panel per scenario (issue 4's
+/// time-to-success curves), each line one run.
+pub fn time_to_success(path: &Path, panels: &[(String, Vec<SuccessCurve>)]) -> Result<()> {
+    ensure_font()?;
+    if panels.is_empty() {
+        bail!("no runs to draw");
+    }
+    let root = BitMapBackend::new(path, (480 * panels.len() as u32, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(draw_err)?;
+    let root = root.titled("evaluation success vs training wall time", ("sans-serif", 22)).map_err(draw_err)?;
+    let palette = [
+        RGBColor(31, 119, 180),
+        RGBColor(214, 39, 40),
+        RGBColor(44, 160, 44),
+        RGBColor(148, 103, 189),
+        RGBColor(255, 127, 14),
+        RGBColor(23, 190, 207),
+    ];
+    for (area, (scenario, curves)) in root.split_evenly((1, panels.len())).iter().zip(panels) {
+        let t_max = curves.iter().flat_map(|(_, pts)| pts.iter().map(|p| p.0)).fold(1.0f64, f64::max);
+        let mut chart = ChartBuilder::on(area)
+            .caption(scenario, ("sans-serif", 16))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(45)
+            .build_cartesian_2d(0.0..t_max * 1.05, 0.0..100.0)
+            .map_err(draw_err)?;
+        chart.configure_mesh().x_desc("wall time (s)").y_desc("success (%)").draw().map_err(draw_err)?;
+        for (k, (label, pts)) in curves.iter().enumerate() {
+            let colour = palette[k % palette.len()];
+            chart
+                .draw_series(LineSeries::new(pts.iter().map(|(t, s)| (*t, 100.0 * s)), colour.stroke_width(2)))
+                .map_err(draw_err)?
+                .label(label.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(draw_err)?;
+    }
+    root.present().map_err(draw_err)?;
+    Ok(())
+}
+
 /// Reads the `return` column of a run's `episodes.csv`.
 pub fn read_episode_returns(run: &Path) -> Result<Vec<f64>> {
     let path = run.join("episodes.csv");

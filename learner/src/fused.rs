@@ -208,6 +208,15 @@ pub struct FusedScratch {
     actor_grads: Vec<Vec<f32>>,
     bc_grads: Vec<Vec<f32>>,
     back: BackwardScratch,
+    /// Per-row TD error `Q(s, a) - y` of the last critic step (the replay's priorities).
+    pub(crate) td_errors: Vec<f32>,
+    /// Per-row label error `|mu(s) - a|` of the last behaviour-cloning step.
+    pub(crate) label_errors: Vec<f32>,
+}
+
+/// The weight of row `i`: its importance-sampling weight, or 1 for a uniform batch.
+fn row_weight(b: &Batch, i: usize) -> f32 {
+    b.weights.get(i).copied().unwrap_or(1.0)
 }
 
 /// Writes rows `[obs | act]` into `out`.
@@ -263,8 +272,9 @@ impl Ddpg {
         Ok(())
     }
 
-    /// Eq. 20: one Adam step on `mean (Q(s, a) - y)^2` (gradient `2 (Q - y) / n`). Returns the
-    /// loss and the mean Q before the step.
+    /// Eq. 20: one Adam step on `mean w (Q(s, a) - y)^2` (gradient `2 w (Q - y) / n`; `w` the
+    /// row's importance-sampling weight, 1 when uniform). Returns the loss and the mean Q before
+    /// the step; the rows' TD errors stay in `s.td_errors`.
     fn fused_critic_step(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<(f32, f32)> {
         let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
         let out = {
@@ -273,10 +283,12 @@ impl Ddpg {
             concat_rows(&b.obs, &b.actions, n, d, a, &mut s.sa);
             forward(&self.critic, &c, &s.sa, n, &mut s.critic_acts, mm);
             let q = s.critic_acts.layers.last().expect("layers");
-            let loss = q.iter().zip(&s.y).map(|(q, y)| (q - y) * (q - y)).sum::<f32>() / n as f32;
+            s.td_errors.clear();
+            s.td_errors.extend(q.iter().zip(&s.y).map(|(q, y)| q - y));
+            let loss = s.td_errors.iter().enumerate().map(|(i, e)| row_weight(b, i) * e * e).sum::<f32>() / n as f32;
             let q_mean = q.iter().sum::<f32>() / n as f32;
             s.d_q.clear();
-            s.d_q.extend(q.iter().zip(&s.y).map(|(q, y)| 2.0 * (q - y) / n as f32));
+            s.d_q.extend(s.td_errors.iter().enumerate().map(|(i, e)| 2.0 * row_weight(b, i) * e / n as f32));
             s.critic_grads.resize_with(c_vars.len(), Vec::new);
             backward(&self.critic, &c, &s.sa, n, &s.critic_acts, &s.d_q, Some(&mut s.critic_grads), None, &mut s.back, mm);
             (loss, q_mean)
@@ -325,7 +337,9 @@ impl Ddpg {
         Ok(loss)
     }
 
-    /// Gradients of `weight * mean (mu(s) - a)^2` over `demo` into `grads`; returns the mean.
+    /// Gradients of `weight * mean w (mu(s) - a)^2` over `demo` into `grads` (`w` the row's
+    /// importance-sampling weight, 1 when uniform); returns the unweighted mean and leaves each
+    /// row's `|mu(s) - a|` in `s.label_errors`.
     fn clone_gradients(
         &self,
         ap: &Params<'_>,
@@ -338,9 +352,18 @@ impl Ddpg {
         forward(&self.actor, ap, &demo.obs, demo.len, &mut s.actor_acts, mm);
         let mu = s.actor_acts.layers.last().expect("layers");
         let count = mu.len() as f32;
+        let width = self.actor.spec().out_dim;
         let loss = mu.iter().zip(&demo.actions).map(|(m, t)| (m - t) * (m - t)).sum::<f32>() / count;
+        s.label_errors.clear();
+        s.label_errors.extend(
+            mu.chunks(width)
+                .zip(demo.actions.chunks(width))
+                .map(|(m, t)| m.iter().zip(t).map(|(m, t)| (m - t) * (m - t)).sum::<f32>().sqrt()),
+        );
         s.d_mu.clear();
-        s.d_mu.extend(mu.iter().zip(&demo.actions).map(|(m, t)| weight * 2.0 * (m - t) / count));
+        s.d_mu.extend(
+            mu.iter().zip(&demo.actions).enumerate().map(|(k, (m, t))| weight * row_weight(demo, k / width) * 2.0 * (m - t) / count),
+        );
         grads.resize_with(ap.guards.len(), Vec::new);
         backward(&self.actor, ap, &demo.obs, demo.len, &s.actor_acts, &s.d_mu, Some(grads), None, &mut s.back, mm);
         loss
@@ -377,6 +400,7 @@ mod tests {
             rewards: (0..n).map(|i| (i as f32 * 0.7 + salt).sin() - 0.5).collect(),
             next_obs: (0..n * d).map(|i| (i as f32 * 0.41 + salt).cos()).collect(),
             discount: (0..n).map(|i| if i % 5 == 0 { 0.0 } else { 0.99 }).collect(),
+            ..Batch::default()
         }
     }
 
@@ -389,15 +413,23 @@ mod tests {
     }
 
     fn check(arch: Architecture, kernel: Kernel, threads: usize) {
+        check_batches(arch, kernel, threads, |k| batch(32, 9, k as f32));
+    }
+
+    fn check_batches(arch: Architecture, kernel: Kernel, threads: usize, make: impl Fn(usize) -> Batch) {
         let cfg = DdpgConfig { actor_architecture: arch, critic_architecture: arch, tau: 0.05, ..DdpgConfig::default() };
         let mut plain = Ddpg::new(cfg.clone(), 9, 3, 11).unwrap();
         let mut fused = Ddpg::new(cfg, 9, 3, 11).unwrap();
         let mut scratch = FusedScratch::default();
         let mut mm = Mm::new(kernel, threads);
         for k in 0..8 {
-            let b = batch(32, 9, k as f32);
+            let b = make(k);
             let p = plain.update(&b).unwrap();
             let f = fused.update_fused(&b, &mut scratch, &mut mm).unwrap();
+            if !b.weights.is_empty() {
+                let worst = plain.td_errors().iter().zip(&scratch.td_errors).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+                assert!(worst < 1e-4 && scratch.td_errors.len() == b.len, "{arch:?} step {k}: TD errors differ by {worst}");
+            }
             let close = |x: f32, y: f32| (x - y).abs() <= 1e-4 * (1.0 + x.abs().max(y.abs()));
             assert!(
                 close(p.critic_loss, f.critic_loss) && close(p.actor_loss, f.actor_loss) && close(p.q_mean, f.q_mean),
@@ -420,6 +452,51 @@ mod tests {
     #[test]
     fn fused_update_with_the_gemm_crate_kernel_matches_too() {
         check(Architecture::A2, Kernel::Gemm, 1);
+    }
+
+    #[test]
+    fn importance_weighted_fused_update_matches_the_candle_one() {
+        check_batches(Architecture::A2, best_kernel(), 1, |k| {
+            let mut b = batch(32, 9, k as f32);
+            b.weights = (0..32).map(|i| 0.1 + (i as f32 * 0.3 + k as f32).sin().abs()).collect();
+            b
+        });
+    }
+
+    /// A row of weight 2 pulls like the same row twice: the weighted gradient over rows
+    /// `[r0, r1]` with weights `[2, 1]` is 3/2 of the unweighted one over `[r0, r0, r1]` (the
+    /// means divide by 2 and by 3 entries).
+    #[test]
+    fn a_weighted_label_row_counts_like_a_repeated_one() {
+        let cfg = DdpgConfig { actor_architecture: Architecture::A1, critic_architecture: Architecture::A1, ..DdpgConfig::default() };
+        let agent = Ddpg::new(cfg, 9, 3, 2).unwrap();
+        let base = batch(2, 9, 0.3);
+        let mut weighted = base.clone();
+        weighted.weights = vec![2.0, 1.0];
+        let mut repeated = batch(3, 9, 0.0);
+        for (field, width) in [(0, 9), (1, 3)] {
+            let (src, dst) = if field == 0 { (&base.obs, &mut repeated.obs) } else { (&base.actions, &mut repeated.actions) };
+            dst.clear();
+            dst.extend_from_slice(&src[..width]);
+            dst.extend_from_slice(src);
+        }
+        let (mut s, mut mm) = (FusedScratch::default(), Mm::new(best_kernel(), 1));
+        let vars = agent.actor.vars();
+        let ap = Params::lock(&vars).unwrap();
+        let (mut gw, mut gr) = (Vec::new(), Vec::new());
+        agent.clone_gradients(&ap, &weighted, 1.0, &mut s, &mut gw, &mut mm);
+        let errors = s.label_errors.clone();
+        agent.clone_gradients(&ap, &repeated, 1.0, &mut s, &mut gr, &mut mm);
+        let worst = gw.iter().flatten().zip(gr.iter().flatten()).map(|(w, r)| (w - 1.5 * r).abs()).fold(0.0f32, f32::max);
+        let scale = gr.iter().flatten().fold(0.0f32, |m, g| m.max(g.abs()));
+        assert!(scale > 0.0 && worst <= 1e-5 * scale, "largest difference {worst} against gradients up to {scale}");
+        assert_eq!(errors.len(), 2);
+        let same = |a: f32, b: f32| (a - b).abs() <= 1e-6 * (1.0 + a.abs());
+        assert!(
+            same(errors[0], s.label_errors[0]) && same(errors[1], s.label_errors[2]),
+            "per-row errors are the rows' own: {errors:?} vs {:?}",
+            s.label_errors
+        );
     }
 
     #[test]

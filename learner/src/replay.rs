@@ -1,11 +1,14 @@
-//! The replay buffer: a flat ring buffer, struct of arrays, sampled uniformly with replacement
-//! into one contiguous buffer per field.
+//! The replay buffer: a flat ring buffer, struct of arrays, sampled with replacement into one
+//! contiguous buffer per field: uniformly, or in proportion to per-slot priorities
+//! ([`crate::priority`]) when made [`ReplayBuffer::with_priorities`].
 //!
 //! Capacity is fixed at construction; once full, each insert overwrites the oldest transition
 //! (cursor = inserts mod capacity). Memory is `capacity * (2 obs_dim + act_dim + 2) * 4` bytes,
 //! allocated up front.
 
 use rand::Rng;
+
+use crate::priority::Priorities;
 
 /// One transition as slices, for inserting.
 #[derive(Debug, Clone, Copy)]
@@ -39,6 +42,11 @@ pub struct Batch {
     pub next_obs: Vec<f32>,
     /// `(len,)`: the bootstrap discount (0 for terminal successors).
     pub discount: Vec<f32>,
+    /// `(len,)`: the buffer slot each row came from (for priority updates).
+    pub slots: Vec<usize>,
+    /// `(len,)` importance-sampling weights of a prioritised sample; empty means every row
+    /// weighs 1.
+    pub weights: Vec<f32>,
 }
 
 /// Fixed-capacity FIFO replay of transitions.
@@ -54,6 +62,9 @@ pub struct ReplayBuffer {
     discount: Vec<f32>,
     len: usize,
     inserts: u64,
+    priorities: Option<Priorities>,
+    /// Importance-sampling exponent of prioritised samples (annealed by the caller).
+    beta: f64,
 }
 
 impl ReplayBuffer {
@@ -72,6 +83,32 @@ impl ReplayBuffer {
             discount: vec![0.0; capacity],
             len: 0,
             inserts: 0,
+            priorities: None,
+            beta: 0.0,
+        }
+    }
+
+    /// The same buffer sampled in proportion to priorities `(|error| + epsilon)^alpha`.
+    pub fn with_priorities(mut self, alpha: f64, epsilon: f64) -> Self {
+        self.priorities = Some(Priorities::new(self.capacity, alpha, epsilon));
+        self
+    }
+
+    /// Sets the importance-sampling exponent of prioritised samples (no effect when uniform).
+    pub fn set_beta(&mut self, beta: f64) {
+        self.beta = beta;
+    }
+
+    /// Sampled in proportion to priorities.
+    pub fn is_prioritized(&self) -> bool {
+        self.priorities.is_some()
+    }
+
+    /// New priorities for the rows of `batch` from the errors an update measured on them (no
+    /// effect when uniform).
+    pub fn update_priorities(&mut self, batch: &Batch, errors: &[f32]) {
+        if let Some(p) = self.priorities.as_mut() {
+            p.update(&batch.slots, errors);
         }
     }
 
@@ -112,6 +149,9 @@ impl ReplayBuffer {
         self.actions[i * a..(i + 1) * a].copy_from_slice(t.action);
         self.rewards[i] = t.reward;
         self.discount[i] = t.discount;
+        if let Some(p) = self.priorities.as_mut() {
+            p.on_insert(i);
+        }
         self.inserts += 1;
         self.len = (self.len + 1).min(self.capacity);
     }
@@ -120,16 +160,19 @@ impl ReplayBuffer {
     pub fn snapshot(&self) -> (Vec<crl_shared::export::NamedTensor>, u64) {
         let (n, d, a) = (self.len, self.obs_dim, self.act_dim);
         let t = |name: &str, shape: Vec<usize>, v: &[f32]| (format!("replay.{name}"), shape, v.to_vec());
-        (
-            vec![
-                t("obs", vec![n, d], &self.obs[..n * d]),
-                t("actions", vec![n, a], &self.actions[..n * a]),
-                t("rewards", vec![n], &self.rewards[..n]),
-                t("next_obs", vec![n, d], &self.next_obs[..n * d]),
-                t("discount", vec![n], &self.discount[..n]),
-            ],
-            self.inserts,
-        )
+        let mut tensors = vec![
+            t("obs", vec![n, d], &self.obs[..n * d]),
+            t("actions", vec![n, a], &self.actions[..n * a]),
+            t("rewards", vec![n], &self.rewards[..n]),
+            t("next_obs", vec![n, d], &self.next_obs[..n * d]),
+            t("discount", vec![n], &self.discount[..n]),
+        ];
+        if let Some(p) = &self.priorities {
+            let (leaves, max) = p.snapshot(n);
+            tensors.push(t("priority", vec![n], &leaves));
+            tensors.push(t("max_priority", vec![1], &[max]));
+        }
+        (tensors, self.inserts)
     }
 
     /// Refills from a snapshot; `get` looks a tensor up by name. Shapes must fit this buffer.
@@ -150,13 +193,22 @@ impl ReplayBuffer {
         self.rewards[..n].copy_from_slice(&loaded[2]);
         self.next_obs[..n * d].copy_from_slice(&loaded[3]);
         self.discount[..n].copy_from_slice(&loaded[4]);
+        if let Some(p) = self.priorities.as_mut() {
+            let missing = || "replay tensor `replay.priority` is missing (the run samples by priority)".to_string();
+            let (_, leaves) = get("replay.priority").ok_or_else(missing)?;
+            let (_, max) = get("replay.max_priority").ok_or_else(missing)?;
+            if leaves.len() != n || max.len() != 1 {
+                return Err(format!("replay priorities: {} values for {n} rows", leaves.len()));
+            }
+            p.restore(&leaves, max[0]).map_err(|e| format!("replay priorities: {e}"))?;
+        }
         self.len = n;
         self.inserts = inserts;
         Ok(())
     }
 
-    /// Fills `out` with `batch` transitions drawn uniformly with replacement. Does nothing on an
-    /// empty buffer.
+    /// Fills `out` with `batch` transitions drawn with replacement, uniformly or by priority (with
+    /// their importance-sampling weights). Does nothing on an empty buffer.
     pub fn sample(&self, rng: &mut impl Rng, batch: usize, out: &mut Batch) {
         let (d, a) = (self.obs_dim, self.act_dim);
         out.len = batch;
@@ -165,11 +217,16 @@ impl ReplayBuffer {
         out.actions.resize(batch * a, 0.0);
         out.rewards.resize(batch, 0.0);
         out.discount.resize(batch, 0.0);
+        out.weights.clear();
+        out.slots.clear();
         if self.len == 0 {
             return;
         }
-        for row in 0..batch {
-            let i = rng.random_range(0..self.len);
+        match &self.priorities {
+            Some(p) => p.sample(rng, batch, self.len, self.beta, &mut out.slots, &mut out.weights),
+            None => out.slots.extend((0..batch).map(|_| rng.random_range(0..self.len))),
+        }
+        for (row, &i) in out.slots.iter().enumerate() {
             out.obs[row * d..(row + 1) * d].copy_from_slice(&self.obs[i * d..(i + 1) * d]);
             out.next_obs[row * d..(row + 1) * d].copy_from_slice(&self.next_obs[i * d..(i + 1) * d]);
             out.actions[row * a..(row + 1) * a].copy_from_slice(&self.actions[i * a..(i + 1) * a]);
@@ -227,5 +284,49 @@ mod tests {
         }
         let distinct: std::collections::BTreeSet<u32> = b.rewards.iter().map(|v| *v as u32).collect();
         assert_eq!(distinct.len(), 7, "every filled slot gets sampled");
+    }
+
+    #[test]
+    fn a_prioritised_buffer_samples_high_error_rows_more_and_restores_exactly() {
+        let mut r = ReplayBuffer::new(8, 2, 1).with_priorities(1.0, 0.0);
+        r.set_beta(0.5);
+        for i in 0..6 {
+            push_marked(&mut r, i as f32);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut b = Batch::default();
+        r.sample(&mut rng, 6, &mut b);
+        // Every slot starts at the same priority; row 4 (reward 4) gets a 9x larger error.
+        let errors: Vec<f32> = b.rewards.iter().map(|&m| if m == 4.0 { 9.0 } else { 1.0 }).collect();
+        r.update_priorities(&b, &errors);
+        let mut fours = 0;
+        for _ in 0..100 {
+            r.sample(&mut rng, 10, &mut b);
+            fours += b.rewards.iter().filter(|&&m| m == 4.0).count();
+            for (row, &slot) in b.slots.iter().enumerate() {
+                assert_eq!(b.rewards[row], slot as f32, "rows keep their slot's fields");
+                let w = if slot == 4 { (6.0 * 9.0f64 / 14.0).powf(-0.5) } else { (6.0 / 14.0f64).powf(-0.5) };
+                let rarest = (6.0 / 14.0f64).powf(-0.5);
+                assert!((b.weights[row] as f64 - w / rarest).abs() < 1e-6);
+            }
+        }
+        // Slot 4 holds 9 of the 14 units of priority.
+        assert!((fours as f64 / 1000.0 - 9.0 / 14.0).abs() < 0.03, "{fours} of 1000");
+
+        let (tensors, inserts) = r.snapshot();
+        let mut copy = ReplayBuffer::new(8, 2, 1).with_priorities(1.0, 0.0);
+        copy.set_beta(0.5);
+        copy.restore(inserts, |name| tensors.iter().find(|t| t.0 == name).map(|t| (t.1.clone(), t.2.clone()))).unwrap();
+        let (mut x, mut y) = (Batch::default(), Batch::default());
+        r.sample(&mut ChaCha8Rng::seed_from_u64(5), 32, &mut x);
+        copy.sample(&mut ChaCha8Rng::seed_from_u64(5), 32, &mut y);
+        assert_eq!(x, y);
+        let mut uniform = ReplayBuffer::new(8, 2, 1);
+        let without: Vec<_> = tensors.into_iter().filter(|t| !t.0.contains("priority")).collect();
+        uniform.restore(inserts, |name| without.iter().find(|t| t.0 == name).map(|t| (t.1.clone(), t.2.clone()))).unwrap();
+        assert!(copy
+            .restore(inserts, |name| without.iter().find(|t| t.0 == name).map(|t| (t.1.clone(), t.2.clone())))
+            .unwrap_err()
+            .contains("priority"));
     }
 }

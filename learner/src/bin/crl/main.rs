@@ -4,6 +4,7 @@
 //! Exit codes: 0 success, 2 any error (bad arguments, unreadable or invalid files, unknown
 //! scenario). Errors print once, on one line, prefixed `crl: error:`.
 
+mod report_command;
 mod service_commands;
 mod sim_commands;
 mod train_commands;
@@ -42,6 +43,8 @@ enum Command {
     Act(train_commands::ActArgs),
     /// Draw the paper's Figures 4-7 for a finished run.
     Figures(train_commands::FiguresArgs),
+    /// The paper-reproduction report: train (or load) every run, evaluate, write results.md.
+    Report(report_command::ReportArgs),
     /// Train with remote rollout workers over gRPC, and serve policy queries.
     Learner(service_commands::LearnerArgs),
     /// A rollout worker: run environments with the learner's newest policy, stream transitions.
@@ -67,6 +70,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => train_commands::eval(a),
         Command::Figures(a) => train_commands::figures(a),
         Command::Act(a) => train_commands::act(a),
+        Command::Report(a) => report_command::report(a),
         Command::Learner(a) => service_commands::learner(a),
         Command::RolloutWorker(a) => service_commands::rollout_worker(a),
         Command::Serve(a) => service_commands::serve(a),

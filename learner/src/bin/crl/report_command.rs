@@ -1,0 +1,351 @@
+//! `crl report`: trains (or loads) every run the reproduction report needs, evaluates them, the
+//! classical baseline and the oracle on the same episodes, and writes `results.md` with its
+//! figures. The trainings are `crl train` processes, `--jobs` at a time (the local mode uses one
+//! core each).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use crl_learner::report::{self, Job, OracleVerdicts, Provenance, ReportInputs, RunOutcome, Variant};
+use crl_learner::run_dir::utc_stamp;
+use crl_learner::TrainConfig;
+use crl_shared::controller::{BaselineConfig, JacobianBaseline};
+use crl_shared::evaluation::evaluate;
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::{EnvConfig, ScenarioRegistry};
+
+/// Env steps per second of one local training run with one update per env step, measured on the
+/// development machine (2-core Xeon, one run per core): what the plan's time estimate assumes.
+const ENV_STEPS_PER_S: f64 = 180.0;
+
+/// Fewest env steps a budgeted run gets: every one of its 8 environments finishes at least one
+/// 500-step episode, so the run has training returns to plot and a convergence episode.
+const MIN_STEPS: u64 = 4_000;
+
+#[derive(Debug, Args)]
+pub struct ReportArgs {
+    /// Seeds per Table 5 configuration and scenario.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..=100))]
+    seeds: u64,
+    /// Seeds per ablation (Tables 2 and 3, the open choices); at most `--seeds`.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100))]
+    ablation_seeds: u64,
+    /// Evaluation episodes per run (the protocol: 100).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    episodes: u64,
+    /// First evaluation seed (disjoint from training seeds).
+    #[arg(long, default_value_t = 1_000_000)]
+    eval_seed: u64,
+    /// Bound on the whole report's wall time in minutes: every training run gets an equal share
+    /// (as its env-step and wall-time budget). Without it each configuration trains for its own
+    /// `schedule.total_env_steps`.
+    #[arg(long, conflicts_with = "from_runs")]
+    budget_minutes: Option<f64>,
+    /// Training runs at a time.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..=64))]
+    jobs: u64,
+    /// Where the report's training runs go; runs already finished there are reused.
+    #[arg(long, default_value = "runs/report")]
+    runs_dir: PathBuf,
+    /// Train nothing: read every run from this directory (an earlier report's `--runs-dir`).
+    #[arg(long, value_name = "DIR")]
+    from_runs: Option<PathBuf>,
+    /// The Markdown file to write; figures go into a folder beside it named after it.
+    #[arg(long, default_value = "docs/results.md")]
+    out: PathBuf,
+    /// Grid spacing of the solvability oracle, 1/m.
+    #[arg(long, default_value_t = 0.1)]
+    oracle_grid: f64,
+    /// Our best configuration (default: the built-in copy of configs/dagger-follow.toml).
+    #[arg(long, value_name = "FILE")]
+    best_config: Option<PathBuf>,
+}
+
+/// Per-run budget: env steps and a wall-time cap (`None`: the configuration's own).
+#[derive(Debug, Clone, Copy)]
+struct RunBudget {
+    steps: Option<u64>,
+    seconds: Option<f64>,
+}
+
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string()))
+        .unwrap_or_else(|| "unknown processor".into());
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    format!("{cpu}, {cores} cores")
+}
+
+fn commit() -> String {
+    let git = |args: &[&str]| {
+        Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "--short", "HEAD"]) {
+        Some(c) if git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty()) => format!("{c}-dirty"),
+        Some(c) => c,
+        None => "unknown".into(),
+    }
+}
+
+/// The configuration a job trains with: its variant's, evaluated like the report evaluates.
+fn job_config(v: &Variant, episodes: u64, eval_seed: u64, budget: RunBudget) -> TrainConfig {
+    let mut c = v.cfg.clone();
+    let steps = budget.steps.unwrap_or(c.schedule.total_env_steps);
+    c.schedule.total_env_steps = steps;
+    if let Some(s) = budget.seconds {
+        c.schedule.time_budget_s = s;
+    }
+    // Ten periodic evaluations make the time-to-success curve.
+    c.schedule.eval_every_env_steps = (steps / 10).max(1);
+    c.schedule.eval_episodes = episodes.min(50);
+    c.schedule.final_eval_episodes = episodes;
+    c.schedule.eval_seed = eval_seed;
+    c
+}
+
+fn spawn(exe: &Path, cfg_path: &Path, job: &Job, runs: &Path, log: &Path) -> Result<Child> {
+    let log_file = std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
+    Command::new(exe)
+        .arg("train")
+        .arg("--config")
+        .arg(cfg_path)
+        .args(["--scenario", &job.scenario, "--seed", &job.seed.to_string(), "--name", job.variant])
+        .arg("--runs-dir")
+        .arg(runs)
+        .stdin(Stdio::null())
+        .stdout(log_file.try_clone()?)
+        .stderr(log_file)
+        .spawn()
+        .with_context(|| format!("cannot start {} train", exe.display()))
+}
+
+/// Trains the jobs that have no finished run in `runs`, `jobs` at a time.
+fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: RunBudget) -> Result<()> {
+    let exe = std::env::current_exe().context("cannot find the crl executable")?;
+    let (configs, logs) = (a.runs_dir.join("configs"), a.runs_dir.join("logs"));
+    for d in [&configs, &logs] {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let start = Instant::now();
+    let mut queue: std::collections::VecDeque<&Job> = todo.iter().collect();
+    let mut running: Vec<(Child, &Job, Instant, PathBuf)> = Vec::new();
+    let mut done = 0;
+    while !queue.is_empty() || !running.is_empty() {
+        while running.len() < a.jobs as usize {
+            let Some(job) = queue.pop_front() else { break };
+            let v = report::variant(variants, job.variant)?;
+            let cfg_path = configs.join(format!("{}.toml", v.name));
+            std::fs::write(&cfg_path, toml::to_string_pretty(&job_config(v, a.episodes, a.eval_seed, budget))?)
+                .with_context(|| format!("cannot write {}", cfg_path.display()))?;
+            let log = logs.join(format!("{}{}.log", job.dir_prefix(), "train"));
+            running.push((spawn(&exe, &cfg_path, job, &a.runs_dir, &log)?, job, Instant::now(), log));
+            eprintln!("crl report: [{}/{}] {} started", done + running.len(), todo.len(), job.label());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let mut still = Vec::new();
+        for (mut child, job, t0, log) in running {
+            match child.try_wait()? {
+                None => still.push((child, job, t0, log)),
+                Some(status) if status.success() => {
+                    done += 1;
+                    let per_run = start.elapsed().as_secs_f64() / done as f64;
+                    let left = (todo.len() - done) as f64 * per_run;
+                    eprintln!(
+                        "crl report: [{done}/{}] {} finished in {:.0} s; about {:.0} min left",
+                        todo.len(),
+                        job.label(),
+                        t0.elapsed().as_secs_f64(),
+                        left / 60.0
+                    );
+                }
+                Some(status) => {
+                    for (mut c, ..) in still {
+                        let _ = c.kill();
+                    }
+                    bail!("training {} failed ({status}); its output is in {}", job.label(), log.display());
+                }
+            }
+        }
+        running = still;
+    }
+    Ok(())
+}
+
+/// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
+fn oracle_for(
+    dir: &Path,
+    env: &EnvConfig,
+    scenario: &crl_shared::Scenario,
+    seeds: std::ops::Range<u64>,
+    grid: f64,
+) -> Result<OracleVerdicts> {
+    let n = seeds.end - seeds.start;
+    let cache = dir.join(format!("oracle-{}-grid{grid}-seed{}-n{n}.json", scenario.name, seeds.start));
+    if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
+        return Ok(v);
+    }
+    let t0 = Instant::now();
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let v = report::oracle_verdicts(env, scenario, seeds, grid, threads)?;
+    eprintln!("crl report: oracle on {} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::write(&cache, serde_json::to_string(&v)?).with_context(|| format!("cannot write {}", cache.display()))?;
+    Ok(v)
+}
+
+/// Copies Figures 4-7 of `run` into `dir`, returning the paths relative to `md_dir`.
+fn copy_figures(run: &RunOutcome, dir: &Path, rel: &str) -> Result<Vec<String>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut out = Vec::new();
+    for name in ["fig4_trajectories.png", "fig5_returns.png", "fig6_errors.png", "fig7_episode.png"] {
+        let from = run.dir.join("figures").join(name);
+        std::fs::copy(&from, dir.join(name))
+            .with_context(|| format!("cannot copy {} (drawn by crl train; is a font installed?)", from.display()))?;
+        out.push(format!("{rel}/{name}"));
+    }
+    Ok(out)
+}
+
+pub fn report(a: ReportArgs) -> Result<()> {
+    if a.ablation_seeds > a.seeds {
+        bail!("--ablation-seeds ({}) must not exceed --seeds ({})", a.ablation_seeds, a.seeds);
+    }
+    if let Some(m) = a.budget_minutes {
+        if !(m.is_finite() && m > 0.0) {
+            bail!("--budget-minutes must be a positive number of minutes, got {m}");
+        }
+    }
+    if !(a.oracle_grid.is_finite() && a.oracle_grid >= 0.05) {
+        bail!("--oracle-grid must be at least 0.05 1/m (finer grids take hours), got {}", a.oracle_grid);
+    }
+    let best = match &a.best_config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", p.display()))?
+        }
+        None => TrainConfig::from_toml_str(report::BEST_CONFIG).map_err(anyhow::Error::msg)?,
+    };
+    let variants = report::variants(&best);
+    let jobs = report::jobs(&variants, a.seeds, a.ablation_seeds);
+    let seeds = evaluation_seeds(a.eval_seed, a.episodes).map_err(anyhow::Error::msg)?;
+    let runs_dir = a.from_runs.clone().unwrap_or_else(|| a.runs_dir.clone());
+    let todo: Vec<Job> = jobs.iter().filter(|j| report::find_run(&runs_dir, j).is_none()).cloned().collect();
+
+    // The plan, before anything runs.
+    let budget = match a.budget_minutes {
+        Some(m) if !todo.is_empty() => {
+            let share = m * 60.0 * a.jobs as f64 / todo.len() as f64;
+            RunBudget { steps: Some(((share * ENV_STEPS_PER_S) as u64).max(MIN_STEPS)), seconds: Some(share) }
+        }
+        _ => RunBudget { steps: None, seconds: None },
+    };
+    let budget_words = match (a.from_runs.is_some(), budget.steps, budget.seconds) {
+        (true, ..) => format!("read from the runs in {} (trained earlier)", runs_dir.display()),
+        (false, Some(steps), Some(secs)) => format!(
+            "--budget-minutes {}: each run up to {steps} env steps and {secs:.0} s of wall time (each configuration's own budget is 100k-150k env steps)",
+            a.budget_minutes.unwrap_or(0.0)
+        ),
+        _ => "each configuration's own env-step budget (`schedule.total_env_steps`)".into(),
+    };
+    if let Some(dir) = &a.from_runs {
+        if !todo.is_empty() {
+            let missing: Vec<String> = todo.iter().map(|j| format!("{}*", j.dir_prefix())).collect();
+            bail!("{} has no finished run for {} of the report's {} runs: {}", dir.display(), todo.len(), jobs.len(), missing.join(", "));
+        }
+    } else {
+        let estimate_s: f64 = todo
+            .iter()
+            .map(|j| {
+                let own = report::variant(&variants, j.variant).map(|v| v.cfg.schedule.total_env_steps).unwrap_or(0) as f64;
+                budget.seconds.unwrap_or(f64::INFINITY).min(budget.steps.map_or(own, |s| s as f64) / ENV_STEPS_PER_S)
+            })
+            .sum::<f64>()
+            / a.jobs as f64;
+        let oracle_s = 0.8 * (a.episodes as f64) * 3.0 * (0.1 / a.oracle_grid).powi(3) / 2.0;
+        eprintln!(
+            "crl report: {} runs ({} already finished in {}), {} at a time; {budget_words}. Estimated {:.0} min of training plus about {:.0} min of evaluation and oracle search.",
+            jobs.len(),
+            jobs.len() - todo.len(),
+            runs_dir.display(),
+            a.jobs,
+            estimate_s / 60.0,
+            oracle_s / 60.0 + 0.5
+        );
+        train_missing(&a, &variants, &todo, budget)?;
+    }
+
+    // Evaluate every run, the baseline and the oracle on the same episodes.
+    let reg = ScenarioRegistry::default();
+    let env = EnvConfig::default();
+    let mut outcomes = Vec::new();
+    for job in &jobs {
+        let dir = report::find_run(&runs_dir, job)
+            .with_context(|| format!("the run {} did not finish in {}", job.label(), runs_dir.display()))?;
+        outcomes
+            .push(report::read_run(job, &dir, reg.get(&job.scenario)?, seeds.clone()).with_context(|| format!("run {}", dir.display()))?);
+    }
+    let md_dir = a.out.parent().map(Path::to_path_buf).unwrap_or_default();
+    let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "results".into());
+    let fig_dir = md_dir.join(&stem);
+    let (mut baseline, mut oracle, mut figures) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+    for name in report::SCENARIOS {
+        let scenario = reg.get(name)?;
+        let (summary, _) = evaluate(&env, scenario, &mut JacobianBaseline::new(BaselineConfig::default()), seeds.clone())?;
+        baseline.insert(name.to_string(), summary);
+        oracle.insert(name.to_string(), oracle_for(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
+        if let Some(run) = report::first_run(&outcomes, "best", name) {
+            figures.insert(name.to_string(), copy_figures(run, &fig_dir.join(name), &format!("{stem}/{name}"))?);
+        }
+    }
+    let panels: Vec<(String, Vec<crl_learner::figures::SuccessCurve>)> = report::SCENARIOS
+        .iter()
+        .map(|s| {
+            let curves = outcomes
+                .iter()
+                .filter(|r| r.job.scenario == *s && matches!(r.job.variant, "paper" | "best"))
+                .map(|r| (format!("{} s{}", r.job.variant, r.job.seed), r.curve.iter().map(|p| (p.wall_s, p.success)).collect()))
+                .collect();
+            (s.to_string(), curves)
+        })
+        .collect();
+    std::fs::create_dir_all(&fig_dir).with_context(|| format!("cannot create {}", fig_dir.display()))?;
+    crl_learner::figures::time_to_success(&fig_dir.join("time_to_success.png"), &panels)?;
+
+    let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let provenance = Provenance {
+        command: std::env::args().map(|s| if s.contains(' ') { format!("'{s}'") } else { s }).collect::<Vec<_>>().join(" ").replacen(
+            &std::env::args().next().unwrap_or_default(),
+            "crl",
+            1,
+        ),
+        commit: commit(),
+        date: format!("{} UTC", utc_stamp(now)),
+        machine: machine(),
+        budget: budget_words,
+    };
+    let inputs = ReportInputs {
+        provenance: &provenance,
+        variants: &variants,
+        runs: &outcomes,
+        baseline: &baseline,
+        oracle: &oracle,
+        episodes: a.episodes,
+        eval_seed: a.eval_seed,
+        max_steps: env.max_steps,
+        figures: &figures,
+        time_to_success: Some(format!("{stem}/time_to_success.png")),
+    };
+    std::fs::write(&a.out, inputs.markdown()).with_context(|| format!("cannot write {}", a.out.display()))?;
+    eprintln!("crl report: wrote {} and {}", a.out.display(), fig_dir.display());
+    Ok(())
+}

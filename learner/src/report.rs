@@ -1,0 +1,722 @@
+//! The paper-reproduction report (`crl report`): which training runs it needs, what it reads
+//! back from each run directory, the oracle ceiling, the aggregation across seeds, and the
+//! Markdown it writes. Starting the trainings (as `crl train` processes) and the progress output
+//! live in the `crl` binary.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use crl_shared::config::ObservationPreset;
+use crl_shared::evaluation::{convergence_episode, evaluate, EpisodeRecord, Rate, Summary, EFFECTIVENESS_EPISODES};
+use crl_shared::export::ExportedActor;
+use crl_shared::network::{ActorPolicy, Architecture, Mlp};
+use crl_shared::oracle::{GridOracle, OracleConfig};
+use crl_shared::{EnvConfig, Scenario, Status};
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+
+/// Our best configuration, as committed (`configs/dagger-follow.toml`).
+pub const BEST_CONFIG: &str = include_str!("../../configs/dagger-follow.toml");
+
+/// The scenarios of Table 5.
+pub const SCENARIOS: [&str; 3] = ["easy", "medium", "hard"];
+
+/// The scenario the ablations (Tables 2 and 3, the open choices) run on.
+pub const ABLATION_SCENARIO: &str = "easy";
+
+/// The paper's Table 5: success %, effectiveness score, training hours (RTX 4090), convergence
+/// episode.
+pub const PAPER_TABLE5: [(&str, f64, f64, f64, u32); 3] =
+    [("easy", 94.0, 215.2, 2.9, 900), ("medium", 89.0, 283.7, 3.5, 1000), ("hard", 79.0, 351.9, 4.1, 1500)];
+
+/// One training configuration of the report.
+#[derive(Debug, Clone)]
+pub struct Variant {
+    /// Short name: part of run directory names and the report's row keys.
+    pub name: &'static str,
+    /// What it is, for the tables.
+    pub what: &'static str,
+    /// The configuration.
+    pub cfg: TrainConfig,
+}
+
+/// Every variant: the paper's DDPG, our best, and the ablations (on [`ABLATION_SCENARIO`]).
+pub fn variants(best: &TrainConfig) -> Vec<Variant> {
+    let paper = TrainConfig::default();
+    let with = |base: &TrainConfig, edit: &dyn Fn(&mut TrainConfig)| {
+        let mut c = base.clone();
+        edit(&mut c);
+        c
+    };
+    let arch = |a: Architecture| {
+        with(&paper, &|c| {
+            c.ddpg.actor_architecture = a;
+            c.ddpg.critic_architecture = a;
+        })
+    };
+    let lr = |v: f64| {
+        with(&paper, &|c| {
+            c.ddpg.actor_optim.lr = v;
+            c.ddpg.critic_optim.lr = v;
+        })
+    };
+    vec![
+        Variant { name: "paper", what: "DDPG as the paper configures it (Table 4)", cfg: paper.clone() },
+        Variant { name: "best", what: "our best: DAgger from the grid oracle (configs/dagger-follow.toml)", cfg: best.clone() },
+        Variant { name: "arch-a1", what: "A1: [256, 128] ReLU", cfg: arch(Architecture::A1) },
+        Variant { name: "arch-a3", what: "A3: [512, 512] leaky ReLU", cfg: arch(Architecture::A3) },
+        Variant { name: "arch-a4", what: "A4: [128, 128, 128] tanh", cfg: arch(Architecture::A4) },
+        Variant { name: "lr-0.005", what: "learning rate 0.005", cfg: lr(0.005) },
+        Variant { name: "lr-0.0001", what: "learning rate 0.0001", cfg: lr(0.0001) },
+        Variant {
+            name: "dsafe-0.025",
+            what: "d_safe 0.025 (= d_col, no warning band)",
+            cfg: with(&paper, &|c| c.env.reward.d_safe = Some(0.025)),
+        },
+        Variant { name: "dsafe-0.1", what: "d_safe 0.1", cfg: with(&paper, &|c| c.env.reward.d_safe = Some(0.1)) },
+        Variant { name: "penalty-0", what: "collision penalty 0", cfg: with(&paper, &|c| c.env.reward.collision_penalty = 0.0) },
+        Variant { name: "penalty-1000", what: "collision penalty 1000", cfg: with(&paper, &|c| c.env.reward.collision_penalty = 1000.0) },
+        Variant {
+            name: "obs-paper",
+            what: "our best with the `paper` observation",
+            cfg: with(best, &|c| c.env.observation = ObservationPreset::Paper),
+        },
+        Variant {
+            name: "obs-rich",
+            what: "our best with the `rich` observation",
+            cfg: with(best, &|c| c.env.observation = ObservationPreset::Rich),
+        },
+    ]
+}
+
+/// One training run the report needs.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Job {
+    /// [`Variant::name`].
+    pub variant: &'static str,
+    /// Scenario.
+    pub scenario: String,
+    /// Run seed.
+    pub seed: u64,
+}
+
+impl Job {
+    /// The prefix of its run directory's name (`crl train --name <variant>` writes
+    /// `<scenario>-<variant>-s<seed>-<UTC time>`).
+    pub fn dir_prefix(&self) -> String {
+        format!("{}-{}-s{}-", self.scenario, self.variant, self.seed)
+    }
+
+    /// `variant scenario seed`, for progress lines.
+    pub fn label(&self) -> String {
+        format!("{} {} seed {}", self.variant, self.scenario, self.seed)
+    }
+}
+
+/// Table 5's runs (paper and best on every scenario, `seeds` seeds), then the ablations'
+/// (`ablation_seeds` seeds on [`ABLATION_SCENARIO`]; their paper and best rows reuse Table 5's).
+pub fn jobs(variants: &[Variant], seeds: u64, ablation_seeds: u64) -> Vec<Job> {
+    let mut out = Vec::new();
+    for v in variants.iter().filter(|v| matches!(v.name, "paper" | "best")) {
+        for s in SCENARIOS {
+            out.extend((0..seeds).map(|seed| Job { variant: v.name, scenario: s.into(), seed }));
+        }
+    }
+    for v in variants.iter().filter(|v| !matches!(v.name, "paper" | "best")) {
+        out.extend((0..ablation_seeds).map(|seed| Job { variant: v.name, scenario: ABLATION_SCENARIO.into(), seed }));
+    }
+    out
+}
+
+/// The finished run directory of `job` under `runs` (the newest when there are several), or
+/// `None`. A directory counts as finished once it holds `final_eval.json` and the actor.
+pub fn find_run(runs: &Path, job: &Job) -> Option<PathBuf> {
+    let prefix = job.dir_prefix();
+    let mut found: Vec<PathBuf> = std::fs::read_dir(runs)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        .map(|e| e.path())
+        .filter(|p| p.join("final_eval.json").is_file() && p.join("actor.safetensors").is_file())
+        .collect();
+    found.sort();
+    found.pop()
+}
+
+/// A periodic evaluation of a run (`evals.csv`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CurvePoint {
+    /// Env steps when it ran.
+    pub env_steps: u64,
+    /// Training wall time when it ran, seconds.
+    pub wall_s: f64,
+    /// Success rate.
+    pub success: f64,
+}
+
+/// What the report takes from one finished run.
+#[derive(Debug, Clone)]
+pub struct RunOutcome {
+    /// The run.
+    pub job: Job,
+    /// Its directory.
+    pub dir: PathBuf,
+    /// The report's own evaluation of the run's actor.
+    pub summary: Summary,
+    /// Its episodes.
+    pub records: Vec<EpisodeRecord>,
+    /// Training wall time, seconds.
+    pub wall_s: f64,
+    /// Env steps trained.
+    pub env_steps: u64,
+    /// Training episodes.
+    pub train_episodes: usize,
+    /// [`convergence_episode`] of its training returns.
+    pub convergence: Option<usize>,
+    /// Its periodic evaluations.
+    pub curve: Vec<CurvePoint>,
+}
+
+#[derive(Deserialize)]
+struct FinalEval {
+    progress: crate::trainer::Progress,
+}
+
+/// Reads one column of numbers from a CSV file with a header.
+fn csv_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<f64>>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?.split(',').collect();
+    let cols: Vec<usize> = names
+        .iter()
+        .map(|n| header.iter().position(|h| h == n).ok_or_else(|| anyhow!("{} has no `{n}` column", path.display())))
+        .collect::<Result<_>>()?;
+    let mut out = vec![Vec::new(); names.len()];
+    for (i, line) in lines.enumerate() {
+        let cells: Vec<&str> = line.split(',').collect();
+        for (k, &c) in cols.iter().enumerate() {
+            let v = cells.get(c).and_then(|v| v.parse::<f64>().ok());
+            out[k].push(v.ok_or_else(|| anyhow!("{} line {}: no number in column `{}`", path.display(), i + 2, names[k]))?);
+        }
+    }
+    Ok(out)
+}
+
+/// Reads a finished run and evaluates its actor on `seeds` of `scenario` by the protocol.
+pub fn read_run(job: &Job, dir: &Path, scenario: &Scenario, seeds: std::ops::Range<u64>) -> Result<RunOutcome> {
+    let final_eval: FinalEval = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("final_eval.json")).with_context(|| format!("cannot read {}/final_eval.json", dir.display()))?,
+    )
+    .with_context(|| format!("{}/final_eval.json is not a training report", dir.display()))?;
+    let bytes = std::fs::read(dir.join("actor.safetensors")).with_context(|| format!("cannot read {}/actor.safetensors", dir.display()))?;
+    let actor = ExportedActor::from_bytes(&bytes).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
+    let net = Mlp::from_weights(&actor.weights).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
+    let (summary, records) = evaluate(&actor.env, scenario, &mut ActorPolicy::new(net), seeds)?;
+    let returns = crate::figures::read_episode_returns(dir)?;
+    let evals = csv_columns(&dir.join("evals.csv"), &["env_steps", "wall_s", "success"])?;
+    let curve =
+        (0..evals[0].len()).map(|i| CurvePoint { env_steps: evals[0][i] as u64, wall_s: evals[1][i], success: evals[2][i] }).collect();
+    Ok(RunOutcome {
+        job: job.clone(),
+        dir: dir.to_path_buf(),
+        summary,
+        records,
+        wall_s: final_eval.progress.wall_s,
+        env_steps: final_eval.progress.env_steps,
+        train_episodes: returns.len(),
+        convergence: convergence_episode(&returns),
+        curve,
+    })
+}
+
+/// The oracle's verdict on each evaluation episode: its fewest env steps, `None` when no path.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OracleVerdicts {
+    /// Scenario.
+    pub scenario: String,
+    /// Grid spacing, 1/m.
+    pub grid_step: f64,
+    /// First episode seed.
+    pub first_seed: u64,
+    /// Fewest env steps per episode, in seed order.
+    pub fewest_steps: Vec<Option<u32>>,
+}
+
+/// The oracle for solvability: the environment's own collision test (no extra node margin) and
+/// its goal tolerance, on a `grid_step` grid (0.1 in `anchors.md`).
+pub fn solvability_oracle(grid_step: f64) -> OracleConfig {
+    OracleConfig { grid_step, node_margin: 0.0, goal_radius: 0.0, ..OracleConfig::default() }
+}
+
+/// Searches every episode of `seeds` (on `threads` threads).
+pub fn oracle_verdicts(
+    cfg: &EnvConfig,
+    scenario: &Scenario,
+    seeds: std::ops::Range<u64>,
+    grid_step: f64,
+    threads: usize,
+) -> Result<OracleVerdicts> {
+    let first_seed = seeds.start;
+    let all: Vec<u64> = seeds.collect();
+    let chunk = all.len().div_ceil(threads.max(1)).max(1);
+    let oc = solvability_oracle(grid_step);
+    let parts: Vec<Result<Vec<Option<u32>>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = all
+            .chunks(chunk)
+            .map(|seeds| {
+                s.spawn(move || {
+                    seeds
+                        .iter()
+                        .map(|&seed| {
+                            let e = crl_shared::episode::generate(scenario, cfg, seed)?;
+                            Ok(GridOracle::solve(cfg, &e, oc).steps_from(&e.q0))
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow!("an oracle thread panicked")))).collect()
+    });
+    let mut fewest_steps = Vec::new();
+    for p in parts {
+        fewest_steps.extend(p?);
+    }
+    Ok(OracleVerdicts { scenario: scenario.name.clone(), grid_step, first_seed, fewest_steps })
+}
+
+impl OracleVerdicts {
+    /// Episodes with a path.
+    pub fn solvable(&self) -> Rate {
+        Rate::wilson(self.fewest_steps.iter().filter(|s| s.is_some()).count(), self.fewest_steps.len())
+    }
+
+    /// The effectiveness score the oracle would get: its fewest steps over the first 10
+    /// episodes, an unsolvable one counting `max_steps`.
+    pub fn effectiveness(&self, max_steps: u32) -> f64 {
+        let first: Vec<f64> =
+            self.fewest_steps.iter().take(EFFECTIVENESS_EPISODES).map(|s| s.map_or(max_steps, |n| n.min(max_steps)) as f64).collect();
+        first.iter().sum::<f64>() / first.len().max(1) as f64
+    }
+
+    /// Median fewest steps over the solvable episodes.
+    pub fn median_steps(&self) -> Option<u32> {
+        let mut v: Vec<u32> = self.fewest_steps.iter().flatten().copied().collect();
+        v.sort_unstable();
+        v.get(v.len() / 2).copied()
+    }
+}
+
+/// Two-sided 95% Student-t quantile for `df` degrees of freedom.
+fn t95(df: usize) -> f64 {
+    const T: [f64; 10] = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228];
+    if df == 0 {
+        f64::NAN
+    } else {
+        T.get(df - 1).copied().unwrap_or(1.96)
+    }
+}
+
+/// One variant on one scenario, over its seeds.
+#[derive(Debug, Clone)]
+pub struct Aggregate {
+    /// Success rate of each seed's run.
+    pub per_seed: Vec<f64>,
+    /// Their mean.
+    pub mean: f64,
+    /// 95% t-interval of the mean across seeds (`None` with one seed), clipped to [0, 1].
+    pub across_seeds: Option<(f64, f64)>,
+    /// Success over all seeds' episodes pooled, with its Wilson interval.
+    pub pooled: Rate,
+    /// Success over the pooled episodes the oracle finds solvable.
+    pub solvable: Rate,
+    /// Collision rate, pooled.
+    pub collision: f64,
+    /// Mean effectiveness score.
+    pub effectiveness: f64,
+    /// Mean training wall time, seconds.
+    pub wall_s: f64,
+    /// Mean env steps trained.
+    pub env_steps: f64,
+    /// Convergence episode of each run.
+    pub convergence: Vec<Option<usize>>,
+}
+
+/// Aggregates `runs` (one variant, one scenario), judging solvability by `oracle`.
+pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>) -> Aggregate {
+    let per_seed: Vec<f64> = runs.iter().map(|r| r.summary.success.rate).collect();
+    let n = per_seed.len();
+    let mean = per_seed.iter().sum::<f64>() / n.max(1) as f64;
+    let across_seeds = (n > 1).then(|| {
+        let sd = (per_seed.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt();
+        let half = t95(n - 1) * sd / (n as f64).sqrt();
+        ((mean - half).max(0.0), (mean + half).min(1.0))
+    });
+    let all: Vec<&EpisodeRecord> = runs.iter().flat_map(|r| &r.records).collect();
+    let successes = |v: &[&EpisodeRecord]| v.iter().filter(|r| r.status == Status::Success).count();
+    let solvable_records: Vec<&EpisodeRecord> = match oracle {
+        Some(o) => runs
+            .iter()
+            .flat_map(|r| r.records.iter().enumerate().filter(|(i, _)| o.fewest_steps.get(*i).is_some_and(Option::is_some)).map(|(_, e)| e))
+            .collect(),
+        None => all.clone(),
+    };
+    let mean_of = |f: &dyn Fn(&RunOutcome) -> f64| runs.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64;
+    Aggregate {
+        mean,
+        across_seeds,
+        pooled: Rate::wilson(successes(&all), all.len()),
+        solvable: Rate::wilson(successes(&solvable_records), solvable_records.len()),
+        collision: all.iter().filter(|r| r.status == Status::Collision).count() as f64 / all.len().max(1) as f64,
+        effectiveness: mean_of(&|r| r.summary.effectiveness_score),
+        wall_s: mean_of(&|r| r.wall_s),
+        env_steps: mean_of(&|r| r.env_steps as f64),
+        convergence: runs.iter().map(|r| r.convergence).collect(),
+        per_seed,
+    }
+}
+
+/// Where the report came from, for its header.
+#[derive(Debug, Clone)]
+pub struct Provenance {
+    /// The command line.
+    pub command: String,
+    /// `git` commit (with `-dirty` when the tree had changes), or `unknown`.
+    pub commit: String,
+    /// UTC date.
+    pub date: String,
+    /// Processor and core count.
+    pub machine: String,
+    /// How the runs were budgeted, in words.
+    pub budget: String,
+}
+
+/// Everything the Markdown is made from.
+pub struct ReportInputs<'a> {
+    /// Header facts.
+    pub provenance: &'a Provenance,
+    /// The variants.
+    pub variants: &'a [Variant],
+    /// Every finished run.
+    pub runs: &'a [RunOutcome],
+    /// Baseline evaluation per scenario.
+    pub baseline: &'a BTreeMap<String, Summary>,
+    /// Oracle verdicts per scenario.
+    pub oracle: &'a BTreeMap<String, OracleVerdicts>,
+    /// Evaluation episodes per run and their first seed.
+    pub episodes: u64,
+    /// First evaluation seed.
+    pub eval_seed: u64,
+    /// Step cap of an episode.
+    pub max_steps: u32,
+    /// Figure paths relative to the Markdown file, per scenario: Figures 4-7 of `best` seed 0.
+    pub figures: &'a BTreeMap<String, Vec<String>>,
+    /// The time-to-success figure, relative to the Markdown file.
+    pub time_to_success: Option<String>,
+}
+
+fn pct(v: f64) -> String {
+    format!("{:.1}%", 100.0 * v)
+}
+
+fn interval(a: &Aggregate) -> String {
+    match a.across_seeds {
+        Some((lo, hi)) => format!("{} [{:.1}, {:.1}]", pct(a.mean), 100.0 * lo, 100.0 * hi),
+        None => pct(a.mean),
+    }
+}
+
+fn seeds_list(a: &Aggregate) -> String {
+    a.per_seed.iter().map(|v| format!("{:.0}", 100.0 * v)).collect::<Vec<_>>().join(", ")
+}
+
+fn convergence(a: &Aggregate) -> String {
+    a.convergence.iter().map(|c| c.map_or("-".into(), |c| c.to_string())).collect::<Vec<_>>().join(", ")
+}
+
+impl ReportInputs<'_> {
+    fn runs_of(&self, variant: &str, scenario: &str) -> Vec<&RunOutcome> {
+        self.runs.iter().filter(|r| r.job.variant == variant && r.job.scenario == scenario).collect()
+    }
+
+    fn agg(&self, variant: &str, scenario: &str) -> Option<Aggregate> {
+        let runs = self.runs_of(variant, scenario);
+        (!runs.is_empty()).then(|| aggregate(&runs, self.oracle.get(scenario)))
+    }
+
+    /// Ablation rows: the variants named in `rows` on [`ABLATION_SCENARIO`], with the seeds the
+    /// ablation variants ran (the reused paper / best rows keep only those seeds, so every row
+    /// compares the same seeds).
+    fn ablation_table(&self, out: &mut String, rows: &[(&str, &str)]) {
+        let seeds: Vec<u64> = self
+            .runs
+            .iter()
+            .filter(|r| rows.iter().any(|(v, _)| *v == r.job.variant) && !matches!(r.job.variant, "paper" | "best"))
+            .map(|r| r.job.seed)
+            .collect();
+        out.push_str("| setting | success | collision | effectiveness | env steps | wall | paper says |\n|---|---|---|---|---|---|---|\n");
+        for (name, paper_says) in rows {
+            let runs: Vec<&RunOutcome> =
+                self.runs_of(name, ABLATION_SCENARIO).into_iter().filter(|r| seeds.is_empty() || seeds.contains(&r.job.seed)).collect();
+            let what = self.variants.iter().find(|v| v.name == *name).map_or(*name, |v| v.what);
+            if runs.is_empty() {
+                let _ = writeln!(out, "| {what} | not run | | | | | {paper_says} |");
+                continue;
+            }
+            let a = aggregate(&runs, self.oracle.get(ABLATION_SCENARIO));
+            let _ = writeln!(
+                out,
+                "| {what} | {} | {} | {:.1} | {:.0} | {:.0} s | {paper_says} |",
+                interval(&a),
+                pct(a.collision),
+                a.effectiveness,
+                a.env_steps,
+                a.wall_s
+            );
+        }
+        out.push('\n');
+    }
+
+    /// The whole `results.md`.
+    pub fn markdown(&self) -> String {
+        let p = self.provenance;
+        let mut o = String::new();
+        o.push_str("# Results: the paper reproduced, and how we compare\n\n");
+        let _ = writeln!(
+            o,
+            "Every number and figure below was written by `crl report`; nothing here is edited by hand.\n\n\
+             - command: `{}`\n- commit: `{}`\n- date: {}\n- machine: {}\n- budget: {}\n- evaluation: {} episodes per run, seeds {}.. \
+             (disjoint from training), deterministic policy, the protocol of `environment.md` section 6\n",
+            p.command, p.commit, p.date, p.machine, p.budget, self.episodes, self.eval_seed
+        );
+
+        o.push_str("## Table 5: the paper beside ours\n\n");
+        o.push_str(
+            "Success is the mean over seeds with its 95% t-interval across seeds (per-seed values after it); \
+             \"pooled\" is over all seeds' episodes with its Wilson interval. Effectiveness: mean steps over the first 10 \
+             episodes, a failure counting the step cap (lower is better). Convergence: the first training episode from which \
+             the 100-episode average return stays within 5% of its range of its final value (per seed).\n\n",
+        );
+        o.push_str("| scenario | method | success | per seed | pooled | over solvable | collision | effectiveness | training time | env steps | convergence episode |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+        for (scenario, success, eff, hours, conv) in PAPER_TABLE5 {
+            let _ = writeln!(o, "| {scenario} | paper (RTX 4090) | {success:.0}% | | | | | {eff:.1} | {hours} h | | {conv} |");
+            for variant in ["paper", "best"] {
+                let what = if variant == "paper" { "DDPG, paper settings (ours)" } else { "our best (DAgger)" };
+                match self.agg(variant, scenario) {
+                    Some(a) => {
+                        let _ = writeln!(
+                            o,
+                            "| {scenario} | {what} | {} | {} | {} | {} | {} | {:.1} | {:.0} s | {:.0} | {} |",
+                            interval(&a),
+                            seeds_list(&a),
+                            a.pooled,
+                            a.solvable,
+                            pct(a.collision),
+                            a.effectiveness,
+                            a.wall_s,
+                            a.env_steps,
+                            convergence(&a)
+                        );
+                    }
+                    None => {
+                        let _ = writeln!(o, "| {scenario} | {what} | not run | | | | | | | | |");
+                    }
+                }
+            }
+            if let Some(b) = self.baseline.get(scenario) {
+                let _ = writeln!(
+                    o,
+                    "| {scenario} | classical baseline (Jacobian + repulsion) | {} | | {} | | {} | {:.1} | none | | |",
+                    pct(b.success.rate),
+                    b.success,
+                    pct(b.collision.rate),
+                    b.effectiveness_score
+                );
+            }
+            if let Some(v) = self.oracle.get(scenario) {
+                let _ = writeln!(
+                    o,
+                    "| {scenario} | oracle ceiling (grid {} 1/m: solvable, fewest steps) | {} | | {} | | | {:.1} | none | | |",
+                    v.grid_step,
+                    pct(v.solvable().rate),
+                    v.solvable(),
+                    v.effectiveness(self.max_steps)
+                );
+            }
+        }
+        o.push('\n');
+
+        o.push_str("## The oracle: what is solvable, and in how few steps\n\n");
+        o.push_str("A breadth-first search over a grid of curvature space with the environment's rate limit and collision test (`shared/src/oracle.rs`), on the same evaluation episodes.\n\n");
+        o.push_str("| scenario | solvable | fewest env steps, median | effectiveness the oracle would score |\n|---|---|---|---|\n");
+        for (scenario, v) in SCENARIOS.iter().filter_map(|s| self.oracle.get(*s).map(|v| (s, v))) {
+            let _ = writeln!(
+                o,
+                "| {scenario} | {} | {} | {:.1} |",
+                v.solvable(),
+                v.median_steps().map_or("-".into(), |m| m.to_string()),
+                v.effectiveness(self.max_steps)
+            );
+        }
+        o.push('\n');
+
+        let _ = writeln!(o, "## Table 2 re-run: architectures (DDPG, paper settings, {ABLATION_SCENARIO})\n");
+        self.ablation_table(
+            &mut o,
+            &[
+                ("arch-a1", "unstable convergence"),
+                ("paper", "A2 [400, 300, 200] ReLU: best performance"),
+                ("arch-a3", "slower training"),
+                ("arch-a4", "poor learning"),
+            ],
+        );
+        let _ = writeln!(o, "## Table 3 re-run: learning rates (DDPG, paper settings, {ABLATION_SCENARIO})\n");
+        self.ablation_table(
+            &mut o,
+            &[("paper", "0.001: stable, best balance"), ("lr-0.005", "unstable, high variance"), ("lr-0.0001", "slow convergence")],
+        );
+        let _ = writeln!(o, "## The choices the paper leaves open ({ABLATION_SCENARIO})\n");
+        o.push_str("Reward settings act through DDPG's reward (our best learner imitates the oracle and ignores the reward), so they are measured on the paper's DDPG; our defaults are d_safe 0.05 and collision penalty 100. The observation preset is measured on our best learner, whose default is `kinematic`.\n\n");
+        self.ablation_table(
+            &mut o,
+            &[
+                ("dsafe-0.025", "d_safe not given"),
+                ("paper", "ours: d_safe 0.05, collision penalty 100"),
+                ("dsafe-0.1", ""),
+                ("penalty-0", "no collision penalty stated"),
+                ("penalty-1000", ""),
+            ],
+        );
+        self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", "ours: `kinematic`")]);
+
+        o.push_str("## Time to success\n\n");
+        o.push_str("Periodic evaluation success (50 episodes or fewer) against training wall time, every run of Table 5.\n\n");
+        if let Some(f) = &self.time_to_success {
+            let _ = writeln!(o, "![time to success]({f})\n");
+        }
+        o.push_str("## Figures 4-7 (our best, seed 0)\n\n");
+        for (scenario, files) in SCENARIOS.iter().filter_map(|s| self.figures.get(*s).map(|f| (s, f))) {
+            let _ = writeln!(o, "### {scenario}\n");
+            for f in files {
+                let _ = writeln!(o, "![{scenario}]({f})\n");
+            }
+        }
+        o.push_str(DEVIATIONS);
+        o
+    }
+}
+
+/// The deviations from the paper (`environment.md`, last section), each with its reason.
+const DEVIATIONS: &str = "## Deviations from the paper\n\n\
+- Eq. (1): the rotation sign is read so that positive curvature bends the section counter-clockwise, as the authors' code does; as printed it contradicts their figures.\n\
+- Eq. (10): the observation has 4 + N entries (tip, goal, one distance per obstacle); the paper's count of 6 + N does not match its own list. The `rich` and `kinematic` presets add scaled and derived features, measured above.\n\
+- Eq. (14)/(15): signs read as the authors' code does (a penalty is negative), since as printed the reward would favour moving away from the goal.\n\
+- Constants the paper does not give (section lengths, curvature range, dt, kdot_max, goal tolerance, obstacle radius and margin, scenario placement) are fixed in `environment.md`; the tolerance (5 mm) is the authors' code's.\n\
+- The collision penalty and d_safe are not stated; ours are 100 and 0.05 m, with the alternatives measured above.\n\
+- The tip position comes from forward kinematics, not from integrating the Jacobian, so it never drifts.\n\
+- Our best learner is not DDPG: it is DAgger from a grid-search oracle that sees the obstacles at training time only; the trained actor acts on its observation alone and is evaluated exactly like the DDPG actors.\n";
+
+/// The Table 5 run of `variant` with the lowest seed on `scenario`, if any.
+pub fn first_run<'a>(runs: &'a [RunOutcome], variant: &str, scenario: &str) -> Option<&'a RunOutcome> {
+    runs.iter().filter(|r| r.job.variant == variant && r.job.scenario == scenario).min_by_key(|r| r.job.seed)
+}
+
+/// The variant of `name`.
+pub fn variant<'a>(variants: &'a [Variant], name: &str) -> Result<&'a Variant> {
+    match variants.iter().find(|v| v.name == name) {
+        Some(v) => Ok(v),
+        None => bail!("no report variant `{name}`"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn outcome(variant: &'static str, seed: u64, statuses: &[Status]) -> RunOutcome {
+        let records: Vec<EpisodeRecord> = statuses
+            .iter()
+            .map(|&status| EpisodeRecord {
+                seed: 0,
+                status,
+                steps: 200,
+                episode_return: 0.0,
+                path_length: 0.0,
+                smoothness: 0.0,
+                final_error: 0.0,
+                min_clearance: None,
+            })
+            .collect();
+        RunOutcome {
+            job: Job { variant, scenario: "easy".into(), seed },
+            dir: PathBuf::new(),
+            summary: Summary::of("easy", &records, 500),
+            records,
+            wall_s: 10.0,
+            env_steps: 1000,
+            train_episodes: 5,
+            convergence: Some(3),
+            curve: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn the_plan_has_table5_on_every_scenario_and_ablations_on_one() {
+        let best = TrainConfig::from_toml_str(BEST_CONFIG).unwrap();
+        let v = variants(&best);
+        let j = jobs(&v, 3, 1);
+        assert_eq!(j.iter().filter(|j| j.variant == "paper").count(), 9);
+        assert_eq!(j.iter().filter(|j| j.variant == "best").count(), 9);
+        assert_eq!(j.len(), 18 + (v.len() - 2));
+        assert!(j.iter().filter(|j| !matches!(j.variant, "paper" | "best")).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
+        let mut names: Vec<&str> = v.iter().map(|v| v.name).collect();
+        names.dedup();
+        assert_eq!(names.len(), v.len(), "variant names are unique");
+        for v in &v {
+            v.cfg.validate().unwrap_or_else(|e| panic!("{}: {e}", v.name));
+        }
+        assert_eq!(variant(&v, "arch-a4").unwrap().cfg.ddpg.actor_architecture, Architecture::A4);
+    }
+
+    #[test]
+    fn aggregation_gives_the_seed_interval_pooled_rate_and_solvable_rate() {
+        use Status::*;
+        let a = outcome("paper", 0, &[Success, Success, Collision, Truncated]);
+        let b = outcome("paper", 1, &[Success, Success, Success, Truncated]);
+        // Episode 3 (index 3) is unsolvable: both runs' timeouts there do not count against them.
+        let oracle = OracleVerdicts {
+            scenario: "easy".into(),
+            grid_step: 0.1,
+            first_seed: 0,
+            fewest_steps: vec![Some(100), Some(120), Some(150), None],
+        };
+        let g = aggregate(&[&a, &b], Some(&oracle));
+        assert_eq!(g.per_seed, vec![0.5, 0.75]);
+        assert!((g.mean - 0.625).abs() < 1e-12);
+        // sd = 0.1768, half-width 12.706 * 0.1768 / sqrt 2 = 1.588: clipped to [0, 1].
+        assert_eq!(g.across_seeds, Some((0.0, 1.0)));
+        assert_eq!((g.pooled.count, g.pooled.total), (5, 8));
+        assert_eq!((g.solvable.count, g.solvable.total), (5, 6));
+        assert!((g.collision - 0.125).abs() < 1e-12);
+        assert_eq!(oracle.solvable().count, 3);
+        assert_eq!(oracle.median_steps(), Some(120));
+        assert!((oracle.effectiveness(500) - (100.0 + 120.0 + 150.0 + 500.0) / 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_run_directory_is_found_by_its_prefix_only_when_finished() {
+        let dir = std::env::temp_dir().join(format!("crl-report-find-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let job = Job { variant: "arch-a1", scenario: "easy".into(), seed: 2 };
+        let run = dir.join("easy-arch-a1-s2-20261213-120000");
+        std::fs::create_dir_all(&run).unwrap();
+        std::fs::create_dir_all(dir.join("easy-arch-a1-s20-20261213-130000")).unwrap();
+        assert_eq!(find_run(&dir, &job), None, "unfinished");
+        std::fs::write(run.join("final_eval.json"), "{}").unwrap();
+        std::fs::write(run.join("actor.safetensors"), "x").unwrap();
+        assert_eq!(find_run(&dir, &job), Some(run));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,105 @@
+//! `crl report` end to end on a tiny budget: every table and figure it promises is written, a
+//! second report from the same runs (`--from-runs`) trains nothing and gives the same tables, and
+//! a directory without the runs is refused with the missing ones named.
+
+use std::path::Path;
+
+use crl_tests::crl;
+
+/// The sections `docs/results.md` promises (issue 8), in order.
+const SECTIONS: [&str; 8] = [
+    "## Table 5: the paper beside ours",
+    "## The oracle: what is solvable, and in how few steps",
+    "## Table 2 re-run: architectures",
+    "## Table 3 re-run: learning rates",
+    "## The choices the paper leaves open",
+    "## Time to success",
+    "## Figures 4-7",
+    "## Deviations from the paper",
+];
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// The report without its header lines (command, date, budget differ between the two reports).
+fn tables(md: &str) -> String {
+    md.split("## Table 5").nth(1).expect("a Table 5 section").to_string()
+}
+
+fn check_report(md_path: &Path) -> String {
+    let md = std::fs::read_to_string(md_path).unwrap();
+    let mut at = 0;
+    for s in SECTIONS {
+        let i = md[at..].find(s).unwrap_or_else(|| panic!("section {s:?} missing or out of order in:\n{md}"));
+        at += i;
+    }
+    for scenario in ["easy", "medium", "hard"] {
+        for method in ["paper (RTX 4090)", "DDPG, paper settings (ours)", "our best (DAgger)", "classical baseline", "oracle ceiling"] {
+            assert!(md.contains(&format!("| {scenario} | {method}")), "no {method} row for {scenario}");
+        }
+        assert!(md.contains(&format!("### {scenario}")), "no figures for {scenario}");
+    }
+    for row in [
+        "A1: [256, 128] ReLU",
+        "A3: [512, 512]",
+        "A4: [128, 128, 128]",
+        "learning rate 0.005",
+        "learning rate 0.0001",
+        "d_safe 0.1",
+        "collision penalty 1000",
+        "our best with the `rich` observation",
+        "our best with the `paper` observation",
+    ] {
+        assert!(md.lines().any(|l| l.starts_with(&format!("| {row}"))), "no ablation row {row:?}");
+    }
+    assert!(!md.contains("not run"), "every row has its runs:\n{md}");
+    // Every image the report links exists and is a PNG: Figures 4-7 per scenario plus the
+    // time-to-success curves.
+    let dir = md_path.parent().unwrap();
+    let images: Vec<&str> =
+        md.lines().filter_map(|l| l.strip_prefix("![").and_then(|l| l.split("](").nth(1)).and_then(|l| l.strip_suffix(')'))).collect();
+    assert_eq!(images.len(), 3 * 4 + 1, "{images:?}");
+    for img in images {
+        let bytes = std::fs::read(dir.join(img)).unwrap_or_else(|e| panic!("{img}: {e}"));
+        assert!(bytes.starts_with(b"\x89PNG") && bytes.len() > 1000, "{img} is not a drawn PNG");
+    }
+    md
+}
+
+#[test]
+fn report_on_a_tiny_budget_writes_every_table_and_figure() {
+    let dir = std::env::temp_dir().join(format!("crl-report-e2e-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (runs, first, second) = (dir.join("runs"), dir.join("a/results.md"), dir.join("b/results.md"));
+    std::fs::create_dir_all(first.parent().unwrap()).unwrap();
+    std::fs::create_dir_all(second.parent().unwrap()).unwrap();
+    let common = ["--seeds", "1", "--episodes", "3", "--oracle-grid", "0.2"];
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+
+    let mut args: Vec<String> = ["report", "--budget-minutes", "2"].map(String::from).to_vec();
+    args.extend(common.map(String::from));
+    args.extend(["--runs-dir".into(), s(&runs), "--out".into(), s(&first)]);
+    let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert!(log.contains("17 runs (0 already finished"), "the plan is said up front: {log}");
+    assert!(log.contains("Estimated"), "{log}");
+    let a = check_report(&first);
+    assert!(a.contains("--budget-minutes 2: each run up to"), "the budget is stated");
+
+    let mut args: Vec<String> = vec!["report".into()];
+    args.extend(common.map(String::from));
+    args.extend(["--from-runs".into(), s(&runs), "--out".into(), s(&second)]);
+    let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert!(!log.contains("started"), "--from-runs trains nothing: {log}");
+    let b = check_report(&second);
+    assert_eq!(tables(&a), tables(&b), "the same runs give the same tables");
+
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let out = crl(&["report", "--seeds", "1", "--from-runs", empty.to_str().unwrap(), "--out", second.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no finished run for 17 of the report's 17 runs") && err.contains("easy-paper-s0-*"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
