@@ -90,7 +90,7 @@ impl Default for ScheduleConfig {
 pub struct PriorityConfig {
     /// Sample by priority instead of uniformly.
     pub enabled: bool,
-    /// Priority exponent: `P(i) ~ (|error_i| + epsilon)^alpha` (0: uniform).
+    /// Priority exponent: `P(i) ~ (|error_i| + epsilon)^alpha`, in [0, 1] (0: uniform).
     pub alpha: f64,
     /// Importance-sampling exponent at the start; it rises linearly with the env steps to
     /// `final_beta` at `schedule.total_env_steps` (1: full correction).
@@ -148,6 +148,9 @@ pub struct TrainConfig {
     pub schedule: ScheduleConfig,
     /// How the learner's loss samples its buffer.
     pub prioritized_replay: PriorityConfig,
+    /// Start the actor from this exported actor file (`actor.safetensors` of a run, or one under
+    /// `policies/`) instead of a fresh initialisation: fine-tuning a trained policy. Unset: fresh.
+    pub init_actor: Option<String>,
 }
 
 impl Default for TrainConfig {
@@ -161,6 +164,7 @@ impl Default for TrainConfig {
             worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
             schedule: ScheduleConfig::default(),
             prioritized_replay: PriorityConfig::default(),
+            init_actor: None,
         }
     }
 }
@@ -224,8 +228,9 @@ impl TrainConfig {
             return bad("schedule.label_capacity", "must be at least 1 when worker.label_actions is on, got 0".into());
         }
         let p = &self.prioritized_replay;
-        if !(p.alpha.is_finite() && p.alpha >= 0.0) {
-            return bad("prioritized_replay.alpha", format!("must be 0 or more, got {}", p.alpha));
+        // Above 1 a large error's priority can overflow f32 and poison the whole tree.
+        if !(0.0..=1.0).contains(&p.alpha) {
+            return bad("prioritized_replay.alpha", format!("must lie in [0, 1], got {}", p.alpha));
         }
         for (f, v) in [("prioritized_replay.beta", p.beta), ("prioritized_replay.final_beta", p.final_beta)] {
             if !(0.0..=1.0).contains(&v) {

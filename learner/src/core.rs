@@ -22,6 +22,21 @@ fn queues_of<'a>(all: &'a mut BTreeMap<u64, NStep>, cfg: &TrainConfig, source: u
     all.entry(source).or_insert_with(|| NStep::new(cfg.ddpg.n_step, cfg.ddpg.gamma, instances))
 }
 
+/// The weights of `cfg.init_actor`, checked against the actor `cfg` trains: the same network
+/// shape and the same observation preset.
+fn initial_actor(path: &str, cfg: &TrainConfig) -> Result<crl_shared::network::MlpWeights> {
+    let bytes = std::fs::read(path).with_context(|| format!("init_actor: cannot read {path}"))?;
+    let actor = crl_shared::export::ExportedActor::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("init_actor {path}: {e}"))?;
+    if actor.env.observation != cfg.env.observation {
+        anyhow::bail!(
+            "init_actor {path} acts on the {:?} observation, the run uses {:?} (set env.observation to match)",
+            actor.env.observation,
+            cfg.env.observation
+        );
+    }
+    Ok(actor.weights)
+}
+
 /// Replay, labels, n-step queues and the agent.
 pub struct LearnerCore {
     pub(crate) cfg: TrainConfig,
@@ -49,10 +64,17 @@ impl LearnerCore {
     /// A fresh core for observations of `obs_dim` entries.
     pub fn new(cfg: &TrainConfig, obs_dim: usize) -> Result<Self> {
         let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
+        if let Some(path) = &cfg.init_actor {
+            agent.load_actor(&initial_actor(path, cfg)?)?;
+        }
         // Prioritised replay applies to the buffer the learner's own loss samples.
         let p = &cfg.prioritized_replay;
         let prioritize = |buffer: ReplayBuffer, learner: LearnerKind| match p.enabled && cfg.learner == learner {
-            true => buffer.with_priorities(p.alpha, p.epsilon),
+            true => {
+                let mut b = buffer.with_priorities(p.alpha, p.epsilon);
+                b.set_beta(p.beta_at(0.0));
+                b
+            }
             false => buffer,
         };
         let replay = prioritize(ReplayBuffer::new(cfg.schedule.replay_capacity, obs_dim, SECTIONS), LearnerKind::Ddpg);
@@ -126,7 +148,14 @@ impl LearnerCore {
     /// Runs the behaviour-cloning phase if it is configured and has not run. Returns true when it
     /// ran now (the caller publishes the cloned actor).
     pub fn clone_once(&mut self) -> Result<bool> {
-        if self.cloned || self.cfg.schedule.bc_updates == 0 {
+        if self.cloned {
+            return Ok(false);
+        }
+        if self.cfg.schedule.bc_updates == 0 {
+            // No cloning phase; an actor that starts trained (`init_actor`) still waits for a
+            // critic that has evaluated it.
+            self.cloned = true;
+            self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
             return Ok(false);
         }
         self.cloned = true;
@@ -185,5 +214,85 @@ impl LearnerCore {
         let stats = self.agent.step_with_demos(&self.batch, demos)?;
         self.replay.update_priorities(&self.batch, self.agent.td_errors());
         Ok(stats)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crl_shared::export::ExportedActor;
+
+    /// A core that starts from an exported actor holds exactly its weights (online and target),
+    /// and its actor waits `critic_warmup_updates` updates for the critic; a file for another
+    /// observation is refused with both presets named.
+    #[test]
+    fn an_initial_actor_is_loaded_and_waits_for_the_critic() {
+        let mut cfg = TrainConfig::default();
+        cfg.env.observation = crl_shared::config::ObservationPreset::Rich;
+        cfg.schedule.critic_warmup_updates = 7;
+        let dim = crl_shared::observation::ObservationLayout::new(&cfg.env, 1).dim();
+        let source = Ddpg::new(cfg.ddpg.clone(), dim, SECTIONS, 99).unwrap();
+        let weights = source.actor().to_weights().unwrap();
+        let file = std::env::temp_dir().join(format!("crl-init-actor-{}.safetensors", std::process::id()));
+        let exported = ExportedActor { weights: weights.clone(), env: cfg.env.clone(), scenario: "easy".into(), version: 1 };
+        std::fs::write(&file, exported.to_bytes().unwrap()).unwrap();
+        cfg.init_actor = Some(file.to_string_lossy().into_owned());
+
+        let mut core = LearnerCore::new(&cfg, dim).unwrap();
+        assert_eq!(core.agent.actor().to_weights().unwrap(), weights);
+        assert_eq!(core.agent.targets().0.to_weights().unwrap(), weights);
+        assert!(!core.clone_once().unwrap(), "no cloning phase to publish");
+        assert_eq!(core.agent.actor_frozen_until, 7);
+        assert!(!core.clone_once().unwrap());
+        assert_eq!(core.agent.actor_frozen_until, 7, "the warm-up starts once");
+
+        let mut other = cfg.clone();
+        other.env.observation = crl_shared::config::ObservationPreset::Kinematic;
+        let err = LearnerCore::new(&other, dim).err().expect("a mismatched observation is refused").to_string();
+        assert!(err.contains("Rich") && err.contains("Kinematic"), "{err}");
+        std::fs::remove_file(&file).unwrap();
+    }
+
+    /// With prioritised replay on, an update re-prices exactly the rows it sampled: DAgger's
+    /// label buffer by label error, DDPG's replay by TD error; the other buffer stays uniform.
+    #[test]
+    fn updates_set_the_priorities_of_the_rows_they_sampled() {
+        for learner in [LearnerKind::Dagger, LearnerKind::Ddpg] {
+            let mut cfg = TrainConfig { learner, ..TrainConfig::default() };
+            cfg.worker.label_actions = true;
+            cfg.prioritized_replay.enabled = true;
+            cfg.ddpg.batch_size = 4;
+            cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+            cfg.ddpg.critic_architecture = crl_shared::network::Architecture::A1;
+            let (d, n) = (5, 3);
+            let mut core = LearnerCore::new(&cfg, d).unwrap();
+            let block = TransitionBlock {
+                obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
+                actions: vec![0.1; n * SECTIONS],
+                rewards: vec![-1.0; n],
+                next_obs: (0..n * d).map(|i| (i as f32 * 0.7).cos()).collect(),
+                terminal: vec![false; n],
+                truncated: vec![false; n],
+                labels: vec![0.5; n * SECTIONS],
+                episode_ids: vec![0; n],
+                ..TransitionBlock::default()
+            };
+            core.ingest(0, &block, false);
+            let (main, other) = match learner {
+                LearnerKind::Dagger => (core.demos.as_ref().unwrap(), &core.replay),
+                LearnerKind::Ddpg => (&core.replay, core.demos.as_ref().unwrap()),
+            };
+            assert_eq!(main.priority(0), Some(1.0), "{learner:?}: new rows start at the largest priority");
+            assert_eq!(other.priority(0), None, "{learner:?}: the other buffer is uniform");
+            core.update(0).unwrap();
+            let main = if learner == LearnerKind::Dagger { core.demos.as_ref().unwrap() } else { &core.replay };
+            let errors = if learner == LearnerKind::Dagger { core.agent.label_errors().to_vec() } else { core.agent.td_errors().to_vec() };
+            let sampled: std::collections::BTreeSet<usize> = core.demo_batch.slots.iter().chain(&core.batch.slots).copied().collect();
+            assert!(!sampled.is_empty() && errors.len() == 4, "{learner:?}");
+            for slot in sampled {
+                let p = main.priority(slot).unwrap();
+                assert!(p != 1.0 && p > 0.0, "{learner:?}: slot {slot} re-priced to {p}");
+            }
+        }
     }
 }

@@ -213,7 +213,9 @@ impl Ddpg {
         self.with_fused_buffers(|agent, scratch, mm| agent.behaviour_clone_fused(b, scratch, mm))
     }
 
-    /// Per-row `Q(s, a) - y` of the last fused critic step: what prioritised replay ranks by.
+    /// Per-row `Q(s, a) - y` of the last critic step on a prioritised (weighted) batch: what
+    /// prioritised replay ranks by (the fused kernel fills it on every step, the candle one on
+    /// weighted batches).
     pub fn td_errors(&self) -> &[f32] {
         &self.scratch.td_errors
     }
@@ -246,6 +248,17 @@ impl Ddpg {
     /// The next `updates` updates train only the critic (the fused kernel's warm-up).
     pub fn freeze_actor_for(&mut self, updates: u64) {
         self.actor_frozen_until = self.updates + updates;
+    }
+
+    /// Starts the actor (and its target) from `w`, which must have the actor's shape.
+    pub fn load_actor(&self, w: &crl_shared::network::MlpWeights) -> anyhow::Result<()> {
+        if &w.spec != self.actor.spec() {
+            anyhow::bail!("the initial actor is {:?}, the configured one {:?}", w.spec, self.actor.spec());
+        }
+        let net = Mlp::from_weights(w).map_err(anyhow::Error::msg)?;
+        self.actor.copy_from(&net)?;
+        self.actor_target.copy_from(&net)?;
+        Ok(())
     }
 
     /// Copies the online networks into the targets (after behaviour cloning).

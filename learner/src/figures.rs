@@ -267,20 +267,8 @@ pub fn time_to_success(path: &Path, panels: &[(String, Vec<SuccessCurve>)]) -> R
 
 /// Reads the `return` column of a run's `episodes.csv`.
 pub fn read_episode_returns(run: &Path) -> Result<Vec<f64>> {
-    let path = run.join("episodes.csv");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines();
-    let header = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?;
-    let col = header.split(',').position(|c| c == "return").ok_or_else(|| anyhow!("{} has no `return` column", path.display()))?;
-    lines
-        .enumerate()
-        .map(|(i, l)| {
-            l.split(',')
-                .nth(col)
-                .and_then(|v| v.parse::<f64>().ok())
-                .ok_or_else(|| anyhow!("{} line {}: no number in column `return`", path.display(), i + 2))
-        })
-        .collect()
+    let mut cols = crate::run_dir::read_columns(&run.join("episodes.csv"), &["return"])?;
+    Ok(cols.pop().unwrap_or_default())
 }
 
 /// Draws Figures 4-7 for a run directory: its training returns and 10 traced evaluation

@@ -135,7 +135,9 @@ impl Priorities {
         let segment = total / n as f64;
         for j in 0..n {
             let mass = ((j as f64 + rng.random::<f64>()) * segment).min(total * (1.0 - 1e-12));
-            slots.push(self.tree.find(mass).min(len - 1));
+            let slot = self.tree.find(mass);
+            debug_assert!(slot < len, "only filled slots have priority");
+            slots.push(slot.min(len - 1));
         }
         let raw: Vec<f64> = slots.iter().map(|&i| (len as f64 * self.tree.get(i) as f64 / total).powf(-beta)).collect();
         let largest = raw.iter().cloned().fold(f64::MIN_POSITIVE, f64::max);
@@ -152,8 +154,9 @@ impl Priorities {
         if leaves.len() > self.tree.capacity {
             return Err(format!("{} priorities for {} slots", leaves.len(), self.tree.capacity));
         }
-        if let Some(bad) = leaves.iter().chain([&max]).find(|p| !(p.is_finite() && **p >= 0.0)) {
-            return Err(format!("priority {bad} is not a finite non-negative number"));
+        // Live priorities are at least epsilon^alpha > 0; a zero one never comes from training.
+        if let Some(bad) = leaves.iter().chain([&max]).find(|p| !(p.is_finite() && **p > 0.0)) {
+            return Err(format!("priority {bad} is not a finite positive number"));
         }
         self.tree = SumTree::new(self.tree.capacity);
         for (i, &p) in leaves.iter().enumerate() {

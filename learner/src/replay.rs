@@ -99,6 +99,11 @@ impl ReplayBuffer {
         self.beta = beta;
     }
 
+    /// The priority of `slot` (`None` when sampled uniformly).
+    pub fn priority(&self, slot: usize) -> Option<f32> {
+        self.priorities.as_ref().map(|p| p.get(slot))
+    }
+
     /// Sampled in proportion to priorities.
     pub fn is_prioritized(&self) -> bool {
         self.priorities.is_some()

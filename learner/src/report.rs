@@ -16,7 +16,7 @@ use crl_shared::oracle::{GridOracle, OracleConfig};
 use crl_shared::{EnvConfig, Scenario, Status};
 use serde::{Deserialize, Serialize};
 
-use crate::config::TrainConfig;
+use crate::config::{LearnerKind, TrainConfig};
 
 /// Our best configuration, as committed (`configs/dagger-follow.toml`).
 pub const BEST_CONFIG: &str = include_str!("../../configs/dagger-follow.toml");
@@ -27,8 +27,8 @@ pub const SCENARIOS: [&str; 3] = ["easy", "medium", "hard"];
 /// The scenario the ablations (Tables 2 and 3, the open choices) run on.
 pub const ABLATION_SCENARIO: &str = "easy";
 
-/// The paper's Table 5: success %, effectiveness score, training hours (RTX 4090), convergence
-/// episode.
+/// The paper's Table 5 (section 4.2 of the paper in `shared/paper/`): success %, effectiveness
+/// score, training hours (RTX 4090), convergence episode.
 pub const PAPER_TABLE5: [(&str, f64, f64, f64, u32); 3] =
     [("easy", 94.0, 215.2, 2.9, 900), ("medium", 89.0, 283.7, 3.5, 1000), ("hard", 79.0, 351.9, 4.1, 1500)];
 
@@ -38,13 +38,14 @@ pub struct Variant {
     /// Short name: part of run directory names and the report's row keys.
     pub name: &'static str,
     /// What it is, for the tables.
-    pub what: &'static str,
+    pub what: String,
     /// The configuration.
     pub cfg: TrainConfig,
 }
 
-/// Every variant: the paper's DDPG, our best, and the ablations (on [`ABLATION_SCENARIO`]).
-pub fn variants(best: &TrainConfig) -> Vec<Variant> {
+/// Every variant: the paper's DDPG, our best (`best_source` says where its configuration came
+/// from), and the ablations (on [`ABLATION_SCENARIO`]).
+pub fn variants(best: &TrainConfig, best_source: &str) -> Vec<Variant> {
     let paper = TrainConfig::default();
     let with = |base: &TrainConfig, edit: &dyn Fn(&mut TrainConfig)| {
         let mut c = base.clone();
@@ -64,29 +65,33 @@ pub fn variants(best: &TrainConfig) -> Vec<Variant> {
         })
     };
     vec![
-        Variant { name: "paper", what: "DDPG as the paper configures it (Table 4)", cfg: paper.clone() },
-        Variant { name: "best", what: "our best: DAgger from the grid oracle (configs/dagger-follow.toml)", cfg: best.clone() },
-        Variant { name: "arch-a1", what: "A1: [256, 128] ReLU", cfg: arch(Architecture::A1) },
-        Variant { name: "arch-a3", what: "A3: [512, 512] leaky ReLU", cfg: arch(Architecture::A3) },
-        Variant { name: "arch-a4", what: "A4: [128, 128, 128] tanh", cfg: arch(Architecture::A4) },
-        Variant { name: "lr-0.005", what: "learning rate 0.005", cfg: lr(0.005) },
-        Variant { name: "lr-0.0001", what: "learning rate 0.0001", cfg: lr(0.0001) },
+        Variant { name: "paper", what: "DDPG as the paper configures it (Table 4)".into(), cfg: paper.clone() },
+        Variant { name: "best", what: format!("our best ({})", best_source), cfg: best.clone() },
+        Variant { name: "arch-a1", what: "A1: [256, 128] ReLU".into(), cfg: arch(Architecture::A1) },
+        Variant { name: "arch-a3", what: "A3: [512, 512] leaky ReLU".into(), cfg: arch(Architecture::A3) },
+        Variant { name: "arch-a4", what: "A4: [128, 128, 128] tanh".into(), cfg: arch(Architecture::A4) },
+        Variant { name: "lr-0.005", what: "learning rate 0.005".into(), cfg: lr(0.005) },
+        Variant { name: "lr-0.0001", what: "learning rate 0.0001".into(), cfg: lr(0.0001) },
         Variant {
             name: "dsafe-0.025",
-            what: "d_safe 0.025 (= d_col, no warning band)",
+            what: "d_safe 0.025 (= d_col, no warning band)".into(),
             cfg: with(&paper, &|c| c.env.reward.d_safe = Some(0.025)),
         },
-        Variant { name: "dsafe-0.1", what: "d_safe 0.1", cfg: with(&paper, &|c| c.env.reward.d_safe = Some(0.1)) },
-        Variant { name: "penalty-0", what: "collision penalty 0", cfg: with(&paper, &|c| c.env.reward.collision_penalty = 0.0) },
-        Variant { name: "penalty-1000", what: "collision penalty 1000", cfg: with(&paper, &|c| c.env.reward.collision_penalty = 1000.0) },
+        Variant { name: "dsafe-0.1", what: "d_safe 0.1".into(), cfg: with(&paper, &|c| c.env.reward.d_safe = Some(0.1)) },
+        Variant { name: "penalty-0", what: "collision penalty 0".into(), cfg: with(&paper, &|c| c.env.reward.collision_penalty = 0.0) },
+        Variant {
+            name: "penalty-1000",
+            what: "collision penalty 1000".into(),
+            cfg: with(&paper, &|c| c.env.reward.collision_penalty = 1000.0),
+        },
         Variant {
             name: "obs-paper",
-            what: "our best with the `paper` observation",
+            what: "our best with the `paper` observation".into(),
             cfg: with(best, &|c| c.env.observation = ObservationPreset::Paper),
         },
         Variant {
             name: "obs-rich",
-            what: "our best with the `rich` observation",
+            what: "our best with the `rich` observation".into(),
             cfg: with(best, &|c| c.env.observation = ObservationPreset::Rich),
         },
     ]
@@ -178,6 +183,10 @@ pub struct RunOutcome {
     pub convergence: Option<usize>,
     /// Its periodic evaluations.
     pub curve: Vec<CurvePoint>,
+    /// The env-step budget it was trained with (`schedule.total_env_steps`).
+    pub budget_steps: u64,
+    /// Its wall-time cap in seconds (0: none).
+    pub budget_s: f64,
 }
 
 #[derive(Deserialize)]
@@ -185,38 +194,41 @@ struct FinalEval {
     progress: crate::trainer::Progress,
 }
 
-/// Reads one column of numbers from a CSV file with a header.
-fn csv_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<f64>>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?.split(',').collect();
-    let cols: Vec<usize> = names
-        .iter()
-        .map(|n| header.iter().position(|h| h == n).ok_or_else(|| anyhow!("{} has no `{n}` column", path.display())))
-        .collect::<Result<_>>()?;
-    let mut out = vec![Vec::new(); names.len()];
-    for (i, line) in lines.enumerate() {
-        let cells: Vec<&str> = line.split(',').collect();
-        for (k, &c) in cols.iter().enumerate() {
-            let v = cells.get(c).and_then(|v| v.parse::<f64>().ok());
-            out[k].push(v.ok_or_else(|| anyhow!("{} line {}: no number in column `{}`", path.display(), i + 2, names[k]))?);
-        }
-    }
-    Ok(out)
+/// `cfg` with the schedule (budgets, evaluation cadence) of `like`: two configurations that
+/// differ only in how long and how often they evaluate train the same way.
+fn without_schedule(cfg: &TrainConfig, like: &TrainConfig) -> TrainConfig {
+    TrainConfig { schedule: like.schedule.clone(), seed: like.seed, scenario: like.scenario.clone(), ..cfg.clone() }
 }
 
-/// Reads a finished run and evaluates its actor on `seeds` of `scenario` by the protocol.
-pub fn read_run(job: &Job, dir: &Path, scenario: &Scenario, seeds: std::ops::Range<u64>) -> Result<RunOutcome> {
+/// Reads a finished run of `variant` and evaluates its actor on `seeds` of `scenario` by the
+/// protocol. A run trained with another configuration than the variant's (beyond its schedule),
+/// or whose actor is for another scenario, is refused with the directory named.
+pub fn read_run(job: &Job, variant: &Variant, dir: &Path, scenario: &Scenario, seeds: std::ops::Range<u64>) -> Result<RunOutcome> {
+    let cfg_path = dir.join("config.toml");
+    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("cannot read {}", cfg_path.display()))?;
+    let trained = TrainConfig::from_toml_str(&text).map_err(|e| anyhow!("{}: {e}", cfg_path.display()))?;
+    if without_schedule(&trained, &variant.cfg) != variant.cfg {
+        bail!(
+            "{} was trained with a different configuration than the report's `{}` ({}); move it out of the runs directory",
+            dir.display(),
+            variant.name,
+            variant.what
+        );
+    }
     let final_eval: FinalEval = serde_json::from_str(
         &std::fs::read_to_string(dir.join("final_eval.json")).with_context(|| format!("cannot read {}/final_eval.json", dir.display()))?,
     )
     .with_context(|| format!("{}/final_eval.json is not a training report", dir.display()))?;
     let bytes = std::fs::read(dir.join("actor.safetensors")).with_context(|| format!("cannot read {}/actor.safetensors", dir.display()))?;
     let actor = ExportedActor::from_bytes(&bytes).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
+    if actor.scenario != job.scenario {
+        bail!("{}/actor.safetensors was trained on `{}`, not `{}`", dir.display(), actor.scenario, job.scenario);
+    }
+    actor.check_fits(scenario).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
     let net = Mlp::from_weights(&actor.weights).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
     let (summary, records) = evaluate(&actor.env, scenario, &mut ActorPolicy::new(net), seeds)?;
     let returns = crate::figures::read_episode_returns(dir)?;
-    let evals = csv_columns(&dir.join("evals.csv"), &["env_steps", "wall_s", "success"])?;
+    let evals = crate::run_dir::read_columns(&dir.join("evals.csv"), &["env_steps", "wall_s", "success"])?;
     let curve =
         (0..evals[0].len()).map(|i| CurvePoint { env_steps: evals[0][i] as u64, wall_s: evals[1][i], success: evals[2][i] }).collect();
     Ok(RunOutcome {
@@ -229,6 +241,8 @@ pub fn read_run(job: &Job, dir: &Path, scenario: &Scenario, seeds: std::ops::Ran
         train_episodes: returns.len(),
         convergence: convergence_episode(&returns),
         curve,
+        budget_steps: trained.schedule.total_env_steps,
+        budget_s: trained.schedule.time_budget_s,
     })
 }
 
@@ -288,9 +302,15 @@ pub fn oracle_verdicts(
 }
 
 impl OracleVerdicts {
-    /// Episodes with a path.
-    pub fn solvable(&self) -> Rate {
-        Rate::wilson(self.fewest_steps.iter().filter(|s| s.is_some()).count(), self.fewest_steps.len())
+    /// Whether the episode of `seed` has a path within `max_steps` (`None`: not searched).
+    pub fn is_solvable(&self, seed: u64, max_steps: u32) -> Option<bool> {
+        let i = usize::try_from(seed.checked_sub(self.first_seed)?).ok()?;
+        self.fewest_steps.get(i).map(|s| s.is_some_and(|n| n <= max_steps))
+    }
+
+    /// Episodes with a path within `max_steps`.
+    pub fn solvable(&self, max_steps: u32) -> Rate {
+        Rate::wilson(self.fewest_steps.iter().filter(|s| s.is_some_and(|n| n <= max_steps)).count(), self.fewest_steps.len())
     }
 
     /// The effectiveness score the oracle would get: its fewest steps over the first 10
@@ -309,9 +329,13 @@ impl OracleVerdicts {
     }
 }
 
-/// Two-sided 95% Student-t quantile for `df` degrees of freedom.
+/// Two-sided 95% Student-t quantile for `df` degrees of freedom (standard tables to 30, then
+/// the normal quantile, at most 2% too small).
 fn t95(df: usize) -> f64 {
-    const T: [f64; 10] = [12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228];
+    const T: [f64; 30] = [
+        12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145, 2.131, 2.120, 2.110, 2.101,
+        2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048, 2.045, 2.042,
+    ];
     if df == 0 {
         f64::NAN
     } else {
@@ -344,8 +368,9 @@ pub struct Aggregate {
     pub convergence: Vec<Option<usize>>,
 }
 
-/// Aggregates `runs` (one variant, one scenario), judging solvability by `oracle`.
-pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>) -> Aggregate {
+/// Aggregates `runs` (one variant, one scenario), judging solvability within `max_steps` by
+/// `oracle`.
+pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>, max_steps: u32) -> Aggregate {
     let per_seed: Vec<f64> = runs.iter().map(|r| r.summary.success.rate).collect();
     let n = per_seed.len();
     let mean = per_seed.iter().sum::<f64>() / n.max(1) as f64;
@@ -357,10 +382,7 @@ pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>) -> Aggre
     let all: Vec<&EpisodeRecord> = runs.iter().flat_map(|r| &r.records).collect();
     let successes = |v: &[&EpisodeRecord]| v.iter().filter(|r| r.status == Status::Success).count();
     let solvable_records: Vec<&EpisodeRecord> = match oracle {
-        Some(o) => runs
-            .iter()
-            .flat_map(|r| r.records.iter().enumerate().filter(|(i, _)| o.fewest_steps.get(*i).is_some_and(Option::is_some)).map(|(_, e)| e))
-            .collect(),
+        Some(o) => all.iter().filter(|e| o.is_solvable(e.seed, max_steps) == Some(true)).copied().collect(),
         None => all.clone(),
     };
     let mean_of = |f: &dyn Fn(&RunOutcome) -> f64| runs.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64;
@@ -415,6 +437,8 @@ pub struct ReportInputs<'a> {
     pub figures: &'a BTreeMap<String, Vec<String>>,
     /// The time-to-success figure, relative to the Markdown file.
     pub time_to_success: Option<String>,
+    /// Episodes of each periodic evaluation of a run.
+    pub periodic_episodes: u64,
 }
 
 fn pct(v: f64) -> String {
@@ -436,14 +460,26 @@ fn convergence(a: &Aggregate) -> String {
     a.convergence.iter().map(|c| c.map_or("-".into(), |c| c.to_string())).collect::<Vec<_>>().join(", ")
 }
 
+/// The learner of `cfg`, as its config name.
+fn learner_name(cfg: &TrainConfig) -> String {
+    match cfg.learner {
+        LearnerKind::Ddpg => "DDPG".into(),
+        LearnerKind::Dagger => "DAgger".into(),
+    }
+}
+
 impl ReportInputs<'_> {
+    fn best(&self) -> Option<&Variant> {
+        self.variants.iter().find(|v| v.name == "best")
+    }
+
     fn runs_of(&self, variant: &str, scenario: &str) -> Vec<&RunOutcome> {
         self.runs.iter().filter(|r| r.job.variant == variant && r.job.scenario == scenario).collect()
     }
 
     fn agg(&self, variant: &str, scenario: &str) -> Option<Aggregate> {
         let runs = self.runs_of(variant, scenario);
-        (!runs.is_empty()).then(|| aggregate(&runs, self.oracle.get(scenario)))
+        (!runs.is_empty()).then(|| aggregate(&runs, self.oracle.get(scenario), self.max_steps))
     }
 
     /// Ablation rows: the variants named in `rows` on [`ABLATION_SCENARIO`], with the seeds the
@@ -460,12 +496,12 @@ impl ReportInputs<'_> {
         for (name, paper_says) in rows {
             let runs: Vec<&RunOutcome> =
                 self.runs_of(name, ABLATION_SCENARIO).into_iter().filter(|r| seeds.is_empty() || seeds.contains(&r.job.seed)).collect();
-            let what = self.variants.iter().find(|v| v.name == *name).map_or(*name, |v| v.what);
+            let what = self.variants.iter().find(|v| v.name == *name).map_or(*name, |v| v.what.as_str());
             if runs.is_empty() {
                 let _ = writeln!(out, "| {what} | not run | | | | | {paper_says} |");
                 continue;
             }
-            let a = aggregate(&runs, self.oracle.get(ABLATION_SCENARIO));
+            let a = aggregate(&runs, self.oracle.get(ABLATION_SCENARIO), self.max_steps);
             let _ = writeln!(
                 out,
                 "| {what} | {} | {} | {:.1} | {:.0} | {:.0} s | {paper_says} |",
@@ -486,7 +522,7 @@ impl ReportInputs<'_> {
         o.push_str("# Results: the paper reproduced, and how we compare\n\n");
         let _ = writeln!(
             o,
-            "Every number and figure below was written by `crl report`; nothing here is edited by hand.\n\n\
+            "Every measured number and figure below was written by `crl report` (the paper's own figures are quoted from its Table 5).\n\n\
              - command: `{}`\n- commit: `{}`\n- date: {}\n- machine: {}\n- budget: {}\n- evaluation: {} episodes per run, seeds {}.. \
              (disjoint from training), deterministic policy, the protocol of `environment.md` section 6\n",
             p.command, p.commit, p.date, p.machine, p.budget, self.episodes, self.eval_seed
@@ -503,7 +539,10 @@ impl ReportInputs<'_> {
         for (scenario, success, eff, hours, conv) in PAPER_TABLE5 {
             let _ = writeln!(o, "| {scenario} | paper (RTX 4090) | {success:.0}% | | | | | {eff:.1} | {hours} h | | {conv} |");
             for variant in ["paper", "best"] {
-                let what = if variant == "paper" { "DDPG, paper settings (ours)" } else { "our best (DAgger)" };
+                let what = match variant {
+                    "paper" => "DDPG, paper settings (ours)".to_string(),
+                    _ => format!("our best ({})", self.best().map_or("-".into(), |b| learner_name(&b.cfg))),
+                };
                 match self.agg(variant, scenario) {
                     Some(a) => {
                         let _ = writeln!(
@@ -540,8 +579,8 @@ impl ReportInputs<'_> {
                     o,
                     "| {scenario} | oracle ceiling (grid {} 1/m: solvable, fewest steps) | {} | | {} | | | {:.1} | none | | |",
                     v.grid_step,
-                    pct(v.solvable().rate),
-                    v.solvable(),
+                    pct(v.solvable(self.max_steps).rate),
+                    v.solvable(self.max_steps),
                     v.effectiveness(self.max_steps)
                 );
             }
@@ -555,7 +594,7 @@ impl ReportInputs<'_> {
             let _ = writeln!(
                 o,
                 "| {scenario} | {} | {} | {:.1} |",
-                v.solvable(),
+                v.solvable(self.max_steps),
                 v.median_steps().map_or("-".into(), |m| m.to_string()),
                 v.effectiveness(self.max_steps)
             );
@@ -578,21 +617,32 @@ impl ReportInputs<'_> {
             &[("paper", "0.001: stable, best balance"), ("lr-0.005", "unstable, high variance"), ("lr-0.0001", "slow convergence")],
         );
         let _ = writeln!(o, "## The choices the paper leaves open ({ABLATION_SCENARIO})\n");
-        o.push_str("Reward settings act through DDPG's reward (our best learner imitates the oracle and ignores the reward), so they are measured on the paper's DDPG; our defaults are d_safe 0.05 and collision penalty 100. The observation preset is measured on our best learner, whose default is `kinematic`.\n\n");
+        let defaults = crl_shared::EnvConfig::default();
+        let ours = format!("ours: d_safe {}, collision penalty {}", defaults.d_safe(), defaults.reward.collision_penalty);
+        let best_obs = self.best().map_or("-".into(), |b| format!("{:?}", b.cfg.env.observation).to_lowercase());
+        let _ = writeln!(
+            o,
+            "Reward settings act through DDPG's reward, so they are measured on the paper's DDPG (a learner that imitates the oracle ignores the reward); {ours}. The observation preset is measured on our best configuration, whose preset is `{best_obs}`.\n"
+        );
         self.ablation_table(
             &mut o,
             &[
                 ("dsafe-0.025", "d_safe not given"),
-                ("paper", "ours: d_safe 0.05, collision penalty 100"),
+                ("paper", ours.as_str()),
                 ("dsafe-0.1", ""),
                 ("penalty-0", "no collision penalty stated"),
                 ("penalty-1000", ""),
             ],
         );
-        self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", "ours: `kinematic`")]);
+        let ours_obs = format!("ours: `{best_obs}`");
+        self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", ours_obs.as_str())]);
 
         o.push_str("## Time to success\n\n");
-        o.push_str("Periodic evaluation success (50 episodes or fewer) against training wall time, every run of Table 5.\n\n");
+        let _ = writeln!(
+            o,
+            "Periodic evaluation success ({} episodes each) against training wall time, every run of Table 5.\n",
+            self.periodic_episodes
+        );
         if let Some(f) = &self.time_to_success {
             let _ = writeln!(o, "![time to success]({f})\n");
         }
@@ -604,6 +654,9 @@ impl ReportInputs<'_> {
             }
         }
         o.push_str(DEVIATIONS);
+        if self.best().is_some_and(|b| b.cfg.learner == LearnerKind::Dagger) {
+            o.push_str("- Our best configuration is not DDPG: it is DAgger from a grid-search oracle that sees the obstacles at training time only; the trained actor acts on its observation alone and is evaluated exactly like the DDPG actors.\n");
+        }
         o
     }
 }
@@ -614,9 +667,8 @@ const DEVIATIONS: &str = "## Deviations from the paper\n\n\
 - Eq. (10): the observation has 4 + N entries (tip, goal, one distance per obstacle); the paper's count of 6 + N does not match its own list. The `rich` and `kinematic` presets add scaled and derived features, measured above.\n\
 - Eq. (14)/(15): signs read as the authors' code does (a penalty is negative), since as printed the reward would favour moving away from the goal.\n\
 - Constants the paper does not give (section lengths, curvature range, dt, kdot_max, goal tolerance, obstacle radius and margin, scenario placement) are fixed in `environment.md`; the tolerance (5 mm) is the authors' code's.\n\
-- The collision penalty and d_safe are not stated; ours are 100 and 0.05 m, with the alternatives measured above.\n\
-- The tip position comes from forward kinematics, not from integrating the Jacobian, so it never drifts.\n\
-- Our best learner is not DDPG: it is DAgger from a grid-search oracle that sees the obstacles at training time only; the trained actor acts on its observation alone and is evaluated exactly like the DDPG actors.\n";
+- The collision penalty and d_safe are not stated; ours are in the ablation table above, with the alternatives measured.\n\
+- The tip position comes from forward kinematics, not from integrating the Jacobian, so it never drifts.\n";
 
 /// The Table 5 run of `variant` with the lowest seed on `scenario`, if any.
 pub fn first_run<'a>(runs: &'a [RunOutcome], variant: &str, scenario: &str) -> Option<&'a RunOutcome> {
@@ -638,8 +690,9 @@ mod tests {
     fn outcome(variant: &'static str, seed: u64, statuses: &[Status]) -> RunOutcome {
         let records: Vec<EpisodeRecord> = statuses
             .iter()
-            .map(|&status| EpisodeRecord {
-                seed: 0,
+            .enumerate()
+            .map(|(i, &status)| EpisodeRecord {
+                seed: i as u64,
                 status,
                 steps: 200,
                 episode_return: 0.0,
@@ -659,20 +712,21 @@ mod tests {
             train_episodes: 5,
             convergence: Some(3),
             curve: Vec::new(),
+            budget_steps: 1000,
+            budget_s: 0.0,
         }
     }
 
     #[test]
     fn the_plan_has_table5_on_every_scenario_and_ablations_on_one() {
         let best = TrainConfig::from_toml_str(BEST_CONFIG).unwrap();
-        let v = variants(&best);
+        let v = variants(&best, "configs/dagger-follow.toml");
         let j = jobs(&v, 3, 1);
         assert_eq!(j.iter().filter(|j| j.variant == "paper").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "best").count(), 9);
         assert_eq!(j.len(), 18 + (v.len() - 2));
         assert!(j.iter().filter(|j| !matches!(j.variant, "paper" | "best")).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
-        let mut names: Vec<&str> = v.iter().map(|v| v.name).collect();
-        names.dedup();
+        let names: std::collections::BTreeSet<&str> = v.iter().map(|v| v.name).collect();
         assert_eq!(names.len(), v.len(), "variant names are unique");
         for v in &v {
             v.cfg.validate().unwrap_or_else(|e| panic!("{}: {e}", v.name));
@@ -692,7 +746,7 @@ mod tests {
             first_seed: 0,
             fewest_steps: vec![Some(100), Some(120), Some(150), None],
         };
-        let g = aggregate(&[&a, &b], Some(&oracle));
+        let g = aggregate(&[&a, &b], Some(&oracle), 500);
         assert_eq!(g.per_seed, vec![0.5, 0.75]);
         assert!((g.mean - 0.625).abs() < 1e-12);
         // sd = 0.1768, half-width 12.706 * 0.1768 / sqrt 2 = 1.588: clipped to [0, 1].
@@ -700,7 +754,16 @@ mod tests {
         assert_eq!((g.pooled.count, g.pooled.total), (5, 8));
         assert_eq!((g.solvable.count, g.solvable.total), (5, 6));
         assert!((g.collision - 0.125).abs() < 1e-12);
-        assert_eq!(oracle.solvable().count, 3);
+        assert_eq!(oracle.solvable(500).count, 3);
+        assert_eq!(oracle.solvable(120).count, 2, "a path longer than the step cap cannot succeed");
+        // Three seeds: 0.5, 0.75, 0.5 -> mean 7/12, sd 0.1443, half-width 4.303 * 0.1443 / sqrt 3
+        // = 0.359: [0.225, 0.942], inside [0, 1].
+        let c = outcome("paper", 2, &[Success, Success, Collision, Collision]);
+        let g = aggregate(&[&a, &b, &c], None, 500);
+        let (lo, hi) = g.across_seeds.unwrap();
+        let m = 7.0 / 12.0;
+        let half = 4.303 * (((0.5f64 - m).powi(2) * 2.0 + (0.75f64 - m).powi(2)) / 2.0).sqrt() / 3f64.sqrt();
+        assert!(lo > 0.0 && hi < 1.0 && (lo - (m - half)).abs() < 1e-9 && (hi - (m + half)).abs() < 1e-9, "{lo} {hi}");
         assert_eq!(oracle.median_steps(), Some(120));
         assert!((oracle.effectiveness(500) - (100.0 + 120.0 + 150.0 + 500.0) / 4.0).abs() < 1e-12);
     }

@@ -5,7 +5,7 @@ use std::fs::{self, File};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{anyhow, Context, Result};
 use crl_rollout_worker::EpisodeSummary;
 use crl_shared::evaluation::Summary;
 
@@ -151,6 +151,26 @@ impl TrainObserver for RunDir {
         );
         let _ = self.flush();
     }
+}
+
+/// The columns `names` of a CSV file with a header (one the run directory wrote), as numbers.
+pub fn read_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<f64>>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().ok_or_else(|| anyhow!("{} is empty", path.display()))?.split(',').collect();
+    let cols: Vec<usize> = names
+        .iter()
+        .map(|n| header.iter().position(|h| h == n).ok_or_else(|| anyhow!("{} has no `{n}` column", path.display())))
+        .collect::<Result<_>>()?;
+    let mut out = vec![Vec::new(); names.len()];
+    for (i, line) in lines.enumerate() {
+        let cells: Vec<&str> = line.split(',').collect();
+        for (k, &c) in cols.iter().enumerate() {
+            let v = cells.get(c).and_then(|v| v.parse::<f64>().ok());
+            out[k].push(v.ok_or_else(|| anyhow!("{} line {}: no number in column `{}`", path.display(), i + 2, names[k]))?);
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -295,20 +295,20 @@ pub const CONVERGENCE_WINDOW: usize = 100;
 
 /// The convergence episode (`environment.md` section 6): the first training episode (counted
 /// from 1) from which on the 100-episode moving average of the training return stays within 5%
-/// of its whole range of its final value. `None` without episodes.
+/// of its whole range of its final value. The average is taken over full windows only (from
+/// episode 100 on), so a few noisy early episodes do not widen the range. `None` with fewer than
+/// 100 episodes or a non-finite return.
 pub fn convergence_episode(returns: &[f64]) -> Option<usize> {
-    let avg: Vec<f64> = (0..returns.len())
-        .map(|i| {
-            let lo = (i + 1).saturating_sub(CONVERGENCE_WINDOW);
-            returns[lo..=i].iter().sum::<f64>() / (i + 1 - lo) as f64
-        })
-        .collect();
+    if returns.len() < CONVERGENCE_WINDOW || returns.iter().any(|r| !r.is_finite()) {
+        return None;
+    }
+    let avg: Vec<f64> = returns.windows(CONVERGENCE_WINDOW).map(|w| w.iter().sum::<f64>() / CONVERGENCE_WINDOW as f64).collect();
     let last = *avg.last()?;
     let (lo, hi) = avg.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
     let band = 0.05 * (hi - lo);
-    // Walk back from the end while the average stays in the band.
+    // Walk back from the end while the average stays in the band; avg[k] ends at episode k + 100.
     let settled = avg.iter().rev().take_while(|v| (*v - last).abs() <= band).count();
-    Some(avg.len() - settled + 1)
+    Some(avg.len() - settled + CONVERGENCE_WINDOW)
 }
 
 #[cfg(test)]
@@ -318,18 +318,20 @@ mod tests {
     #[test]
     fn convergence_is_where_the_moving_average_settles_for_good() {
         assert_eq!(convergence_episode(&[]), None);
-        assert_eq!(convergence_episode(&[3.0; 50]), Some(1), "a flat curve has converged from the start");
+        assert_eq!(convergence_episode(&[3.0; 99]), None, "no full window yet");
+        assert_eq!(convergence_episode(&[3.0; 150]), Some(100), "a flat curve has converged at the first full window");
         // -100 for 300 episodes, then 0: the average climbs over episodes 301-400 and is within
-        // 5% of the range (5) of its final 0 from the episode where it passes -5.
+        // 5% of the range (5) of its final 0 once it holds 95 zeros, at episode 395.
         let mut r = vec![-100.0; 300];
         r.extend(vec![0.0; 300]);
-        // After k zeros the 100-average is -(100 - k): within 5 once k >= 95, i.e. episode 395.
         assert_eq!(convergence_episode(&r), Some(395));
         // One bad late episode (551) sits in every window to the end: the final average is -10,
         // 10 away from the 0 before it, so convergence moves to episode 551.
         let mut late = r.clone();
         late[550] = -1000.0;
         assert_eq!(convergence_episode(&late), Some(551));
+        late[10] = f64::NAN;
+        assert_eq!(convergence_episode(&late), None);
     }
 
     #[test]

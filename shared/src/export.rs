@@ -111,6 +111,16 @@ impl ExportedActor {
         Ok(actor)
     }
 
+    /// Whether this actor can act in `scenario`: its input is laid out for the scenario's
+    /// obstacle count. The error says both counts.
+    pub fn check_fits(&self, scenario: &crate::Scenario) -> Result<(), String> {
+        let needed = self.obstacles()?;
+        if scenario.obstacle_count() != needed {
+            return Err(format!("policy expects {needed} obstacles but scenario `{}` has {}", scenario.name, scenario.obstacle_count()));
+        }
+        Ok(())
+    }
+
     /// Obstacle count implied by the network input size and the observation preset.
     pub fn obstacles(&self) -> Result<usize, String> {
         let in_dim = self.weights.spec.in_dim;

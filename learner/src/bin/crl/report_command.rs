@@ -40,9 +40,10 @@ pub struct ReportArgs {
     /// First evaluation seed (disjoint from training seeds).
     #[arg(long, default_value_t = 1_000_000)]
     eval_seed: u64,
-    /// Bound on the whole report's wall time in minutes: every training run gets an equal share
-    /// (as its env-step and wall-time budget). Without it each configuration trains for its own
-    /// `schedule.total_env_steps`.
+    /// Bound on the training's wall time in minutes: every run still to train gets an equal
+    /// share (as its env-step and wall-time budget; at least what one episode per environment
+    /// needs). Evaluation and the oracle come on top (the plan says how long). Without it each
+    /// configuration trains for its own `schedule.total_env_steps`.
     #[arg(long, conflicts_with = "from_runs")]
     budget_minutes: Option<f64>,
     /// Training runs at a time.
@@ -64,6 +65,9 @@ pub struct ReportArgs {
     #[arg(long, value_name = "FILE")]
     best_config: Option<PathBuf>,
 }
+
+/// Episodes of each periodic evaluation during a report's run (the final one has `--episodes`).
+const PERIODIC_EPISODES: u64 = 50;
 
 /// Per-run budget: env steps and a wall-time cap (`None`: the configuration's own).
 #[derive(Debug, Clone, Copy)]
@@ -107,7 +111,7 @@ fn job_config(v: &Variant, episodes: u64, eval_seed: u64, budget: RunBudget) -> 
     }
     // Ten periodic evaluations make the time-to-success curve.
     c.schedule.eval_every_env_steps = (steps / 10).max(1);
-    c.schedule.eval_episodes = episodes.min(50);
+    c.schedule.eval_episodes = episodes.min(PERIODIC_EPISODES);
     c.schedule.final_eval_episodes = episodes;
     c.schedule.eval_seed = eval_seed;
     c
@@ -129,6 +133,19 @@ fn spawn(exe: &Path, cfg_path: &Path, job: &Job, runs: &Path, log: &Path) -> Res
         .with_context(|| format!("cannot start {} train", exe.display()))
 }
 
+/// Training processes in flight; whatever is still running when this is dropped (an error, a
+/// failed run) is killed and reaped, so no training outlives the report.
+struct Running<'a>(Vec<(Child, &'a Job, Instant, PathBuf)>);
+
+impl Drop for Running<'_> {
+    fn drop(&mut self) {
+        for (child, ..) in &mut self.0 {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
 /// Trains the jobs that have no finished run in `runs`, `jobs` at a time.
 fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: RunBudget) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the crl executable")?;
@@ -136,25 +153,41 @@ fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: Run
     for d in [&configs, &logs] {
         std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
     }
+    // Every configuration file is complete before the first process reads one.
+    let mut cfg_paths = BTreeMap::new();
+    for job in todo {
+        if cfg_paths.contains_key(job.variant) {
+            continue;
+        }
+        let v = report::variant(variants, job.variant)?;
+        let path = configs.join(format!("{}.toml", v.name));
+        std::fs::write(&path, toml::to_string_pretty(&job_config(v, a.episodes, a.eval_seed, budget))?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+        cfg_paths.insert(job.variant, path);
+    }
     let start = Instant::now();
     let mut queue: std::collections::VecDeque<&Job> = todo.iter().collect();
-    let mut running: Vec<(Child, &Job, Instant, PathBuf)> = Vec::new();
+    let mut running = Running(Vec::new());
     let mut done = 0;
-    while !queue.is_empty() || !running.is_empty() {
-        while running.len() < a.jobs as usize {
+    while !queue.is_empty() || !running.0.is_empty() {
+        while running.0.len() < a.jobs as usize {
             let Some(job) = queue.pop_front() else { break };
-            let v = report::variant(variants, job.variant)?;
-            let cfg_path = configs.join(format!("{}.toml", v.name));
-            std::fs::write(&cfg_path, toml::to_string_pretty(&job_config(v, a.episodes, a.eval_seed, budget))?)
-                .with_context(|| format!("cannot write {}", cfg_path.display()))?;
-            let log = logs.join(format!("{}{}.log", job.dir_prefix(), "train"));
-            running.push((spawn(&exe, &cfg_path, job, &a.runs_dir, &log)?, job, Instant::now(), log));
-            eprintln!("crl report: [{}/{}] {} started", done + running.len(), todo.len(), job.label());
+            let log = logs.join(format!("{}train.log", job.dir_prefix()));
+            running.0.push((spawn(&exe, &cfg_paths[job.variant], job, &a.runs_dir, &log)?, job, Instant::now(), log));
+            eprintln!("crl report: [{}/{}] {} started", done + running.0.len(), todo.len(), job.label());
         }
         std::thread::sleep(Duration::from_millis(200));
         let mut still = Vec::new();
-        for (mut child, job, t0, log) in running {
-            match child.try_wait()? {
+        for (mut child, job, t0, log) in std::mem::take(&mut running.0) {
+            let status = match child.try_wait() {
+                Ok(s) => s,
+                Err(e) => {
+                    running.0.push((child, job, t0, log));
+                    running.0.extend(still);
+                    return Err(e).context("cannot poll a training process");
+                }
+            };
+            match status {
                 None => still.push((child, job, t0, log)),
                 Some(status) if status.success() => {
                     done += 1;
@@ -169,14 +202,12 @@ fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: Run
                     );
                 }
                 Some(status) => {
-                    for (mut c, ..) in still {
-                        let _ = c.kill();
-                    }
+                    running.0.extend(still);
                     bail!("training {} failed ({status}); its output is in {}", job.label(), log.display());
                 }
             }
         }
-        running = still;
+        running.0 = still;
     }
     Ok(())
 }
@@ -198,8 +229,10 @@ fn oracle_for(
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let v = report::oracle_verdicts(env, scenario, seeds, grid, threads)?;
     eprintln!("crl report: oracle on {} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    std::fs::write(&cache, serde_json::to_string(&v)?).with_context(|| format!("cannot write {}", cache.display()))?;
+    // The cache only saves time; a read-only runs directory must not stop the report.
+    if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&cache, serde_json::to_string(&v).unwrap_or_default())) {
+        eprintln!("crl report: warning: oracle verdicts not cached in {}: {e}", cache.display());
+    }
     Ok(v)
 }
 
@@ -235,7 +268,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
         }
         None => TrainConfig::from_toml_str(report::BEST_CONFIG).map_err(anyhow::Error::msg)?,
     };
-    let variants = report::variants(&best);
+    let best_source = a.best_config.as_ref().map_or("configs/dagger-follow.toml".to_string(), |p| p.display().to_string());
+    let variants = report::variants(&best, &best_source);
     let jobs = report::jobs(&variants, a.seeds, a.ablation_seeds);
     let seeds = evaluation_seeds(a.eval_seed, a.episodes).map_err(anyhow::Error::msg)?;
     let runs_dir = a.from_runs.clone().unwrap_or_else(|| a.runs_dir.clone());
@@ -244,17 +278,27 @@ pub fn report(a: ReportArgs) -> Result<()> {
     // The plan, before anything runs.
     let budget = match a.budget_minutes {
         Some(m) if !todo.is_empty() => {
-            let share = m * 60.0 * a.jobs as f64 / todo.len() as f64;
-            RunBudget { steps: Some(((share * ENV_STEPS_PER_S) as u64).max(MIN_STEPS)), seconds: Some(share) }
+            // At least the time the fewest steps take, so every run ends an episode per env.
+            let floor = MIN_STEPS as f64 / ENV_STEPS_PER_S;
+            let share = (m * 60.0 * a.jobs as f64 / todo.len() as f64).max(floor);
+            if share <= floor {
+                eprintln!("crl report: warning: --budget-minutes {m} is below what {} runs need; each gets {floor:.0} s", todo.len());
+            }
+            RunBudget { steps: Some(((share * ENV_STEPS_PER_S).min(1e9) as u64).max(MIN_STEPS)), seconds: Some(share) }
         }
         _ => RunBudget { steps: None, seconds: None },
     };
     let budget_words = match (a.from_runs.is_some(), budget.steps, budget.seconds) {
         (true, ..) => format!("read from the runs in {} (trained earlier)", runs_dir.display()),
-        (false, Some(steps), Some(secs)) => format!(
-            "--budget-minutes {}: each run up to {steps} env steps and {secs:.0} s of wall time (each configuration's own budget is 100k-150k env steps)",
-            a.budget_minutes.unwrap_or(0.0)
-        ),
+        (false, Some(steps), Some(secs)) => {
+            let own: Vec<u64> = variants.iter().map(|v| v.cfg.schedule.total_env_steps).collect();
+            format!(
+                "--budget-minutes {}: each run up to {steps} env steps and {secs:.0} s of wall time (the configurations' own budgets are {}-{} env steps)",
+                a.budget_minutes.unwrap_or(0.0),
+                own.iter().min().unwrap_or(&0),
+                own.iter().max().unwrap_or(&0)
+            )
+        }
         _ => "each configuration's own env-step budget (`schedule.total_env_steps`)".into(),
     };
     if let Some(dir) = &a.from_runs {
@@ -291,9 +335,26 @@ pub fn report(a: ReportArgs) -> Result<()> {
     for job in &jobs {
         let dir = report::find_run(&runs_dir, job)
             .with_context(|| format!("the run {} did not finish in {}", job.label(), runs_dir.display()))?;
-        outcomes
-            .push(report::read_run(job, &dir, reg.get(&job.scenario)?, seeds.clone()).with_context(|| format!("run {}", dir.display()))?);
+        let v = report::variant(&variants, job.variant)?;
+        outcomes.push(
+            report::read_run(job, v, &dir, reg.get(&job.scenario)?, seeds.clone()).with_context(|| format!("run {}", dir.display()))?,
+        );
     }
+    // What the runs read were actually trained with (reused runs may come from another budget).
+    let span = |f: &dyn Fn(&RunOutcome) -> f64| {
+        let (lo, hi) = outcomes.iter().map(f).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        if lo == hi {
+            format!("{lo:.0}")
+        } else {
+            format!("{lo:.0}-{hi:.0}")
+        }
+    };
+    let budget_words = format!(
+        "{budget_words}; the {} runs read had env-step budgets of {} and wall caps of {} s (0: none)",
+        outcomes.len(),
+        span(&|r| r.budget_steps as f64),
+        span(&|r| r.budget_s)
+    );
     let md_dir = a.out.parent().map(Path::to_path_buf).unwrap_or_default();
     let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "results".into());
     let fig_dir = md_dir.join(&stem);
@@ -304,7 +365,13 @@ pub fn report(a: ReportArgs) -> Result<()> {
         baseline.insert(name.to_string(), summary);
         oracle.insert(name.to_string(), oracle_for(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
         if let Some(run) = report::first_run(&outcomes, "best", name) {
-            figures.insert(name.to_string(), copy_figures(run, &fig_dir.join(name), &format!("{stem}/{name}"))?);
+            // crl train skips figures without a font; the tables still come out.
+            match copy_figures(run, &fig_dir.join(name), &format!("{stem}/{name}")) {
+                Ok(files) => {
+                    figures.insert(name.to_string(), files);
+                }
+                Err(e) => eprintln!("crl report: warning: no Figures 4-7 for {name}: {e:#}"),
+            }
         }
     }
     let panels: Vec<(String, Vec<crl_learner::figures::SuccessCurve>)> = report::SCENARIOS
@@ -344,6 +411,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         max_steps: env.max_steps,
         figures: &figures,
         time_to_success: Some(format!("{stem}/time_to_success.png")),
+        periodic_episodes: a.episodes.min(PERIODIC_EPISODES),
     };
     std::fs::write(&a.out, inputs.markdown()).with_context(|| format!("cannot write {}", a.out.display()))?;
     eprintln!("crl report: wrote {} and {}", a.out.display(), fig_dir.display());

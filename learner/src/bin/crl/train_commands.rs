@@ -342,10 +342,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         reg.load_toml_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)?;
     }
     let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
-    let needed = actor.obstacles().map_err(anyhow::Error::msg)?;
-    if scenario.obstacle_count() != needed {
-        bail!("policy expects {needed} obstacles but scenario `{}` has {}", scenario.name, scenario.obstacle_count());
-    }
+    actor.check_fits(&scenario).map_err(anyhow::Error::msg)?;
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
     let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let (summary, records) = evaluate(&actor.env, &scenario, &mut ActorPolicy::new(net), seeds)?;
