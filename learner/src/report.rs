@@ -136,8 +136,24 @@ pub fn jobs(variants: &[Variant], seeds: u64, ablation_seeds: u64) -> Vec<Job> {
     out
 }
 
+/// Where the report keeps its evaluation of a run, inside the run directory: with it a run needs
+/// no actor to be read again (the runs kept beside `results.md` have none).
+pub const REPORT_EVAL_FILE: &str = "report_eval.json";
+
+/// The files of a run the report reads, all small: what [`keep_run`] copies.
+const KEPT_FILES: [&str; 5] = ["config.toml", "final_eval.json", "episodes.csv", "evals.csv", REPORT_EVAL_FILE];
+
+/// The report's evaluation of one run: the protocol's per-episode records on `seeds`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct StoredEval {
+    first_seed: u64,
+    episodes: u64,
+    records: Vec<EpisodeRecord>,
+}
+
 /// The finished run directory of `job` under `runs` (the newest when there are several), or
-/// `None`. A directory counts as finished once it holds `final_eval.json` and the actor.
+/// `None`. A directory counts as finished once it holds `final_eval.json` and the actor or the
+/// report's evaluation.
 pub fn find_run(runs: &Path, job: &Job) -> Option<PathBuf> {
     let prefix = job.dir_prefix();
     let mut found: Vec<PathBuf> = std::fs::read_dir(runs)
@@ -145,7 +161,7 @@ pub fn find_run(runs: &Path, job: &Job) -> Option<PathBuf> {
         .filter_map(|e| e.ok())
         .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
         .map(|e| e.path())
-        .filter(|p| p.join("final_eval.json").is_file() && p.join("actor.safetensors").is_file())
+        .filter(|p| p.join("final_eval.json").is_file() && (p.join("actor.safetensors").is_file() || p.join(REPORT_EVAL_FILE).is_file()))
         .collect();
     found.sort();
     found.pop()
@@ -219,14 +235,33 @@ pub fn read_run(job: &Job, variant: &Variant, dir: &Path, scenario: &Scenario, s
         &std::fs::read_to_string(dir.join("final_eval.json")).with_context(|| format!("cannot read {}/final_eval.json", dir.display()))?,
     )
     .with_context(|| format!("{}/final_eval.json is not a training report", dir.display()))?;
-    let bytes = std::fs::read(dir.join("actor.safetensors")).with_context(|| format!("cannot read {}/actor.safetensors", dir.display()))?;
-    let actor = ExportedActor::from_bytes(&bytes).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
-    if actor.scenario != job.scenario {
-        bail!("{}/actor.safetensors was trained on `{}`, not `{}`", dir.display(), actor.scenario, job.scenario);
+    if trained.scenario != job.scenario {
+        bail!("{} was trained on `{}`, not `{}`", dir.display(), trained.scenario, job.scenario);
     }
-    actor.check_fits(scenario).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
-    let net = Mlp::from_weights(&actor.weights).map_err(|e| anyhow!("{}/actor.safetensors: {e}", dir.display()))?;
-    let (summary, records) = evaluate(&actor.env, scenario, &mut ActorPolicy::new(net), seeds)?;
+    let (first_seed, episodes) = (seeds.start, seeds.end - seeds.start);
+    let stored = std::fs::read_to_string(dir.join(REPORT_EVAL_FILE))
+        .ok()
+        .and_then(|t| serde_json::from_str::<StoredEval>(&t).ok())
+        .filter(|e| e.first_seed == first_seed && e.episodes == episodes && e.records.len() as u64 == episodes);
+    let records = match stored {
+        Some(e) => e.records,
+        None => {
+            let path = dir.join("actor.safetensors");
+            let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
+            let actor = ExportedActor::from_bytes(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            if actor.scenario != job.scenario {
+                bail!("{} was trained on `{}`, not `{}`", path.display(), actor.scenario, job.scenario);
+            }
+            actor.check_fits(scenario).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            let net = Mlp::from_weights(&actor.weights).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            let (_, records) = evaluate(&actor.env, scenario, &mut ActorPolicy::new(net), seeds)?;
+            let keep = StoredEval { first_seed, episodes, records: records.clone() };
+            // Only a cache of what the actor gives; a read-only directory is no error.
+            let _ = std::fs::write(dir.join(REPORT_EVAL_FILE), serde_json::to_string(&keep)?);
+            records
+        }
+    };
+    let summary = Summary::of(&scenario.name, &records, trained.env.max_steps);
     let returns = crate::figures::read_episode_returns(dir)?;
     let evals = crate::run_dir::read_columns(&dir.join("evals.csv"), &["env_steps", "wall_s", "success"])?;
     let curve =
@@ -244,6 +279,26 @@ pub fn read_run(job: &Job, variant: &Variant, dir: &Path, scenario: &Scenario, s
         budget_steps: trained.schedule.total_env_steps,
         budget_s: trained.schedule.time_budget_s,
     })
+}
+
+/// Copies what the report read of `run` into `into/<run directory name>/`: [`KEPT_FILES`] and,
+/// with `figures`, its `figures/` folder. Such a copy is enough for `crl report --from-runs`.
+pub fn keep_run(run: &RunOutcome, into: &Path, figures: bool) -> Result<()> {
+    let name = run.dir.file_name().ok_or_else(|| anyhow!("{} has no name", run.dir.display()))?;
+    let dest = into.join(name);
+    std::fs::create_dir_all(&dest).with_context(|| format!("cannot create {}", dest.display()))?;
+    for f in KEPT_FILES {
+        std::fs::copy(run.dir.join(f), dest.join(f)).with_context(|| format!("cannot copy {}/{f}", run.dir.display()))?;
+    }
+    let figs = run.dir.join("figures");
+    if figures && figs.is_dir() {
+        std::fs::create_dir_all(dest.join("figures"))?;
+        for e in std::fs::read_dir(&figs)? {
+            let e = e?;
+            std::fs::copy(e.path(), dest.join("figures").join(e.file_name()))?;
+        }
+    }
+    Ok(())
 }
 
 /// The oracle's verdict on each evaluation episode: its fewest env steps, `None` when no path.

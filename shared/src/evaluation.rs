@@ -5,7 +5,7 @@
 use std::fmt;
 use std::ops::Range;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
 use crate::controller::Controller;
@@ -21,7 +21,7 @@ pub const EFFECTIVENESS_EPISODES: usize = 10;
 const Z95: f64 = 1.959_963_984_540_054;
 
 /// What one evaluation episode did.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     /// The episode seed.
     pub seed: u64,

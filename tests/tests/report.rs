@@ -1,6 +1,7 @@
-//! `crl report` end to end on a tiny budget: every table and figure it promises is written, a
-//! second report from the same runs (`--from-runs`) trains nothing and gives the same tables, and
-//! a directory without the runs is refused with the missing ones named.
+//! `crl report` end to end on a tiny budget: every table and figure it promises is written, the
+//! runs it read are kept beside the document without actors or checkpoints, a second report from
+//! those kept runs (`--from-runs`) trains nothing and gives the same tables, and a directory
+//! without the runs is refused with the missing ones named.
 
 use std::path::Path;
 
@@ -87,11 +88,23 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let a = check_report(&first);
     assert!(a.contains("--budget-minutes 2: each run up to"), "the budget is stated");
 
+    let kept = first.parent().unwrap().join("results/runs");
+    let kept_runs: Vec<_> = std::fs::read_dir(&kept).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
+    assert_eq!(kept_runs.len(), 17, "{kept_runs:?}");
+    for run in &kept_runs {
+        assert!(run.join("report_eval.json").is_file() && run.join("config.toml").is_file(), "{}", run.display());
+        assert!(
+            !run.join("actor.safetensors").exists() && !run.join("checkpoint.safetensors").exists(),
+            "{}: kept runs are small",
+            run.display()
+        );
+    }
+
     let mut args: Vec<String> = vec!["report".into()];
     args.extend(common.map(String::from));
-    args.extend(["--from-runs".into(), s(&runs), "--out".into(), s(&second)]);
+    args.extend(["--from-runs".into(), s(&kept), "--out".into(), s(&second)]);
     let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
-    assert!(!log.contains("started"), "--from-runs trains nothing: {log}");
+    assert!(!log.contains("started") && !log.contains("oracle on"), "--from-runs trains and searches nothing: {log}");
     let b = check_report(&second);
     assert_eq!(tables(&a), tables(&b), "the same runs give the same tables");
 

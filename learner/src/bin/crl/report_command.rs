@@ -212,6 +212,11 @@ fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: Run
     Ok(())
 }
 
+/// The oracle cache's file name for these episodes and grid.
+fn oracle_file(scenario: &str, grid: f64, first_seed: u64, episodes: u64) -> String {
+    format!("oracle-{scenario}-grid{grid}-seed{first_seed}-n{episodes}.json")
+}
+
 /// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
 fn oracle_for(
     dir: &Path,
@@ -221,7 +226,7 @@ fn oracle_for(
     grid: f64,
 ) -> Result<OracleVerdicts> {
     let n = seeds.end - seeds.start;
-    let cache = dir.join(format!("oracle-{}-grid{grid}-seed{}-n{n}.json", scenario.name, seeds.start));
+    let cache = dir.join(oracle_file(&scenario.name, grid, seeds.start, n));
     if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
         return Ok(v);
     }
@@ -372,6 +377,22 @@ pub fn report(a: ReportArgs) -> Result<()> {
                 }
                 Err(e) => eprintln!("crl report: warning: no Figures 4-7 for {name}: {e:#}"),
             }
+        }
+    }
+    // What the report read, kept beside the document (no actors or checkpoints), so that
+    // `crl report --from-runs <folder>/runs` rebuilds it without training.
+    let kept = fig_dir.join("runs");
+    let same = |x: &Path, y: &Path| x.canonicalize().ok().zip(y.canonicalize().ok()).is_some_and(|(x, y)| x == y);
+    if !same(&kept, &runs_dir) {
+        let _ = std::fs::remove_dir_all(&kept);
+        std::fs::create_dir_all(&kept).with_context(|| format!("cannot create {}", kept.display()))?;
+        for r in &outcomes {
+            let pictured = report::first_run(&outcomes, "best", &r.job.scenario).is_some_and(|f| f.dir == r.dir);
+            report::keep_run(r, &kept, pictured)?;
+        }
+        for (name, v) in &oracle {
+            let path = kept.join(oracle_file(name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
+            std::fs::write(&path, serde_json::to_string(v)?).with_context(|| format!("cannot write {}", path.display()))?;
         }
     }
     let panels: Vec<(String, Vec<crl_learner::figures::SuccessCurve>)> = report::SCENARIOS
