@@ -460,6 +460,8 @@ pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>, max_step
 pub struct Provenance {
     /// The command line.
     pub command: String,
+    /// The `crl report` commands that trained the runs read (when they were trained by one).
+    pub trained_by: Option<String>,
     /// `git` commit (with `-dirty` when the tree had changes), or `unknown`.
     pub commit: String,
     /// UTC date.
@@ -578,9 +580,16 @@ impl ReportInputs<'_> {
         let _ = writeln!(
             o,
             "Every measured number and figure below was written by `crl report` (the paper's own figures are quoted from its Table 5).\n\n\
-             - command: `{}`\n- commit: `{}`\n- date: {}\n- machine: {}\n- budget: {}\n- evaluation: {} episodes per run, seeds {}.. \
+             - command: `{}`\n- commit: `{}`\n- date: {}\n- machine: {}\n- runs trained by: {}\n- budget: {}\n- evaluation: {} episodes per run, seeds {}.. \
              (disjoint from training), deterministic policy, the protocol of `environment.md` section 6\n",
-            p.command, p.commit, p.date, p.machine, p.budget, self.episodes, self.eval_seed
+            p.command,
+            p.commit,
+            p.date,
+            p.machine,
+            p.trained_by.as_deref().unwrap_or("this command"),
+            p.budget,
+            self.episodes,
+            self.eval_seed
         );
 
         o.push_str("## Table 5: the paper beside ours\n\n");

@@ -106,6 +106,7 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
     assert!(!log.contains("started") && !log.contains("oracle on"), "--from-runs trains and searches nothing: {log}");
     let b = check_report(&second);
+    assert!(b.contains("- runs trained by: `crl report --budget-minutes 2"), "the rebuilt report names the training command");
     assert_eq!(tables(&a), tables(&b), "the same runs give the same tables");
 
     let empty = dir.join("empty");

@@ -85,6 +85,18 @@ fn machine() -> String {
     format!("{cpu}, {cores} cores")
 }
 
+/// Where a runs directory records the `crl report` commands that trained its runs.
+const TRAINED_BY: &str = "trained-by.txt";
+
+/// This process's command line, with the program shown as `crl`.
+fn command_line() -> String {
+    let mut args: Vec<String> = std::env::args().map(|s| if s.contains(' ') { format!("'{s}'") } else { s }).collect();
+    if let Some(first) = args.first_mut() {
+        *first = "crl".into();
+    }
+    args.join(" ")
+}
+
 fn commit() -> String {
     let git = |args: &[&str]| {
         Command::new("git")
@@ -241,15 +253,16 @@ fn oracle_for(
     Ok(v)
 }
 
-/// Copies Figures 4-7 of `run` into `dir`, returning the paths relative to `md_dir`.
-fn copy_figures(run: &RunOutcome, dir: &Path, rel: &str) -> Result<Vec<String>> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+/// The Figures 4-7 files of a kept run, relative to the Markdown's folder, when all are there.
+fn kept_figures(kept: &Path, run: &RunOutcome, rel: &str) -> Result<Vec<String>> {
+    let name = run.dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let mut out = Vec::new();
-    for name in ["fig4_trajectories.png", "fig5_returns.png", "fig6_errors.png", "fig7_episode.png"] {
-        let from = run.dir.join("figures").join(name);
-        std::fs::copy(&from, dir.join(name))
-            .with_context(|| format!("cannot copy {} (drawn by crl train; is a font installed?)", from.display()))?;
-        out.push(format!("{rel}/{name}"));
+    for file in ["fig4_trajectories.png", "fig5_returns.png", "fig6_errors.png", "fig7_episode.png"] {
+        let path = kept.join(&name).join("figures").join(file);
+        if !path.is_file() {
+            bail!("{} is missing (drawn by crl train; is a font installed?)", path.display());
+        }
+        out.push(format!("{rel}/{name}/figures/{file}"));
     }
     Ok(out)
 }
@@ -330,6 +343,15 @@ pub fn report(a: ReportArgs) -> Result<()> {
             estimate_s / 60.0,
             oracle_s / 60.0 + 0.5
         );
+        if !todo.is_empty() {
+            // Which command trained the runs, for reports rebuilt later from them.
+            let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+            let line = format!("`{}` at commit `{}`, {} UTC, {}\n", command_line(), commit(), utc_stamp(now), machine());
+            std::fs::create_dir_all(&a.runs_dir).with_context(|| format!("cannot create {}", a.runs_dir.display()))?;
+            let path = a.runs_dir.join(TRAINED_BY);
+            let old = std::fs::read_to_string(&path).unwrap_or_default();
+            std::fs::write(&path, old + &line).with_context(|| format!("cannot write {}", path.display()))?;
+        }
         train_missing(&a, &variants, &todo, budget)?;
     }
 
@@ -369,15 +391,6 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let (summary, _) = evaluate(&env, scenario, &mut JacobianBaseline::new(BaselineConfig::default()), seeds.clone())?;
         baseline.insert(name.to_string(), summary);
         oracle.insert(name.to_string(), oracle_for(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
-        if let Some(run) = report::first_run(&outcomes, "best", name) {
-            // crl train skips figures without a font; the tables still come out.
-            match copy_figures(run, &fig_dir.join(name), &format!("{stem}/{name}")) {
-                Ok(files) => {
-                    figures.insert(name.to_string(), files);
-                }
-                Err(e) => eprintln!("crl report: warning: no Figures 4-7 for {name}: {e:#}"),
-            }
-        }
     }
     // What the report read, kept beside the document (no actors or checkpoints), so that
     // `crl report --from-runs <folder>/runs` rebuilds it without training.
@@ -390,9 +403,23 @@ pub fn report(a: ReportArgs) -> Result<()> {
             let pictured = report::first_run(&outcomes, "best", &r.job.scenario).is_some_and(|f| f.dir == r.dir);
             report::keep_run(r, &kept, pictured)?;
         }
+        if let Err(e) = std::fs::copy(runs_dir.join(TRAINED_BY), kept.join(TRAINED_BY)) {
+            eprintln!("crl report: warning: {} not kept: {e}", runs_dir.join(TRAINED_BY).display());
+        }
         for (name, v) in &oracle {
             let path = kept.join(oracle_file(name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
             std::fs::write(&path, serde_json::to_string(v)?).with_context(|| format!("cannot write {}", path.display()))?;
+        }
+    }
+    for name in report::SCENARIOS {
+        if let Some(run) = report::first_run(&outcomes, "best", name) {
+            // crl train skips figures without a font; the tables still come out.
+            match kept_figures(&kept, run, &format!("{stem}/runs")) {
+                Ok(files) => {
+                    figures.insert(name.to_string(), files);
+                }
+                Err(e) => eprintln!("crl report: warning: no Figures 4-7 for {name}: {e:#}"),
+            }
         }
     }
     let panels: Vec<(String, Vec<crl_learner::figures::SuccessCurve>)> = report::SCENARIOS
@@ -411,11 +438,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
 
     let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let provenance = Provenance {
-        command: std::env::args().map(|s| if s.contains(' ') { format!("'{s}'") } else { s }).collect::<Vec<_>>().join(" ").replacen(
-            &std::env::args().next().unwrap_or_default(),
-            "crl",
-            1,
-        ),
+        command: command_line(),
+        trained_by: std::fs::read_to_string(runs_dir.join(TRAINED_BY)).ok().map(|t| t.lines().collect::<Vec<_>>().join("; ")),
         commit: commit(),
         date: format!("{} UTC", utc_stamp(now)),
         machine: machine(),
