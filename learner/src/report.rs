@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
 use crl_shared::config::ObservationPreset;
-use crl_shared::evaluation::{convergence_episode, evaluate, EpisodeRecord, Rate, Summary, EFFECTIVENESS_EPISODES};
+use crl_shared::evaluation::{convergence_episode, effectiveness_score, evaluate, EpisodeRecord, Rate, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::network::{ActorPolicy, Architecture, Mlp};
 use crl_shared::oracle::{GridOracle, OracleConfig};
@@ -371,9 +371,7 @@ impl OracleVerdicts {
     /// The effectiveness score the oracle would get: its fewest steps over the first 10
     /// episodes, an unsolvable one counting `max_steps`.
     pub fn effectiveness(&self, max_steps: u32) -> f64 {
-        let first: Vec<f64> =
-            self.fewest_steps.iter().take(EFFECTIVENESS_EPISODES).map(|s| s.map_or(max_steps, |n| n.min(max_steps)) as f64).collect();
-        first.iter().sum::<f64>() / first.len().max(1) as f64
+        effectiveness_score(self.fewest_steps.iter().map(|s| s.filter(|&n| n <= max_steps)), max_steps)
     }
 
     /// Median fewest steps over the solvable episodes.

@@ -107,17 +107,24 @@ pub struct Summary {
     pub mean_return: f64,
 }
 
+/// The effectiveness score of episodes given, in order, as their steps when they succeeded (`None`
+/// when not): the mean over the first [`EFFECTIVENESS_EPISODES`], a failure counting `max_steps`
+/// (0 without episodes).
+pub fn effectiveness_score(successes: impl Iterator<Item = Option<u32>>, max_steps: u32) -> f64 {
+    let first: Vec<f64> = successes.take(EFFECTIVENESS_EPISODES).map(|s| s.unwrap_or(max_steps) as f64).collect();
+    if first.is_empty() {
+        0.0
+    } else {
+        first.iter().sum::<f64>() / first.len() as f64
+    }
+}
+
 impl Summary {
     /// Summarises records; `max_steps` is what a failed episode counts in the effectiveness score.
     pub fn of(scenario: &str, records: &[EpisodeRecord], max_steps: u32) -> Self {
         let n = records.len();
         let count = |s: Status| records.iter().filter(|r| r.status == s).count();
         let mean = |f: &dyn Fn(&EpisodeRecord) -> f64| if n == 0 { 0.0 } else { records.iter().map(f).sum::<f64>() / n as f64 };
-        let eff: Vec<f64> = records
-            .iter()
-            .take(EFFECTIVENESS_EPISODES)
-            .map(|r| if r.status == Status::Success { r.steps as f64 } else { max_steps as f64 })
-            .collect();
         let clearances: Vec<f64> = records.iter().filter_map(|r| r.min_clearance).collect();
         Self {
             scenario: scenario.to_string(),
@@ -125,7 +132,7 @@ impl Summary {
             success: Rate::wilson(count(Status::Success), n),
             collision: Rate::wilson(count(Status::Collision), n),
             timeout: Rate::wilson(count(Status::Truncated), n),
-            effectiveness_score: if eff.is_empty() { 0.0 } else { eff.iter().sum::<f64>() / eff.len() as f64 },
+            effectiveness_score: effectiveness_score(records.iter().map(|r| (r.status == Status::Success).then_some(r.steps)), max_steps),
             mean_path_length: mean(&|r| r.path_length),
             mean_smoothness: mean(&|r| r.smoothness),
             mean_final_error: mean(&|r| r.final_error),

@@ -280,10 +280,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         bail!("--oracle-grid must be at least 0.05 1/m (finer grids take hours), got {}", a.oracle_grid);
     }
     let best = match &a.best_config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-            TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", p.display()))?
-        }
+        Some(p) => crate::train_commands::read_config(p)?,
         None => TrainConfig::from_toml_str(report::BEST_CONFIG).map_err(anyhow::Error::msg)?,
     };
     let best_source = a.best_config.as_ref().map_or("configs/dagger-follow.toml".to_string(), |p| p.display().to_string());

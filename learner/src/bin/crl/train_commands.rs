@@ -139,12 +139,15 @@ impl TrainObserver for Observers<'_> {
     }
 }
 
+/// A training configuration file, parsed and validated; errors name the file.
+pub(crate) fn read_config(path: &Path) -> Result<TrainConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", path.display()))
+}
+
 fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
     let mut cfg = match &a.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-            TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", p.display()))?
-        }
+        Some(p) => read_config(p)?,
         None => TrainConfig::default(),
     };
     if let Some(s) = &a.scenario {
