@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use crl_learner::ddpg::{Ddpg, DdpgConfig, UpdateKernel};
 use crl_learner::replay::Batch;
+use crl_shared::inference::MlpInference;
 use crl_shared::network::act_batch;
 
 // The allocator `crl` runs on (candle allocates a tensor per operation, so it matters).
@@ -70,11 +71,23 @@ fn main() {
         medians[0] / medians[2]
     );
     let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
-    for b in [1usize, 64] {
+    let plain = MlpInference::from_mlp(agent.actor()).unwrap();
+    for b in [1usize, 8, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
-        let (med, p90) = percentiles(time_each(reps * 10, || {
-            black_box(act_batch(agent.actor(), &obs, b).unwrap());
-        }));
-        println!("actor inference, batch {b:<3}  median {:.1} us  p90 {:.1} us", med * 1e6, p90 * 1e6);
+        // Interleaved, so both see the same machine: candle's forward, then the inference path.
+        let mut candle_times = Vec::new();
+        let mut plain_times = Vec::new();
+        for _ in 0..10 {
+            candle_times.extend(time_each(reps, || {
+                black_box(act_batch(agent.actor(), &obs, b).unwrap());
+            }));
+            plain_times.extend(time_each(reps, || {
+                black_box(plain.forward(&obs, b).unwrap());
+            }));
+        }
+        let (cm, cp) = percentiles(candle_times);
+        let (pm, pp) = percentiles(plain_times);
+        println!("actor inference, batch {b:<3}  candle forward median {:.1} us  p90 {:.1} us", cm * 1e6, cp * 1e6);
+        println!("actor inference, batch {b:<3}  MlpInference   median {:.1} us  p90 {:.1} us  ({:.2}x)", pm * 1e6, pp * 1e6, cm / pm);
     }
 }

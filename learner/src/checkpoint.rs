@@ -19,7 +19,8 @@ use anyhow::{anyhow, Context, Result};
 use candle_core::{Device, Tensor};
 use crl_rollout_worker::WorkerState;
 use crl_shared::export::{from_safetensors, to_safetensors, NamedTensor};
-use crl_shared::network::Mlp;
+use crl_shared::inference::MlpInference;
+use crl_shared::network::{Mlp, MlpWeights};
 use crl_shared::seeds::RngState;
 use crl_shared::Scenario;
 
@@ -34,7 +35,11 @@ use crate::trainer::{Progress, Trainer, WORKER_ID};
 pub const CHECKPOINT_FORMAT: &str = "continuum-rl.checkpoint.v1";
 
 fn net_tensors(prefix: &str, net: &Mlp) -> Result<Vec<NamedTensor>> {
-    Ok(net.to_weights()?.tensors.into_iter().map(|(n, s, v)| (format!("{prefix}.{n}"), s, v)).collect())
+    Ok(weight_tensors(prefix, net.to_weights()?))
+}
+
+fn weight_tensors(prefix: &str, w: MlpWeights) -> Vec<NamedTensor> {
+    w.tensors.into_iter().map(|(n, s, v)| (format!("{prefix}.{n}"), s, v)).collect()
 }
 
 fn adam_tensors(prefix: &str, net: &Mlp, st: &AdamState) -> Vec<NamedTensor> {
@@ -216,7 +221,7 @@ impl Parts {
 /// Serialises the trainer's whole state.
 pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, t.scenario(), &t.core, &t.progress)?;
-    tensors.extend(net_tensors("worker_actor", t.worker.actor())?);
+    tensors.extend(weight_tensors("worker_actor", t.worker.actor().to_weights()));
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
     meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
@@ -233,6 +238,7 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let (actor_spec, _) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
     let worker_actor = parts.net("worker_actor", &actor_spec)?;
     let ws: WorkerState = parts.json("worker_state")?;
+    let worker_actor = MlpInference::from_mlp(&worker_actor)?;
     trainer.worker.restore(ws, worker_actor).map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = parts.json("update_credit")?;
     trainer

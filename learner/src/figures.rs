@@ -281,8 +281,7 @@ pub fn write_run_figures(
 ) -> Result<Vec<PathBuf>> {
     let dir = run.join("figures");
     std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let net = crl_shared::network::Mlp::from_weights(&actor.weights).map_err(|e| anyhow!(e))?;
-    let mut policy = crl_shared::network::ActorPolicy::new(net);
+    let mut policy = crl_shared::inference::ActorPolicy::from_weights(&actor.weights).map_err(|e| anyhow!(e))?;
     let mut traces = Vec::new();
     for seed in crl_shared::seeds::evaluation_seeds(first_seed, 10).map_err(|e| anyhow!(e))? {
         let mut env = crl_shared::Env::new(actor.env.clone(), scenario.clone(), seed)?;

@@ -11,7 +11,8 @@ use anyhow::{anyhow, bail, Context, Result};
 use crl_shared::config::ObservationPreset;
 use crl_shared::evaluation::{convergence_episode, effectiveness_score, evaluate, EpisodeRecord, Rate, Summary};
 use crl_shared::export::ExportedActor;
-use crl_shared::network::{ActorPolicy, Architecture, Mlp};
+use crl_shared::inference::ActorPolicy;
+use crl_shared::network::Architecture;
 use crl_shared::oracle::{GridOracle, OracleConfig};
 use crl_shared::{EnvConfig, Scenario, Status};
 use serde::{Deserialize, Serialize};
@@ -253,8 +254,8 @@ pub fn read_run(job: &Job, variant: &Variant, dir: &Path, scenario: &Scenario, s
                 bail!("{} was trained on `{}`, not `{}`", path.display(), actor.scenario, job.scenario);
             }
             actor.check_fits(scenario).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-            let net = Mlp::from_weights(&actor.weights).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-            let (_, records) = evaluate(&actor.env, scenario, &mut ActorPolicy::new(net), seeds)?;
+            let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+            let (_, records) = evaluate(&actor.env, scenario, &mut policy, seeds)?;
             let keep = StoredEval { first_seed, episodes, records: records.clone() };
             // Only a cache of what the actor gives; a read-only directory is no error.
             let _ = std::fs::write(dir.join(REPORT_EVAL_FILE), serde_json::to_string(&keep)?);

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
 use crl_shared::evaluation::{evaluate, Summary};
-use crl_shared::network::ActorPolicy;
+use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{Scenario, Status};
 
@@ -84,7 +84,7 @@ impl Trainer {
         let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
         let mut core = LearnerCore::new(&cfg, obs_dim)?;
         core.nstep_for(WORKER_ID, cfg.worker.num_envs);
-        let actor = core.agent.actor().deep_clone()?;
+        let actor = MlpInference::from_mlp(core.agent.actor())?;
         let worker = RolloutWorker::new(WORKER_ID, &cfg.env, &scenario, cfg.worker.clone(), actor, cfg.seed)?;
         Ok(Self {
             core,
@@ -120,7 +120,7 @@ impl Trainer {
             return Ok(());
         }
         if self.core.clone_once()? {
-            self.worker.set_actor(self.core.agent.actor().deep_clone()?, self.progress.updates + 1);
+            self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
         }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         while self.update_credit >= 1.0 {
@@ -128,7 +128,7 @@ impl Trainer {
             let stats = self.core.update(self.progress.env_steps)?;
             self.progress.updates += 1;
             if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
-                self.worker.set_actor(self.core.agent.actor().deep_clone()?, self.progress.updates);
+                self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates);
                 self.progress.policy_version = self.progress.updates;
             }
             if self.progress.updates.is_multiple_of(LOG_EVERY) {
@@ -141,7 +141,7 @@ impl Trainer {
     /// Evaluates the current deterministic actor on `episodes` evaluation episodes.
     pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
         let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-        let mut policy = ActorPolicy::new(self.core.agent.actor().clone());
+        let mut policy = ActorPolicy::from_mlp(self.core.agent.actor())?;
         let (summary, _) = evaluate(&self.cfg.env, &self.scenario, &mut policy, seeds).context("evaluation")?;
         Ok(summary)
     }

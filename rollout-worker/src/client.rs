@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use crl_proto::v1 as pb;
 use crl_shared::export::ExportedActor;
-use crl_shared::network::Mlp;
+use crl_shared::inference::MlpInference;
 use crl_shared::{EnvConfig, Scenario, Status};
 use pb::learner_client::LearnerClient;
 use pb::learner_message::Kind as Down;
@@ -221,10 +221,10 @@ fn build_worker(cfg: &ClientConfig, w: &pb::Welcome, first: &pb::PolicyWeights, 
         wc.num_envs = cfg.num_envs as usize;
     }
     let exported = ExportedActor::from_bytes(&first.safetensors).map_err(|e| format!("first policy: {e}"))?;
-    let actor = Mlp::from_weights(&exported.weights)?;
+    let actor = MlpInference::from_weights(&exported.weights)?;
     let seed = crl_shared::seeds::mix(w.run_seed ^ crl_shared::seeds::mix(session.wrapping_add(1)));
-    let mut worker = RolloutWorker::new(cfg.worker_id, &env, &scenario, wc, actor, seed).map_err(|e| e.to_string())?;
-    worker.set_actor(Mlp::from_weights(&exported.weights)?, first.version);
+    let mut worker = RolloutWorker::new(cfg.worker_id, &env, &scenario, wc, actor.clone(), seed).map_err(|e| e.to_string())?;
+    worker.set_actor(actor, first.version);
     Ok(worker)
 }
 

@@ -5,8 +5,9 @@
 use candle_core::Result as CandleResult;
 use crl_shared::controller::{Controller, JacobianBaseline};
 use crl_shared::env::Status;
+use crl_shared::inference::MlpInference;
 use crl_shared::kinematics::SECTIONS;
-use crl_shared::network::{act_batch, Mlp, MlpWeights};
+use crl_shared::network::MlpWeights;
 use crl_shared::oracle::OracleController;
 use crl_shared::vec_env::{VecEnv, VecStep};
 use crl_shared::{EnvConfig, EnvError, Scenario};
@@ -147,7 +148,7 @@ pub struct RolloutWorker {
     id: u64,
     cfg: WorkerConfig,
     envs: VecEnv,
-    actor: Mlp,
+    actor: MlpInference,
     version: u64,
     noise: Vec<ActionNoise>,
     rng: ChaCha8Rng,
@@ -170,7 +171,7 @@ impl RolloutWorker {
         env: &EnvConfig,
         scenario: &Scenario,
         cfg: WorkerConfig,
-        actor: Mlp,
+        actor: MlpInference,
         run_seed: u64,
     ) -> std::result::Result<Self, EnvError> {
         let n = cfg.num_envs;
@@ -206,14 +207,14 @@ impl RolloutWorker {
         if weights.spec != *self.actor.spec() {
             return Err(format!("policy version {version} has a different network shape than this worker's actor"));
         }
-        self.actor = Mlp::from_weights(weights)?;
+        self.actor = MlpInference::from_weights(weights)?;
         self.version = version;
         Ok(true)
     }
 
     /// Switches to a newer actor network handed over in-process (local mode); an older or equal
     /// version is ignored.
-    pub fn set_actor(&mut self, actor: Mlp, version: u64) {
+    pub fn set_actor(&mut self, actor: MlpInference, version: u64) {
         if version > self.version && actor.spec() == self.actor.spec() {
             self.actor = actor;
             self.version = version;
@@ -236,7 +237,7 @@ impl RolloutWorker {
     }
 
     /// Resumes from a checkpoint with the actor that was acting then.
-    pub fn restore(&mut self, s: WorkerState, actor: Mlp) -> std::result::Result<(), String> {
+    pub fn restore(&mut self, s: WorkerState, actor: MlpInference) -> std::result::Result<(), String> {
         let n = self.envs.len();
         if s.noise.len() != n || s.episode_ids.len() != n || s.returns.len() != n || s.lengths.len() != n {
             return Err(format!("checkpointed worker state is for a different number of instances than {n}"));
@@ -265,7 +266,7 @@ impl RolloutWorker {
     }
 
     /// The actor acting now.
-    pub fn actor(&self) -> &Mlp {
+    pub fn actor(&self) -> &MlpInference {
         &self.actor
     }
 
@@ -300,7 +301,7 @@ impl RolloutWorker {
         let demonstrating = self.is_demonstrating();
         let learner_acts = !random && !demonstrating;
         if learner_acts {
-            self.actions = act_batch(&self.actor, self.envs.obs(), n)?;
+            self.actions = self.actor.forward(self.envs.obs(), n).map_err(candle_core::Error::msg)?;
         }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();

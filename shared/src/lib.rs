@@ -16,6 +16,7 @@
 //! - [`env`], [`vec_env`]: one instance, and many with automatic reset.
 //! - [`controller`], [`evaluation`]: what picks actions, and the evaluation protocol.
 //! - [`network`]: the actor and critic MLPs (candle), their weights as plain data.
+//! - [`inference`]: the actor's forward pass on plain slices, and the actor as a controller.
 
 pub mod config;
 pub mod controller;
@@ -25,6 +26,7 @@ pub mod error;
 pub mod evaluation;
 pub mod export;
 pub mod geometry;
+pub mod inference;
 pub mod kinematics;
 pub mod network;
 pub mod observation;

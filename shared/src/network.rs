@@ -262,32 +262,6 @@ impl Mlp {
     }
 }
 
-/// A trained actor as a [`crate::controller::Controller`]: deterministic, one forward per batch.
-#[derive(Debug, Clone)]
-pub struct ActorPolicy {
-    actor: Mlp,
-}
-
-impl ActorPolicy {
-    /// Wraps an actor network.
-    pub fn new(actor: Mlp) -> Self {
-        Self { actor }
-    }
-    /// The network.
-    pub fn network(&self) -> &Mlp {
-        &self.actor
-    }
-}
-
-impl crate::controller::Controller for ActorPolicy {
-    fn act_batch(&mut self, envs: &[&crate::env::Env], obs: &[f32], actions: &mut [f32]) {
-        // Observations come from the simulator, so they are finite and of the declared size;
-        // a forward failure here would be a bug in this crate, not bad input.
-        let out = act_batch(&self.actor, obs, envs.len()).expect("actor forward on simulator observations");
-        actions.copy_from_slice(&out);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,7 +8,6 @@ use std::time::{Duration, Instant};
 use crl_proto::v1 as pb;
 use crl_rollout_worker::client::{status_from_name, status_name};
 use crl_rollout_worker::EpisodeSummary;
-use crl_shared::network::act_batch;
 use crl_shared::{Env, Status as EpStatus};
 use pb::learner_message::Kind as Down;
 use pb::worker_message::Kind as Up;
@@ -250,7 +249,7 @@ impl pb::learner_server::Learner for LearnerService {
             None => return Err(Status::invalid_argument("give either observations or a task")),
         };
         let p = s.current();
-        let actions = act_batch(&p.actor, &obs, rows).map_err(|e| Status::internal(e.to_string()))?;
+        let actions = p.actor.forward(&obs, rows).map_err(Status::internal)?;
         Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions }))
     }
 
@@ -314,7 +313,7 @@ impl pb::learner_server::Learner for LearnerService {
         let mut steps = Vec::new();
         let mut status = EpStatus::Running;
         for _ in 0..cap {
-            let a = act_batch(&p.actor, &env.observation(), 1).map_err(|e| Status::internal(e.to_string()))?;
+            let a = p.actor.forward(&env.observation(), 1).map_err(Status::internal)?;
             let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
             let tip = env.tip();
             steps.push(pb::RolloutStep { curvatures: env.q().to_vec(), tip_x: tip[0], tip_y: tip[1], action: a, error: env.error() });

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use crl_shared::network::ActorPolicy;
+use crl_shared::inference::ActorPolicy;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::Status;
 use tokio::sync::mpsc::error::TryRecvError;
@@ -206,7 +206,7 @@ fn handle(
 }
 
 fn publish(core: &LearnerCore, shared: &Shared, version: u64) -> Result<()> {
-    let published = Published::new(core.agent.actor().deep_clone()?, version, &shared.env, &shared.scenario.name)?;
+    let published = Published::new(core.agent.actor().to_weights()?, version, &shared.env, &shared.scenario.name)?;
     shared.policy.send_replace(Arc::new(published));
     Ok(())
 }
@@ -220,7 +220,7 @@ fn evaluate(
     obs: &mut dyn TrainObserver,
 ) -> Result<()> {
     let seeds = evaluation_seeds(cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-    let mut policy = ActorPolicy::new(core.agent.actor().clone());
+    let mut policy = ActorPolicy::from_mlp(core.agent.actor())?;
     let (summary, _) = crl_shared::evaluation::evaluate(&cfg.env, &shared.scenario, &mut policy, seeds)?;
     obs.evaluation(p, &summary);
     shared.counters.lock().unwrap().last_evaluation = Some((p.env_steps, summary));

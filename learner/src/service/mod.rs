@@ -21,7 +21,6 @@ use anyhow::{Context, Result};
 use crl_proto::auth::Tokens;
 use crl_proto::v1 as pb;
 use crl_shared::export::ExportedActor;
-use crl_shared::network::Mlp;
 use crl_shared::observation::ObservationLayout;
 use crl_shared::Scenario;
 use tokio::sync::{mpsc, watch, Notify};
@@ -177,7 +176,7 @@ async fn shutdown_signal() {
 pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainObserver + Send>) -> Result<(Arc<Shared>, Ended)> {
     snap.cfg.validate().map_err(anyhow::Error::msg)?;
     let version = snap.progress.updates;
-    let first = Published::new(snap.core.agent.actor().deep_clone()?, version, &snap.cfg.env, &snap.scenario.name)?;
+    let first = Published::new(snap.core.agent.actor().to_weights()?, version, &snap.cfg.env, &snap.scenario.name)?;
     let (tx, rx) = mpsc::channel(64);
     let shared = shared_state(&snap.cfg, snap.scenario.clone(), first, Some(tx.clone()));
     let thread_shared = shared.clone();
@@ -239,9 +238,8 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
 
 /// Serves a committed policy file (no training) until Ctrl-C.
 pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, access: Access) -> Result<()> {
-    let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let cfg = TrainConfig { env: actor.env.clone(), scenario: scenario.name.clone(), ..TrainConfig::default() };
-    let first = Published::new(net, actor.version, &cfg.env, &scenario.name)?;
+    let first = Published::new(actor.weights, actor.version, &cfg.env, &scenario.name)?;
     let shared = shared_state(&cfg, scenario, first, None);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     rt.block_on(serve(shared, listen, access, async {

@@ -7,7 +7,8 @@ use std::sync::{Arc, Mutex};
 use crl_rollout_worker::{EpisodeSummary, TransitionBlock, WorkerConfig};
 use crl_shared::evaluation::Summary;
 use crl_shared::export::ExportedActor;
-use crl_shared::network::Mlp;
+use crl_shared::inference::MlpInference;
+use crl_shared::network::MlpWeights;
 use crl_shared::{EnvConfig, Scenario};
 use tokio::sync::{mpsc, watch, Notify};
 
@@ -18,7 +19,7 @@ pub struct Published {
     /// Version (updates when published).
     pub version: u64,
     /// The network, for `Act` and `Rollout`.
-    pub actor: Mlp,
+    pub actor: MlpInference,
     /// The same as safetensors bytes (`continuum-rl.actor.v1`), for workers and `GetPolicy`.
     pub bytes: Arc<Vec<u8>>,
     /// When packing began, microseconds since the Unix epoch (for the broadcast latency).
@@ -26,10 +27,11 @@ pub struct Published {
 }
 
 impl Published {
-    /// Packs `actor` as version `version`.
-    pub fn new(actor: Mlp, version: u64, env: &EnvConfig, scenario: &str) -> anyhow::Result<Self> {
+    /// Packs the actor `weights` as version `version`.
+    pub fn new(weights: MlpWeights, version: u64, env: &EnvConfig, scenario: &str) -> anyhow::Result<Self> {
         let published_unix_micros = crl_shared::unix_micros();
-        let exported = ExportedActor { weights: actor.to_weights()?, env: env.clone(), scenario: scenario.into(), version };
+        let actor = MlpInference::from_weights(&weights).map_err(anyhow::Error::msg)?;
+        let exported = ExportedActor { weights, env: env.clone(), scenario: scenario.into(), version };
         let bytes = exported.to_bytes().map_err(anyhow::Error::msg)?;
         Ok(Self { version, actor, bytes: Arc::new(bytes), published_unix_micros })
     }

@@ -13,7 +13,7 @@ use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
 use crl_shared::evaluation::{evaluate, Summary};
 use crl_shared::export::ExportedActor;
-use crl_shared::network::{ActorPolicy, Mlp};
+use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{ScenarioRegistry, Status};
 use serde_json::json;
@@ -275,8 +275,8 @@ pub fn act(a: ActArgs) -> Result<()> {
     if obs.len() != actor.weights.spec.in_dim {
         bail!("--obs has {} values, the actor expects {}", obs.len(), actor.weights.spec.in_dim);
     }
-    let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
-    let action = crl_shared::network::act_batch(&net, &obs, 1)?;
+    let net = MlpInference::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+    let action = net.forward(&obs, 1).map_err(anyhow::Error::msg)?;
     println!("{}", json!({ "action": action, "version": actor.version }));
     Ok(())
 }
@@ -347,8 +347,8 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
     actor.check_fits(&scenario).map_err(anyhow::Error::msg)?;
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
-    let net = Mlp::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
-    let (summary, records) = evaluate(&actor.env, &scenario, &mut ActorPolicy::new(net), seeds)?;
+    let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+    let (summary, records) = evaluate(&actor.env, &scenario, &mut policy, seeds)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?);
     } else {
