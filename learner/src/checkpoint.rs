@@ -8,6 +8,8 @@
 //! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`,
 //! `nstep_pending` (steps held back for n-step targets), `cloned`, `actor_frozen_until`,
 //! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning).
+//! TD3 adds `critic2.*`, `critic2_target.*`, `critic2_opt.{m,v}.*`, `critic2_opt_t` and
+//! `td3_noise_rng` (the target-smoothing noise stream).
 //!
 //! `checksum` is a CRC-32 over every tensor and every other metadata entry, so a flipped bit is
 //! refused like a torn file (files from before it existed load without one). Writing, keeping
@@ -25,7 +27,7 @@ use crl_shared::seeds::RngState;
 use crl_shared::Scenario;
 
 use crate::checkpoint_store::CheckpointStore;
-use crate::config::TrainConfig;
+use crate::config::{LearnerKind, TrainConfig};
 use crate::core::LearnerCore;
 use crate::ddpg::{network_specs, Ddpg};
 use crate::optim::AdamState;
@@ -70,6 +72,15 @@ fn core_parts(
     tensors.extend(net_tensors("critic_target", ct)?);
     tensors.extend(adam_tensors("actor_opt", a.actor(), &aopt));
     tensors.extend(adam_tensors("critic_opt", a.critic(), &copt));
+    let mut meta = HashMap::new();
+    if let Some(twin) = a.twin() {
+        tensors.extend(net_tensors("critic2", &twin.critic)?);
+        tensors.extend(net_tensors("critic2_target", &twin.target)?);
+        let st = twin.opt.state();
+        tensors.extend(adam_tensors("critic2_opt", &twin.critic, &st));
+        meta.insert("critic2_opt_t".into(), st.t.to_string());
+        meta.insert("td3_noise_rng".into(), serde_json::to_string(&RngState::of(&twin.rng))?);
+    }
     let (replay, inserts) = core.replay.snapshot();
     tensors.extend(replay);
     let demo_inserts = match &core.demos {
@@ -80,7 +91,6 @@ fn core_parts(
         }
         None => 0,
     };
-    let mut meta = HashMap::new();
     meta.insert("format".to_string(), format.to_string());
     meta.insert("config".into(), serde_json::to_string(cfg)?);
     meta.insert("scenario".into(), serde_json::to_string(scenario)?);
@@ -201,6 +211,15 @@ impl Parts {
         let progress: Progress = self.json("progress")?;
         let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
         agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        if cfg.learner == LearnerKind::Td3 {
+            let critic2 = self.net("critic2", &critic_spec)?;
+            let target2 = self.net("critic2_target", &critic_spec)?;
+            let opt2 = self.adam("critic2_opt", &critic2)?;
+            let rng: RngState = self.json("td3_noise_rng")?;
+            let rng = rng.restore().map_err(|e| anyhow!("checkpoint `td3_noise_rng`: {e}"))?;
+            agent = agent.with_twin(cfg.td3, critic2, Some(target2), rng)?;
+            agent.restore_twin_optimiser(opt2).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        }
         agent.actor_frozen_until = self.u64("actor_frozen_until")?;
         core.agent = agent;
         core.replay.restore(self.u64("replay_inserts")?, |n| self.lookup(n)).map_err(|e| anyhow!("checkpoint: {e}"))?;
@@ -334,8 +353,12 @@ mod tests {
 
     /// A trainer of `tiny_config` on medium after `steps` steps.
     fn trained(steps: usize) -> Trainer {
+        trained_with(tiny_config(), steps)
+    }
+
+    fn trained_with(cfg: TrainConfig, steps: usize) -> Trainer {
         let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let mut t = Trainer::new(tiny_config(), scenario).unwrap();
+        let mut t = Trainer::new(cfg, scenario).unwrap();
         for _ in 0..steps {
             t.step(&mut Quiet).unwrap();
         }
@@ -348,7 +371,23 @@ mod tests {
 
     #[test]
     fn resuming_a_checkpoint_gives_the_same_next_updates_as_an_uninterrupted_run() {
-        let mut a = trained(45);
+        resumes_bit_for_bit(tiny_config());
+    }
+
+    /// TD3's second critic, its target and optimiser and its noise stream are in the checkpoint
+    /// too (odd update counts, so the delayed actor step falls differently on each side of it).
+    #[test]
+    fn a_td3_run_resumes_bit_for_bit_too() {
+        let mut cfg = tiny_config();
+        cfg.learner = crate::config::LearnerKind::Td3;
+        cfg.td3.policy_delay = 3;
+        resumes_bit_for_bit(cfg);
+    }
+
+    fn resumes_bit_for_bit(cfg: TrainConfig) {
+        let td3 = cfg.learner == crate::config::LearnerKind::Td3;
+        let mut a = trained_with(cfg, 45);
+        assert_eq!(a.core.agent.twin().is_some(), td3);
         assert!(a.progress.updates > 0 && a.core.replay.inserts() > a.core.replay.capacity() as u64);
         let bytes = to_bytes(&a).unwrap();
         let mut b = from_bytes(&bytes).unwrap();
@@ -361,6 +400,10 @@ mod tests {
         assert_eq!(actor_values(&a), actor_values(&b), "bit-identical actors after resuming");
         let (ca, cb) = (a.core.agent.critic().to_weights().unwrap(), b.core.agent.critic().to_weights().unwrap());
         assert_eq!(ca, cb);
+        if let (Some(ta), Some(tb)) = (a.core.agent.twin(), b.core.agent.twin()) {
+            assert_eq!(ta.critic.to_weights().unwrap(), tb.critic.to_weights().unwrap());
+            assert_eq!(ta.target.to_weights().unwrap(), tb.target.to_weights().unwrap());
+        }
     }
 
     #[test]

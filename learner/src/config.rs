@@ -5,7 +5,7 @@ use crl_rollout_worker::WorkerConfig;
 use crl_shared::EnvConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::ddpg::DdpgConfig;
+use crate::ddpg::{DdpgConfig, Td3Config};
 
 /// How training interleaves acting and learning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,6 +125,9 @@ pub enum LearnerKind {
     /// DAgger (Ross et al. 2011): the actor regresses on the demonstrator's labels at the
     /// states its own noisy rollouts visit; no critic. Needs `worker.label_actions`.
     Dagger,
+    /// TD3 (Fujimoto et al. 2018): DDPG with a second critic (clipped double-Q targets), target
+    /// policy smoothing and delayed actor updates (`[td3]`); the rest of `[ddpg]` applies.
+    Td3,
 }
 
 /// Everything a training run needs.
@@ -142,6 +145,8 @@ pub struct TrainConfig {
     /// DDPG's hyperparameters (with `learner = "dagger"`, only the actor's network and optimiser
     /// and the batch size are used).
     pub ddpg: DdpgConfig,
+    /// TD3's own hyperparameters (with `learner = "td3"`).
+    pub td3: Td3Config,
     /// How the (local) worker acts.
     pub worker: WorkerConfig,
     /// Acting/learning interleaving and budgets.
@@ -161,6 +166,7 @@ impl Default for TrainConfig {
             env: EnvConfig::default(),
             learner: LearnerKind::Ddpg,
             ddpg: DdpgConfig::default(),
+            td3: Td3Config::default(),
             worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
             schedule: ScheduleConfig::default(),
             prioritized_replay: PriorityConfig::default(),
@@ -239,6 +245,15 @@ impl TrainConfig {
         }
         if !(p.epsilon.is_finite() && p.epsilon > 0.0) {
             return bad("prioritized_replay.epsilon", format!("must be a positive number, got {}", p.epsilon));
+        }
+        let t = &self.td3;
+        for (f, v) in [("td3.policy_noise", t.policy_noise), ("td3.noise_clip", t.noise_clip)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(f, format!("must be a finite number >= 0, got {v}"));
+            }
+        }
+        if t.policy_delay == 0 {
+            return bad("td3.policy_delay", "must be at least 1, got 0".into());
         }
         if self.learner == LearnerKind::Dagger && !self.worker.label_actions {
             return bad("learner", "\"dagger\" needs expert labels: set worker.label_actions = true".into());

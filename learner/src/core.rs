@@ -63,7 +63,10 @@ pub struct LearnerCore {
 impl LearnerCore {
     /// A fresh core for observations of `obs_dim` entries.
     pub fn new(cfg: &TrainConfig, obs_dim: usize) -> Result<Self> {
-        let agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
+        let mut agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
+        if cfg.learner == LearnerKind::Td3 {
+            agent = agent.with_twin_critic(cfg.td3, cfg.seed)?;
+        }
         if let Some(path) = &cfg.init_actor {
             agent.load_actor(&initial_actor(path, cfg)?)?;
         }
@@ -187,7 +190,8 @@ impl LearnerCore {
         }
         match self.cfg.learner {
             LearnerKind::Dagger => self.imitation_update(),
-            LearnerKind::Ddpg => self.ddpg_update(),
+            // TD3 is the same update; the agent holds its second critic.
+            LearnerKind::Ddpg | LearnerKind::Td3 => self.ddpg_update(),
         }
     }
 
@@ -280,7 +284,7 @@ mod tests {
             core.ingest(0, &block, false);
             let (main, other) = match learner {
                 LearnerKind::Dagger => (core.demos.as_ref().unwrap(), &core.replay),
-                LearnerKind::Ddpg => (&core.replay, core.demos.as_ref().unwrap()),
+                LearnerKind::Ddpg | LearnerKind::Td3 => (&core.replay, core.demos.as_ref().unwrap()),
             };
             assert_eq!(main.priority(0), Some(1.0), "{learner:?}: new rows start at the largest priority");
             assert_eq!(other.priority(0), None, "{learner:?}: the other buffer is uniform");

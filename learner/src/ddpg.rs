@@ -1,8 +1,13 @@
 //! DDPG (Lillicrap et al.; the paper's section 3.2): actor, critic, their targets and optimisers,
-//! and the update, in the paper's order.
+//! and the update, in the paper's order. With a second critic ([`Ddpg::with_twin_critic`]) the
+//! same agent is TD3 (Fujimoto et al. 2018): clipped double-Q targets, target policy smoothing
+//! and delayed actor and target updates.
 
 use candle_core::{Device, Result, Tensor};
 use crl_shared::network::{Architecture, Mlp, MlpSpec, OutputActivation};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::optim::{soft_update, Adam, AdamConfig, AdamState};
@@ -61,6 +66,42 @@ impl Default for DdpgConfig {
     }
 }
 
+/// TD3's own hyperparameters (`[td3]`, used with `learner = "td3"`); the defaults are the TD3
+/// paper's for actions in `[-1, 1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    /// Standard deviation of the Gaussian noise on the target action (0.2).
+    pub policy_noise: f64,
+    /// That noise is clipped to `[-noise_clip, noise_clip]` (0.5).
+    pub noise_clip: f64,
+    /// Critic updates per actor update; the targets move with the actor (2).
+    pub policy_delay: u64,
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self { policy_noise: 0.2, noise_clip: 0.5, policy_delay: 2 }
+    }
+}
+
+/// TD3's second critic, its target and optimiser, and the smoothing-noise stream.
+pub struct TwinCritic {
+    pub(crate) cfg: Td3Config,
+    pub(crate) critic: Mlp,
+    pub(crate) target: Mlp,
+    pub(crate) opt: Adam,
+    pub(crate) rng: ChaCha8Rng,
+}
+
+impl TwinCritic {
+    /// `n` target-smoothing noise values: `clip(N(0, policy_noise), -noise_clip, noise_clip)`.
+    pub(crate) fn smoothing_noise(&mut self, n: usize) -> Vec<f32> {
+        let (sigma, clip) = (self.cfg.policy_noise, self.cfg.noise_clip);
+        (0..n).map(|_| (self.rng.sample::<f64, _>(StandardNormal) * sigma).clamp(-clip, clip) as f32).collect()
+    }
+}
+
 /// What one update measured.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct UpdateStats {
@@ -99,6 +140,8 @@ pub struct Ddpg {
     matmul: Option<crate::sgemm::Matmul>,
     /// Updates before this count train only the critic (warm-up after behaviour cloning).
     pub(crate) actor_frozen_until: u64,
+    /// TD3's second critic; `None` is DDPG.
+    pub(crate) twin: Option<TwinCritic>,
 }
 
 /// Network shapes for an observation and action size.
@@ -142,7 +185,49 @@ impl Ddpg {
             scratch: Default::default(),
             matmul: None,
             actor_frozen_until: 0,
+            twin: None,
         })
+    }
+
+    /// Makes this agent TD3: a second critic initialised from `seed` (its target a copy).
+    pub fn with_twin_critic(self, cfg: Td3Config, seed: u64) -> Result<Self> {
+        let critic = Mlp::new(self.critic.spec().clone(), self.cfg.final_layer_init, crl_shared::seeds::mix(seed ^ 0xC2), &self.device)?;
+        let target = critic.deep_clone()?;
+        let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(seed ^ 0x7D3));
+        self.with_twin(cfg, critic, Some(target), rng)
+    }
+
+    /// Attaches a given second critic (and target, else a copy) and noise stream: a checkpoint's.
+    pub fn with_twin(mut self, cfg: Td3Config, critic: Mlp, target: Option<Mlp>, rng: ChaCha8Rng) -> Result<Self> {
+        if critic.spec() != self.critic.spec() {
+            candle_core::bail!("the second critic's shape differs from the first's");
+        }
+        let target = match target {
+            Some(t) => t,
+            None => critic.deep_clone()?,
+        };
+        let opt = Adam::new(critic.vars(), self.cfg.critic_optim);
+        self.twin = Some(TwinCritic { cfg, critic, target, opt, rng });
+        Ok(self)
+    }
+
+    /// TD3's second critic, if this agent is TD3.
+    pub fn twin(&self) -> Option<&TwinCritic> {
+        self.twin.as_ref()
+    }
+
+    /// Restores the second critic's optimiser state (after [`Self::with_twin`]).
+    pub fn restore_twin_optimiser(&mut self, s: AdamState) -> std::result::Result<(), String> {
+        self.twin.as_mut().ok_or("this agent has no second critic")?.opt.restore(s)
+    }
+
+    /// Whether this update (counting from 0) moves the actor and the targets: every update for
+    /// DDPG, every `policy_delay`-th for TD3.
+    pub(crate) fn is_policy_update(&self) -> bool {
+        match &self.twin {
+            Some(t) => (self.updates + 1).is_multiple_of(t.cfg.policy_delay),
+            None => true,
+        }
     }
 
     /// One update with the configured kernel and thread count.
@@ -173,39 +258,70 @@ impl Ddpg {
         // Eq. 21: y = r + gamma^k (1 - terminal) Q'(s', mu'(s')), the discount stored per
         // transition (k = 1 in the paper). Only terminal states mask the bootstrap; a truncated
         // episode's last transition bootstraps like any other.
-        let next_actions = self.actor_target.forward(&next_obs)?;
-        let q_next = self.critic_target.forward(&Tensor::cat(&[&next_obs, &next_actions], 1)?)?;
+        let mut next_actions = self.actor_target.forward(&next_obs)?;
+        if let Some(twin) = self.twin.as_mut() {
+            // TD3: smoothed target action, clipped to the action range.
+            let noise = Tensor::from_vec(twin.smoothing_noise(n * act_dim), (n, act_dim), &self.device)?;
+            next_actions = (next_actions + noise)?.clamp(-1f32, 1f32)?;
+        }
+        let next_sa = Tensor::cat(&[&next_obs, &next_actions], 1)?;
+        let mut q_next = self.critic_target.forward(&next_sa)?;
+        if let Some(twin) = &self.twin {
+            // TD3: the smaller of the two target critics.
+            q_next = q_next.minimum(&twin.target.forward(&next_sa)?)?;
+        }
         let y = (rewards + (discount * q_next)?)?.detach();
 
         // Eq. 20: critic regression onto y, each row weighted by its importance-sampling weight
         // under prioritised replay (1 when uniform).
-        let q = self.critic.forward(&Tensor::cat(&[&obs, &actions], 1)?)?;
-        let td = (&q - &y)?;
-        let critic_loss = match b.weights.is_empty() {
-            true => td.sqr()?.mean_all()?,
-            false => {
-                self.scratch.td_errors = td.flatten_all()?.to_vec1()?;
-                (td.sqr()? * Tensor::from_slice(&b.weights, (n, 1), &self.device)?)?.mean_all()?
-            }
+        let sa = Tensor::cat(&[&obs, &actions], 1)?;
+        let weights = match b.weights.is_empty() {
+            true => None,
+            false => Some(Tensor::from_slice(&b.weights, (n, 1), &self.device)?),
         };
+        let regress = |critic: &Mlp| -> Result<(Tensor, Tensor, Tensor)> {
+            let q = critic.forward(&sa)?;
+            let td = (&q - &y)?;
+            let loss = match &weights {
+                None => td.sqr()?.mean_all()?,
+                Some(w) => (td.sqr()? * w)?.mean_all()?,
+            };
+            Ok((q, td, loss))
+        };
+        if let Some(twin) = self.twin.as_mut() {
+            let (_, _, loss) = regress(&twin.critic)?;
+            twin.opt.step(&loss.backward()?)?;
+        }
+        let (q, td, critic_loss) = regress(&self.critic)?;
+        if weights.is_some() {
+            self.scratch.td_errors = td.flatten_all()?.to_vec1()?;
+        }
         let grads = critic_loss.backward()?;
         self.critic_opt.step(&grads)?;
 
-        // Eq. 18-19: the actor ascends Q(s, mu(s)) (through the critic just updated).
-        let mu = self.actor.forward(&obs)?;
-        let actor_loss = self.critic.forward(&Tensor::cat(&[&obs, &mu], 1)?)?.mean_all()?.neg()?;
-        let grads = actor_loss.backward()?;
-        self.actor_opt.step(&grads)?;
+        // Eq. 18-19: the actor ascends Q(s, mu(s)) (through the critic just updated); TD3 only
+        // every `policy_delay` updates, and its targets with it.
+        let mut actor_loss = 0.0;
+        if self.is_policy_update() {
+            let mu = self.actor.forward(&obs)?;
+            let loss = self.critic.forward(&Tensor::cat(&[&obs, &mu], 1)?)?.mean_all()?.neg()?;
+            let grads = loss.backward()?;
+            self.actor_opt.step(&grads)?;
+            actor_loss = loss.to_scalar::<f32>()?;
+            self.soft_update_targets()?;
+        }
+        self.updates += 1;
+        Ok(UpdateStats { critic_loss: critic_loss.to_scalar::<f32>()?, actor_loss, q_mean: q.mean_all()?.to_scalar::<f32>()? })
+    }
 
-        // Eq. 22: targets trail the online networks.
+    /// Eq. 22: targets trail the online networks (TD3's second target too).
+    pub(crate) fn soft_update_targets(&self) -> Result<()> {
         soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
-        self.updates += 1;
-        Ok(UpdateStats {
-            critic_loss: critic_loss.to_scalar::<f32>()?,
-            actor_loss: actor_loss.to_scalar::<f32>()?,
-            q_mean: q.mean_all()?.to_scalar::<f32>()?,
-        })
+        if let Some(t) = &self.twin {
+            soft_update(&t.target.vars(), &t.critic.vars(), self.cfg.tau)?;
+        }
+        Ok(())
     }
 
     /// One behaviour-cloning step of the actor toward the batch's actions (fused kernel).
@@ -264,6 +380,9 @@ impl Ddpg {
     /// Copies the online networks into the targets (after behaviour cloning).
     pub fn sync_targets(&self) -> Result<()> {
         self.actor_target.copy_from(&self.actor)?;
+        if let Some(t) = &self.twin {
+            t.target.copy_from(&t.critic)?;
+        }
         self.critic_target.copy_from(&self.critic)
     }
 
@@ -345,6 +464,80 @@ mod tests {
         }
         let s = agent.update(&b).unwrap();
         assert!(s.q_mean > 3.0, "Q = {} should grow toward 1 / (1 - 0.99)", s.q_mean);
+    }
+
+    fn values(nets: &[&Mlp]) -> Vec<f32> {
+        nets.iter().flat_map(|m| m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v)).collect()
+    }
+
+    /// TD3 moves the actor and every target only on each `policy_delay`-th update; both critics
+    /// move on every one.
+    #[test]
+    fn td3_delays_the_actor_and_the_targets() {
+        let td3 = Td3Config { policy_delay: 3, ..Td3Config::default() };
+        let mut agent = Ddpg::new(small(), 5, 3, 1).unwrap().with_twin_critic(td3, 1).unwrap();
+        let b = batch(32, 5, 0.99, 1.0);
+        let slow = |a: &Ddpg| {
+            let t = a.twin().unwrap();
+            values(&[a.actor(), a.targets().0, a.targets().1, &t.target])
+        };
+        let fast = |a: &Ddpg| values(&[a.critic(), &a.twin().unwrap().critic]);
+        let (slow0, mut fast_before) = (slow(&agent), fast(&agent));
+        for k in 1..=2 {
+            let s = agent.step(&b).unwrap();
+            assert_eq!(slow(&agent), slow0, "update {k} moved the actor or a target");
+            assert_eq!(s.actor_loss, 0.0);
+            let f = fast(&agent);
+            assert_ne!(f, fast_before, "update {k} left a critic alone");
+            fast_before = f;
+        }
+        agent.step(&b).unwrap();
+        let moved = slow(&agent);
+        let actor_len = values(&[agent.actor()]).len();
+        assert_ne!(moved[..actor_len], slow0[..actor_len], "the third update moves the actor");
+        assert_ne!(moved[actor_len..], slow0[actor_len..], "and the targets");
+    }
+
+    /// The target bootstraps from the smaller target critic: with the second target critic the
+    /// first's plus 10 the TD errors are DDPG's; with it minus 10 every bootstrapping row's
+    /// target falls by `10 discount`.
+    #[test]
+    fn td3_bootstraps_from_the_smaller_of_its_target_critics() {
+        let b = batch(32, 5, 0.9, 0.5);
+        let mut ddpg = Ddpg::new(small(), 5, 3, 4).unwrap();
+        ddpg.step(&b).unwrap();
+        let reference = ddpg.td_errors().to_vec();
+        let no_noise = Td3Config { policy_noise: 0.0, ..Td3Config::default() };
+        for shift in [10.0f32, -10.0] {
+            let fresh = Ddpg::new(small(), 5, 3, 4).unwrap();
+            let target = fresh.targets().1.deep_clone().unwrap();
+            let bias = &target.layers().last().unwrap().bias;
+            bias.set(&(bias.as_tensor() + shift as f64).unwrap()).unwrap();
+            let rng = ChaCha8Rng::seed_from_u64(0);
+            let mut td3 = fresh.with_twin(no_noise, Ddpg::new(small(), 5, 3, 9).unwrap().critic().clone(), Some(target), rng).unwrap();
+            td3.step(&b).unwrap();
+            let expect_shift = shift.min(0.0);
+            for (i, (got, want)) in td3.td_errors().iter().zip(&reference).enumerate() {
+                let want = want - 0.9 * expect_shift;
+                assert!((got - want).abs() < 1e-4, "shift {shift}, row {i}: {got} vs {want}");
+            }
+        }
+    }
+
+    #[test]
+    fn td3_smoothing_noise_is_gaussian_and_clipped() {
+        let agent = |cfg| Ddpg::new(small(), 5, 3, 1).unwrap().with_twin_critic(cfg, 1).unwrap();
+        let mut a = agent(Td3Config { policy_noise: 1.0, noise_clip: 0.5, policy_delay: 2 });
+        let e = a.twin.as_mut().unwrap().smoothing_noise(10_000);
+        assert!(e.iter().all(|v| v.abs() <= 0.5));
+        let at_clip = e.iter().filter(|v| v.abs() == 0.5).count();
+        // P(|N(0, 1)| > 0.5) = 0.617.
+        assert!((5_700..6_600).contains(&at_clip), "{at_clip} of 10000 clipped");
+        let mut a = agent(Td3Config { policy_noise: 0.2, noise_clip: 10.0, policy_delay: 2 });
+        let e = a.twin.as_mut().unwrap().smoothing_noise(10_000);
+        let mean = e.iter().sum::<f32>() / 1e4;
+        let sd = (e.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 1e4).sqrt();
+        assert!(mean.abs() < 0.01 && (sd - 0.2).abs() < 0.01, "mean {mean}, sd {sd}");
     }
 
     #[test]

@@ -15,7 +15,7 @@ use candle_core::{bail, CpuStorage, Result, Storage, StorageRef, Var};
 use crl_shared::network::{Activation, Mlp, OutputActivation};
 
 use crate::ddpg::{Ddpg, UpdateStats};
-use crate::optim::soft_update;
+use crate::optim::Adam;
 use crate::replay::Batch;
 use crate::sgemm::{Matmul as Mm, Operand};
 
@@ -196,6 +196,7 @@ fn backward(
 #[derive(Default)]
 pub struct FusedScratch {
     sa: Vec<f32>,
+    next_action: Vec<f32>,
     actor_acts: Activations,
     critic_acts: Activations,
     target_actor_acts: Activations,
@@ -212,6 +213,31 @@ pub struct FusedScratch {
     pub(crate) td_errors: Vec<f32>,
     /// Per-row label error `|mu(s) - a|` of the last behaviour-cloning step.
     pub(crate) label_errors: Vec<f32>,
+}
+
+/// Eq. 20 for one critic: one Adam step on `mean w (Q(s, a) - y)^2` (gradient `2 w (Q - y) / n`;
+/// `w` the row's importance-sampling weight, 1 when uniform), `s.sa` holding the batch's
+/// `[s, a]` rows and `s.y` the targets. Returns the loss and the mean Q before the step; the rows'
+/// TD errors stay in `s.td_errors`.
+fn critic_step(critic: &Mlp, opt: &mut Adam, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<(f32, f32)> {
+    let n = b.len;
+    let out = {
+        let c_vars = critic.vars();
+        let c = Params::lock(&c_vars)?;
+        forward(critic, &c, &s.sa, n, &mut s.critic_acts, mm);
+        let q = s.critic_acts.layers.last().expect("layers");
+        s.td_errors.clear();
+        s.td_errors.extend(q.iter().zip(&s.y).map(|(q, y)| q - y));
+        let loss = s.td_errors.iter().enumerate().map(|(i, e)| row_weight(b, i) * e * e).sum::<f32>() / n as f32;
+        let q_mean = q.iter().sum::<f32>() / n as f32;
+        s.d_q.clear();
+        s.d_q.extend(s.td_errors.iter().enumerate().map(|(i, e)| 2.0 * row_weight(b, i) * e / n as f32));
+        s.critic_grads.resize_with(c_vars.len(), Vec::new);
+        backward(critic, &c, &s.sa, n, &s.critic_acts, &s.d_q, Some(&mut s.critic_grads), None, &mut s.back, mm);
+        (loss, q_mean)
+    };
+    opt.step_with_grads(&s.critic_grads)?;
+    Ok(out)
 }
 
 /// The weight of row `i`: its importance-sampling weight, or 1 for a uniform batch.
@@ -243,58 +269,54 @@ impl Ddpg {
     pub fn update_fused_with_demos(&mut self, b: &Batch, demos: Option<&Batch>, s: &mut FusedScratch, mm: &mut Mm) -> Result<UpdateStats> {
         flush_denormals();
         self.fused_targets(b, s, mm)?;
-        let (critic_loss, q_mean) = self.fused_critic_step(b, s, mm)?;
-        let actor_loss = if self.updates < self.actor_frozen_until {
+        let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
+        concat_rows(&b.obs, &b.actions, n, d, a, &mut s.sa);
+        if let Some(twin) = self.twin.as_mut() {
+            // TD3's second critic first, so the TD errors left for the priorities are the first's.
+            critic_step(&twin.critic, &mut twin.opt, b, s, mm)?;
+        }
+        let (critic_loss, q_mean) = critic_step(&self.critic, &mut self.critic_opt, b, s, mm)?;
+        let mut actor_loss = 0.0;
+        if self.is_policy_update() {
             // Critic warm-up after behaviour cloning: the actor waits for a calibrated critic.
-            0.0
-        } else {
-            self.fused_actor_step(b, demos.filter(|_| self.cfg.bc_weight > 0.0), s, mm)?
-        };
-        // Eq. 22.
-        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
-        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
+            if self.updates >= self.actor_frozen_until {
+                actor_loss = self.fused_actor_step(b, demos.filter(|_| self.cfg.bc_weight > 0.0), s, mm)?;
+            }
+            self.soft_update_targets()?;
+        }
         self.updates += 1;
         Ok(UpdateStats { critic_loss, actor_loss, q_mean })
     }
 
-    /// Eq. 21: `y = r + discount Q'(s', mu'(s'))`, `discount = gamma^k (1 - terminal)`, into `s.y`.
-    fn fused_targets(&self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<()> {
+    /// Eq. 21: `y = r + discount Q'(s', mu'(s'))`, `discount = gamma^k (1 - terminal)`, into `s.y`;
+    /// for TD3 `y = r + discount min(Q1', Q2')(s', clip(mu'(s') + noise, -1, 1))`.
+    fn fused_targets(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<()> {
         let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
         let (at_vars, ct_vars) = (self.actor_target.vars(), self.critic_target.vars());
         let (at, ct) = (Params::lock(&at_vars)?, Params::lock(&ct_vars)?);
         forward(&self.actor_target, &at, &b.next_obs, n, &mut s.target_actor_acts, mm);
-        let next_mu = s.target_actor_acts.layers.last().expect("layers");
-        concat_rows(&b.next_obs, next_mu, n, d, a, &mut s.sa);
+        s.next_action.clear();
+        s.next_action.extend_from_slice(s.target_actor_acts.layers.last().expect("layers"));
+        if let Some(twin) = self.twin.as_mut() {
+            for (v, e) in s.next_action.iter_mut().zip(twin.smoothing_noise(n * a)) {
+                *v = (*v + e).clamp(-1.0, 1.0);
+            }
+        }
+        concat_rows(&b.next_obs, &s.next_action, n, d, a, &mut s.sa);
         forward(&self.critic_target, &ct, &s.sa, n, &mut s.target_critic_acts, mm);
-        let q_next = s.target_critic_acts.layers.last().expect("layers");
         s.y.clear();
-        s.y.extend((0..n).map(|i| b.rewards[i] + b.discount[i] * q_next[i]));
+        s.y.extend_from_slice(s.target_critic_acts.layers.last().expect("layers"));
+        if let Some(twin) = &self.twin {
+            let t_vars = twin.target.vars();
+            let tp = Params::lock(&t_vars)?;
+            forward(&twin.target, &tp, &s.sa, n, &mut s.target_critic_acts, mm);
+            let q2 = s.target_critic_acts.layers.last().expect("layers");
+            s.y.iter_mut().zip(q2).for_each(|(q, q2)| *q = q.min(*q2));
+        }
+        for (i, q) in s.y.iter_mut().enumerate() {
+            *q = b.rewards[i] + b.discount[i] * *q;
+        }
         Ok(())
-    }
-
-    /// Eq. 20: one Adam step on `mean w (Q(s, a) - y)^2` (gradient `2 w (Q - y) / n`; `w` the
-    /// row's importance-sampling weight, 1 when uniform). Returns the loss and the mean Q before
-    /// the step; the rows' TD errors stay in `s.td_errors`.
-    fn fused_critic_step(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<(f32, f32)> {
-        let (n, d, a) = (b.len, self.actor.spec().in_dim, self.actor.spec().out_dim);
-        let out = {
-            let c_vars = self.critic.vars();
-            let c = Params::lock(&c_vars)?;
-            concat_rows(&b.obs, &b.actions, n, d, a, &mut s.sa);
-            forward(&self.critic, &c, &s.sa, n, &mut s.critic_acts, mm);
-            let q = s.critic_acts.layers.last().expect("layers");
-            s.td_errors.clear();
-            s.td_errors.extend(q.iter().zip(&s.y).map(|(q, y)| q - y));
-            let loss = s.td_errors.iter().enumerate().map(|(i, e)| row_weight(b, i) * e * e).sum::<f32>() / n as f32;
-            let q_mean = q.iter().sum::<f32>() / n as f32;
-            s.d_q.clear();
-            s.d_q.extend(s.td_errors.iter().enumerate().map(|(i, e)| 2.0 * row_weight(b, i) * e / n as f32));
-            s.critic_grads.resize_with(c_vars.len(), Vec::new);
-            backward(&self.critic, &c, &s.sa, n, &s.critic_acts, &s.d_q, Some(&mut s.critic_grads), None, &mut s.back, mm);
-            (loss, q_mean)
-        };
-        self.critic_opt.step_with_grads(&s.critic_grads)?;
-        Ok(out)
     }
 
     /// Eq. 18-19: one Adam step on `-mean Q(s, mu(s))`, backpropagated through the (updated)
@@ -406,10 +428,11 @@ mod tests {
 
     fn params(agent: &Ddpg) -> Vec<f32> {
         let (at, ct) = agent.targets();
-        [agent.actor(), agent.critic(), at, ct]
-            .iter()
-            .flat_map(|m| m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v))
-            .collect()
+        let mut nets = vec![agent.actor(), agent.critic(), at, ct];
+        if let Some(t) = agent.twin() {
+            nets.extend([&t.critic, &t.target]);
+        }
+        nets.iter().flat_map(|m| m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v)).collect()
     }
 
     fn check(arch: Architecture, kernel: Kernel, threads: usize) {
@@ -418,8 +441,11 @@ mod tests {
 
     fn check_batches(arch: Architecture, kernel: Kernel, threads: usize, make: impl Fn(usize) -> Batch) {
         let cfg = DdpgConfig { actor_architecture: arch, critic_architecture: arch, tau: 0.05, ..DdpgConfig::default() };
-        let mut plain = Ddpg::new(cfg.clone(), 9, 3, 11).unwrap();
-        let mut fused = Ddpg::new(cfg, 9, 3, 11).unwrap();
+        check_agents(arch, || Ddpg::new(cfg.clone(), 9, 3, 11).unwrap(), kernel, threads, make);
+    }
+
+    fn check_agents(arch: Architecture, agent: impl Fn() -> Ddpg, kernel: Kernel, threads: usize, make: impl Fn(usize) -> Batch) {
+        let (mut plain, mut fused) = (agent(), agent());
         let mut scratch = FusedScratch::default();
         let mut mm = Mm::new(kernel, threads);
         for k in 0..8 {
@@ -446,6 +472,18 @@ mod tests {
     fn fused_update_matches_the_candle_autograd_update() {
         for arch in [Architecture::A1, Architecture::A2, Architecture::A3, Architecture::A4] {
             check(arch, best_kernel(), 1);
+        }
+    }
+
+    /// TD3 (second critic, smoothed targets, delayed actor): both kernels draw the same noise
+    /// and agree on every network, including the second critic and its target.
+    #[test]
+    fn fused_td3_update_matches_the_candle_autograd_one() {
+        for arch in [Architecture::A1, Architecture::A2] {
+            let cfg = DdpgConfig { actor_architecture: arch, critic_architecture: arch, tau: 0.05, ..DdpgConfig::default() };
+            let td3 = crate::ddpg::Td3Config { policy_noise: 0.3, ..Default::default() };
+            let agent = || Ddpg::new(cfg.clone(), 9, 3, 11).unwrap().with_twin_critic(td3, 11).unwrap();
+            check_agents(arch, agent, best_kernel(), 1, |k| batch(32, 9, k as f32));
         }
     }
 

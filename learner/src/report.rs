@@ -68,6 +68,11 @@ pub fn variants(best: &TrainConfig, best_source: &str) -> Vec<Variant> {
     vec![
         Variant { name: "paper", what: "DDPG as the paper configures it (Table 4)".into(), cfg: paper.clone() },
         Variant { name: "best", what: format!("our best ({})", best_source), cfg: best.clone() },
+        Variant {
+            name: "td3",
+            what: "TD3 with the paper's settings (clipped double Q, target smoothing, delayed actor; `[td3]` defaults)".into(),
+            cfg: with(&paper, &|c| c.learner = LearnerKind::Td3),
+        },
         Variant { name: "arch-a1", what: "A1: [256, 128] ReLU".into(), cfg: arch(Architecture::A1) },
         Variant { name: "arch-a3", what: "A3: [512, 512] leaky ReLU".into(), cfg: arch(Architecture::A3) },
         Variant { name: "arch-a4", what: "A4: [128, 128, 128] tanh".into(), cfg: arch(Architecture::A4) },
@@ -122,16 +127,25 @@ impl Job {
     }
 }
 
-/// Table 5's runs (paper and best on every scenario, `seeds` seeds), then the ablations'
+/// The methods of Table 5, trained on every scenario over `--seeds` seeds: the paper's DDPG, TD3
+/// with the same settings (beyond the paper), our best.
+pub const TABLE5_VARIANTS: [&str; 3] = ["paper", "td3", "best"];
+
+/// Whether `variant` is one of Table 5's methods (else an ablation).
+pub fn in_table5(variant: &str) -> bool {
+    TABLE5_VARIANTS.contains(&variant)
+}
+
+/// Table 5's runs (its methods on every scenario, `seeds` seeds), then the ablations'
 /// (`ablation_seeds` seeds on [`ABLATION_SCENARIO`]; their paper and best rows reuse Table 5's).
 pub fn jobs(variants: &[Variant], seeds: u64, ablation_seeds: u64) -> Vec<Job> {
     let mut out = Vec::new();
-    for v in variants.iter().filter(|v| matches!(v.name, "paper" | "best")) {
+    for v in variants.iter().filter(|v| in_table5(v.name)) {
         for s in SCENARIOS {
             out.extend((0..seeds).map(|seed| Job { variant: v.name, scenario: s.into(), seed }));
         }
     }
-    for v in variants.iter().filter(|v| !matches!(v.name, "paper" | "best")) {
+    for v in variants.iter().filter(|v| !in_table5(v.name)) {
         out.extend((0..ablation_seeds).map(|seed| Job { variant: v.name, scenario: ABLATION_SCENARIO.into(), seed }));
     }
     out
@@ -521,6 +535,7 @@ fn learner_name(cfg: &TrainConfig) -> String {
     match cfg.learner {
         LearnerKind::Ddpg => "DDPG".into(),
         LearnerKind::Dagger => "DAgger".into(),
+        LearnerKind::Td3 => "TD3".into(),
     }
 }
 
@@ -545,7 +560,7 @@ impl ReportInputs<'_> {
         let seeds: Vec<u64> = self
             .runs
             .iter()
-            .filter(|r| rows.iter().any(|(v, _)| *v == r.job.variant) && !matches!(r.job.variant, "paper" | "best"))
+            .filter(|r| rows.iter().any(|(v, _)| *v == r.job.variant) && !in_table5(r.job.variant))
             .map(|r| r.job.seed)
             .collect();
         out.push_str("| setting | success | collision | effectiveness | env steps | wall | paper says |\n|---|---|---|---|---|---|---|\n");
@@ -601,9 +616,10 @@ impl ReportInputs<'_> {
         o.push_str("| scenario | method | success | per seed | pooled | over solvable | collision | effectiveness | training time | env steps | convergence episode |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
         for (scenario, success, eff, hours, conv) in PAPER_TABLE5 {
             let _ = writeln!(o, "| {scenario} | paper (RTX 4090) | {success:.0}% | | | | | {eff:.1} | {hours} h | | {conv} |");
-            for variant in ["paper", "best"] {
+            for variant in TABLE5_VARIANTS {
                 let what = match variant {
                     "paper" => "DDPG, paper settings (ours)".to_string(),
+                    "td3" => "TD3, paper settings (ours, beyond the paper)".to_string(),
                     _ => format!("our best ({})", self.best().map_or("-".into(), |b| learner_name(&b.cfg))),
                 };
                 match self.agg(variant, scenario) {
@@ -787,8 +803,9 @@ mod tests {
         let j = jobs(&v, 3, 1);
         assert_eq!(j.iter().filter(|j| j.variant == "paper").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "best").count(), 9);
-        assert_eq!(j.len(), 18 + (v.len() - 2));
-        assert!(j.iter().filter(|j| !matches!(j.variant, "paper" | "best")).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
+        assert_eq!(j.iter().filter(|j| j.variant == "td3").count(), 9);
+        assert_eq!(j.len(), 27 + (v.len() - 3));
+        assert!(j.iter().filter(|j| !in_table5(j.variant)).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
         let names: std::collections::BTreeSet<&str> = v.iter().map(|v| v.name).collect();
         assert_eq!(names.len(), v.len(), "variant names are unique");
         for v in &v {

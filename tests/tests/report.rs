@@ -37,7 +37,14 @@ fn check_report(md_path: &Path) -> String {
         at += i;
     }
     for scenario in ["easy", "medium", "hard"] {
-        for method in ["paper (RTX 4090)", "DDPG, paper settings (ours)", "our best (DAgger)", "classical baseline", "oracle ceiling"] {
+        for method in [
+            "paper (RTX 4090)",
+            "DDPG, paper settings (ours)",
+            "TD3, paper settings (ours, beyond the paper)",
+            "our best (DAgger)",
+            "classical baseline",
+            "oracle ceiling",
+        ] {
             assert!(md.contains(&format!("| {scenario} | {method}")), "no {method} row for {scenario}");
         }
         assert!(md.contains(&format!("### {scenario}")), "no figures for {scenario}");
@@ -83,14 +90,14 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     args.extend(common.map(String::from));
     args.extend(["--runs-dir".into(), s(&runs), "--out".into(), s(&first)]);
     let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
-    assert!(log.contains("17 runs (0 already finished"), "the plan is said up front: {log}");
+    assert!(log.contains("20 runs (0 already finished"), "the plan is said up front: {log}");
     assert!(log.contains("Estimated"), "{log}");
     let a = check_report(&first);
     assert!(a.contains("--budget-minutes 2: each run up to"), "the budget is stated");
 
     let kept = first.parent().unwrap().join("results/runs");
     let kept_runs: Vec<_> = std::fs::read_dir(&kept).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
-    assert_eq!(kept_runs.len(), 17, "{kept_runs:?}");
+    assert_eq!(kept_runs.len(), 20, "{kept_runs:?}");
     for run in &kept_runs {
         assert!(run.join("report_eval.json").is_file() && run.join("config.toml").is_file(), "{}", run.display());
         assert!(
@@ -114,6 +121,26 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let out = crl(&["report", "--seeds", "1", "--from-runs", empty.to_str().unwrap(), "--out", second.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no finished run for 17 of the report's 17 runs") && err.contains("easy-paper-s0-*"), "{err}");
+    assert!(err.contains("no finished run for 20 of the report's 20 runs") && err.contains("easy-paper-s0-*"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The committed `docs/results.md` links only files that are committed beside it (the kept runs'
+/// figures once sat under a git-ignored path, and a clean checkout showed broken images).
+#[test]
+fn the_committed_results_link_only_files_in_the_checkout() {
+    let docs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs");
+    let md = std::fs::read_to_string(docs.join("results.md")).unwrap();
+    let links: Vec<&str> = md.split("](").skip(1).filter_map(|l| l.split(')').next()).filter(|l| !l.contains("://")).collect();
+    assert!(links.len() >= 13, "{links:?}");
+    for link in links {
+        let path = docs.join(link.split('#').next().unwrap());
+        assert!(path.exists(), "docs/results.md links {link}, which is not in the checkout");
+    }
+    let kept = docs.join("results/runs");
+    let ignored = std::process::Command::new("git").arg("check-ignore").arg("-q").arg(kept.join("x/config.toml")).status();
+    if let Ok(status) = ignored {
+        // 0: ignored; 1: not ignored; 128: not a git checkout (a source tarball), nothing to check.
+        assert_ne!(status.code(), Some(0), "{} is git-ignored, so the kept runs would not be committed", kept.display());
+    }
 }

@@ -424,7 +424,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         .map(|s| {
             let curves = outcomes
                 .iter()
-                .filter(|r| r.job.scenario == *s && matches!(r.job.variant, "paper" | "best"))
+                .filter(|r| r.job.scenario == *s && report::in_table5(r.job.variant))
                 .map(|r| (format!("{} s{}", r.job.variant, r.job.seed), r.curve.iter().map(|p| (p.wall_s, p.success)).collect()))
                 .collect();
             (s.to_string(), curves)
