@@ -359,6 +359,9 @@ impl Ddpg {
     pub fn scale_learning_rates(&mut self, scale: f64) {
         self.actor_opt.set_lr(self.cfg.actor_optim.lr * scale);
         self.critic_opt.set_lr(self.cfg.critic_optim.lr * scale);
+        if let Some(t) = self.twin.as_mut() {
+            t.opt.set_lr(self.cfg.critic_optim.lr * scale);
+        }
     }
 
     /// The next `updates` updates train only the critic (the fused kernel's warm-up).

@@ -8,7 +8,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Context, Result};
-use crl_shared::config::ObservationPreset;
+use crl_shared::config::{CollisionMode, ObservationPreset};
 use crl_shared::evaluation::{convergence_episode, effectiveness_score, evaluate, EpisodeRecord, Rate, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::ActorPolicy;
@@ -73,6 +73,14 @@ pub fn variants(best: &TrainConfig, best_source: &str) -> Vec<Variant> {
             what: "TD3 with the paper's settings (clipped double Q, target smoothing, delayed actor; `[td3]` defaults)".into(),
             cfg: with(&paper, &|c| c.learner = LearnerKind::Td3),
         },
+        Variant {
+            name: "body",
+            what: "our best with whole-body collision and the `body` observation".into(),
+            cfg: with(best, &|c| {
+                c.env.collision = CollisionMode::Body;
+                c.env.observation = ObservationPreset::Body;
+            }),
+        },
         Variant { name: "arch-a1", what: "A1: [256, 128] ReLU".into(), cfg: arch(Architecture::A1) },
         Variant { name: "arch-a3", what: "A3: [512, 512] leaky ReLU".into(), cfg: arch(Architecture::A3) },
         Variant { name: "arch-a4", what: "A4: [128, 128, 128] tanh".into(), cfg: arch(Architecture::A4) },
@@ -127,25 +135,34 @@ impl Job {
     }
 }
 
-/// The methods of Table 5, trained on every scenario over `--seeds` seeds: the paper's DDPG, TD3
-/// with the same settings (beyond the paper), our best.
+/// The methods of Table 5: the paper's DDPG, TD3 with the same settings (beyond the paper), our
+/// best.
 pub const TABLE5_VARIANTS: [&str; 3] = ["paper", "td3", "best"];
 
-/// Whether `variant` is one of Table 5's methods (else an ablation).
+/// The variants trained on every scenario over `--seeds` seeds: Table 5's and our best with
+/// whole-body collision (the rest are ablations on [`ABLATION_SCENARIO`]).
+pub const EVERY_SCENARIO_VARIANTS: [&str; 4] = ["paper", "td3", "best", "body"];
+
+/// Whether `variant` is one of Table 5's methods.
 pub fn in_table5(variant: &str) -> bool {
     TABLE5_VARIANTS.contains(&variant)
 }
 
-/// Table 5's runs (its methods on every scenario, `seeds` seeds), then the ablations'
-/// (`ablation_seeds` seeds on [`ABLATION_SCENARIO`]; their paper and best rows reuse Table 5's).
+/// Whether `variant` is trained on every scenario (else it is an ablation).
+pub fn on_every_scenario(variant: &str) -> bool {
+    EVERY_SCENARIO_VARIANTS.contains(&variant)
+}
+
+/// The runs on every scenario (`seeds` seeds each), then the ablations' (`ablation_seeds` seeds
+/// on [`ABLATION_SCENARIO`]; their paper and best rows reuse Table 5's).
 pub fn jobs(variants: &[Variant], seeds: u64, ablation_seeds: u64) -> Vec<Job> {
     let mut out = Vec::new();
-    for v in variants.iter().filter(|v| in_table5(v.name)) {
+    for v in variants.iter().filter(|v| on_every_scenario(v.name)) {
         for s in SCENARIOS {
             out.extend((0..seeds).map(|seed| Job { variant: v.name, scenario: s.into(), seed }));
         }
     }
-    for v in variants.iter().filter(|v| !in_table5(v.name)) {
+    for v in variants.iter().filter(|v| !on_every_scenario(v.name)) {
         out.extend((0..ablation_seeds).map(|seed| Job { variant: v.name, scenario: ABLATION_SCENARIO.into(), seed }));
     }
     out
@@ -497,6 +514,8 @@ pub struct ReportInputs<'a> {
     pub baseline: &'a BTreeMap<String, Summary>,
     /// Oracle verdicts per scenario.
     pub oracle: &'a BTreeMap<String, OracleVerdicts>,
+    /// The same with whole-body collision.
+    pub body_oracle: &'a BTreeMap<String, OracleVerdicts>,
     /// Evaluation episodes per run and their first seed.
     pub episodes: u64,
     /// First evaluation seed.
@@ -540,6 +559,58 @@ fn learner_name(cfg: &TrainConfig) -> String {
 }
 
 impl ReportInputs<'_> {
+    /// Whole-body collision (the paper's future work): our best with the tip checked (Table 5)
+    /// beside our best trained and evaluated with the whole backbone checked, and the oracle
+    /// under each rule.
+    fn body_section(&self, o: &mut String) {
+        let env = crl_shared::EnvConfig::default();
+        o.push_str("## Beyond the paper: whole-body collision
+
+");
+        let _ = writeln!(
+            o,
+            "The paper checks only the tip against the obstacles (its Fig. 4 shows the backbone crossing them). Here {} points per section along the whole backbone are checked, in training and in evaluation, on the same held-out episodes; the `body` observation adds, per obstacle, the backbone point nearest to it. \"Over solvable\" counts the episodes the oracle solves under the same rule.\n",
+            env.body_points_per_section
+        );
+        o.push_str("| scenario | method | success | per seed | over solvable | collision | effectiveness | env steps |
+|---|---|---|---|---|---|---|---|
+");
+        for scenario in SCENARIOS {
+            for (variant, oracle, what) in [
+                ("best", self.oracle.get(scenario), "our best, tip collision (Table 5)"),
+                ("body", self.body_oracle.get(scenario), "our best, whole-body collision, `body` observation"),
+            ] {
+                let runs = self.runs_of(variant, scenario);
+                if runs.is_empty() {
+                    let _ = writeln!(o, "| {scenario} | {what} | not run | | | | | |");
+                    continue;
+                }
+                let a = aggregate(&runs, oracle, self.max_steps);
+                let _ = writeln!(
+                    o,
+                    "| {scenario} | {what} | {} | {} | {} | {} | {:.1} | {:.0} |",
+                    interval(&a),
+                    seeds_list(&a),
+                    a.solvable,
+                    pct(a.collision),
+                    a.effectiveness,
+                    a.env_steps
+                );
+            }
+            for (oracle, rule) in [(self.oracle.get(scenario), "tip"), (self.body_oracle.get(scenario), "whole-body")] {
+                if let Some(v) = oracle {
+                    let _ = writeln!(
+                        o,
+                        "| {scenario} | oracle ceiling, {rule} collision | {} | | | | {:.1} | |",
+                        v.solvable(self.max_steps),
+                        v.effectiveness(self.max_steps)
+                    );
+                }
+            }
+        }
+        o.push('\n');
+    }
+
     fn best(&self) -> Option<&Variant> {
         self.variants.iter().find(|v| v.name == "best")
     }
@@ -560,7 +631,7 @@ impl ReportInputs<'_> {
         let seeds: Vec<u64> = self
             .runs
             .iter()
-            .filter(|r| rows.iter().any(|(v, _)| *v == r.job.variant) && !in_table5(r.job.variant))
+            .filter(|r| rows.iter().any(|(v, _)| *v == r.job.variant) && !on_every_scenario(r.job.variant))
             .map(|r| r.job.seed)
             .collect();
         out.push_str("| setting | success | collision | effectiveness | env steps | wall | paper says |\n|---|---|---|---|---|---|---|\n");
@@ -715,6 +786,7 @@ impl ReportInputs<'_> {
         );
         let ours_obs = format!("ours: `{best_obs}`");
         self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", ours_obs.as_str())]);
+        self.body_section(&mut o);
 
         o.push_str("## Time to success\n\n");
         let _ = writeln!(
@@ -804,8 +876,9 @@ mod tests {
         assert_eq!(j.iter().filter(|j| j.variant == "paper").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "best").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "td3").count(), 9);
-        assert_eq!(j.len(), 27 + (v.len() - 3));
-        assert!(j.iter().filter(|j| !in_table5(j.variant)).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
+        assert_eq!(j.iter().filter(|j| j.variant == "body").count(), 9);
+        assert_eq!(j.len(), 36 + (v.len() - 4));
+        assert!(j.iter().filter(|j| !on_every_scenario(j.variant)).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
         let names: std::collections::BTreeSet<&str> = v.iter().map(|v| v.name).collect();
         assert_eq!(names.len(), v.len(), "variant names are unique");
         for v in &v {

@@ -63,6 +63,10 @@ pub enum ObservationPreset {
     /// the goal, and for each obstacle the one that moves it straight away. Both are functions of
     /// the state (curvatures, goal, obstacles) that an MLP would otherwise have to learn.
     Kinematic,
+    /// `kinematic` plus, per obstacle, where the robot's body comes nearest to it: the offset from
+    /// that backbone point to the centre, its clearance and its position along the robot. For
+    /// whole-body collision, where the tip's distances no longer say what collides.
+    Body,
 }
 
 /// Parameters of the `kinematic` observation features.

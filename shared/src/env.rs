@@ -10,7 +10,7 @@ use crate::episode::{generate, Episode};
 use crate::error::{ConfigError, EnvError};
 use crate::geometry::{distance, distance_squared, Point};
 use crate::kinematics::{backbone_into, forward, Curvatures, SECTIONS};
-use crate::observation::{ObservationInputs, ObservationLayout};
+use crate::observation::{NearestPoint, ObservationInputs, ObservationLayout};
 use crate::reward::{step_reward, RewardInputs};
 use crate::scenario::Scenario;
 
@@ -86,6 +86,8 @@ pub struct Env {
     /// Distance of the nearest checked point to each obstacle (collision and penalty): the tip
     /// distances in tip mode, the nearest backbone point in body mode.
     contact_distances: Vec<f64>,
+    /// The checked point nearest to each obstacle (the `body` observation).
+    nearest: Vec<NearestPoint>,
     /// Scratch for backbone points in body mode, reused every step.
     body: Vec<Point>,
     last_action: [f32; SECTIONS],
@@ -117,6 +119,7 @@ impl Env {
             status: Status::Running,
             tip_distances: vec![0.0; n],
             contact_distances: vec![0.0; n],
+            nearest: vec![NearestPoint::default(); n],
             body,
             last_action: [0.0; SECTIONS],
         };
@@ -230,13 +233,26 @@ impl Env {
             *d = distance(&self.tip, c);
         }
         match self.cfg.collision {
-            CollisionMode::Tip => self.contact_distances.copy_from_slice(&self.tip_distances),
+            CollisionMode::Tip => {
+                self.contact_distances.copy_from_slice(&self.tip_distances);
+                self.nearest.fill(NearestPoint { point: self.tip, arc: 1.0 });
+            }
             CollisionMode::Body => {
                 self.body.clear();
-                backbone_into(&self.q, &self.cfg.robot.section_lengths, self.cfg.body_points_per_section, &mut self.body);
-                for (d, c) in self.contact_distances.iter_mut().zip(&self.episode.obstacles) {
-                    let nearest = self.body.iter().map(|p| distance_squared(p, c)).fold(f64::INFINITY, f64::min);
-                    *d = nearest.sqrt();
+                let (lengths, per) = (&self.cfg.robot.section_lengths, self.cfg.body_points_per_section);
+                backbone_into(&self.q, lengths, per, &mut self.body);
+                for ((d, n), c) in self.contact_distances.iter_mut().zip(&mut self.nearest).zip(&self.episode.obstacles) {
+                    let (at, d2) = self
+                        .body
+                        .iter()
+                        .map(|p| distance_squared(p, c))
+                        .enumerate()
+                        .fold((0, f64::INFINITY), |best, (i, d2)| if d2 < best.1 { (i, d2) } else { best });
+                    *d = d2.sqrt();
+                    // Point `at` is the `(at % per + 1)`-th of `per` along section `at / per`.
+                    let (section, part) = (at / per, (at % per + 1) as f64 / per as f64);
+                    let arc = lengths[..section].iter().sum::<f64>() + part * lengths[section];
+                    *n = NearestPoint { point: self.body[at], arc: arc / lengths.iter().sum::<f64>() };
                 }
             }
         }
@@ -251,6 +267,8 @@ impl Env {
                 q: &self.q,
                 obstacles: &self.episode.obstacles,
                 tip_distances: &self.tip_distances,
+                contact_distances: &self.contact_distances,
+                nearest: &self.nearest,
             },
             out,
         );
@@ -408,6 +426,36 @@ mod tests {
         }
         assert_eq!(tip_env.step(&[0.0; 3]).unwrap().status, Status::Running);
         assert_eq!(body_env.step(&[0.0; 3]).unwrap().status, Status::Collision);
+    }
+
+    /// The `body` observation names the backbone point nearest each obstacle: on an obstacle
+    /// centred on the 12th backbone point (the 2nd of 10 on section 2) its offset is zero, its
+    /// clearance `-d_col / L` and its arc position 0.4; with tip collision the point is the tip.
+    #[test]
+    fn the_body_observation_gives_the_backbone_point_nearest_each_obstacle() {
+        let easy = ScenarioRegistry::default().get("easy").unwrap().clone();
+        let make = |collision| {
+            let cfg = EnvConfig { collision, observation: crate::ObservationPreset::Body, ..EnvConfig::default() };
+            Env::new(cfg, easy.clone(), 4).unwrap()
+        };
+        let (mut body_env, mut tip_env) = (make(CollisionMode::Body), make(CollisionMode::Tip));
+        let mid = crate::kinematics::backbone(body_env.q(), &[0.1; 3], 10)[12];
+        for e in [&mut body_env, &mut tip_env] {
+            let mut ep = e.episode().clone();
+            ep.obstacles[0] = mid;
+            e.reset_to(ep);
+        }
+        let (l, d_col) = (0.3, body_env.config().d_col());
+        let names = body_env.layout.field_names();
+        assert_eq!(names.len(), body_env.obs_dim());
+        let at = names.iter().position(|n| n == "(x_obs1-x_near1)/L").unwrap();
+        let obs = body_env.observation();
+        assert!(obs[at].abs() < 1e-6 && obs[at + 1].abs() < 1e-6, "{:?}", &obs[at..]);
+        assert!((obs[at + 2] as f64 + d_col / l).abs() < 1e-6, "{:?}", &obs[at..]);
+        assert!((obs[at + 3] - 0.4).abs() < 1e-6, "{:?}", &obs[at..]);
+        let obs = tip_env.observation();
+        let tip = tip_env.tip();
+        assert!((obs[at] as f64 - (mid[0] - tip[0]) / l).abs() < 1e-6 && obs[at + 3] == 1.0, "{:?}", &obs[at..]);
     }
 
     proptest! {

@@ -20,6 +20,20 @@ pub struct ObservationInputs<'a> {
     pub obstacles: &'a [Point],
     /// Tip-to-centre distance of each obstacle, metres.
     pub tip_distances: &'a [f64],
+    /// Per obstacle, the distance from its centre to the nearest checked point (the tip with tip
+    /// collision, the backbone with body collision), metres: what collides.
+    pub contact_distances: &'a [f64],
+    /// Per obstacle, that nearest checked point (`body` only; may be empty otherwise).
+    pub nearest: &'a [NearestPoint],
+}
+
+/// Where the robot comes nearest to one obstacle.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct NearestPoint {
+    /// The point, metres.
+    pub point: Point,
+    /// Its arc length from the base over the robot's length, in `(0, 1]` (1: the tip).
+    pub arc: f64,
 }
 
 /// The layout of one observation vector: preset, obstacle count and scales.
@@ -58,12 +72,14 @@ impl ObservationLayout {
         }
     }
 
-    /// Length of the vector: `4 + N` (`paper`) or `7 + 3N` (`rich`).
+    /// Length of the vector: `4 + N` (`paper`), `7 + 3N` (`rich`), `10 + 6N` (`kinematic`) or
+    /// `10 + 10N` (`body`).
     pub fn dim(&self) -> usize {
         match self.preset {
             ObservationPreset::Paper => 4 + self.obstacles,
             ObservationPreset::Rich => 4 + SECTIONS + 3 * self.obstacles,
             ObservationPreset::Kinematic => 4 + 2 * SECTIONS + 6 * self.obstacles,
+            ObservationPreset::Body => 4 + 2 * SECTIONS + 10 * self.obstacles,
         }
     }
 
@@ -75,16 +91,26 @@ impl ObservationLayout {
                 names.extend(["x", "y", "x_goal", "y_goal"].map(String::from));
                 names.extend((1..=self.obstacles).map(|i| format!("d_{i}")));
             }
-            ObservationPreset::Rich | ObservationPreset::Kinematic => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body => {
                 names.extend(["x/L", "y/L", "(x_goal-x)/L", "(y_goal-y)/L"].map(String::from));
                 names.extend((1..=SECTIONS).map(|i| format!("k{i}_scaled")));
                 for i in 1..=self.obstacles {
                     names.extend([format!("(x_obs{i}-x)/L"), format!("(y_obs{i}-y)/L"), format!("(d_{i}-d_col)/L")]);
                 }
-                if self.preset == ObservationPreset::Kinematic {
+                if self.preset != ObservationPreset::Rich {
                     names.extend((1..=SECTIONS).map(|k| format!("goal_action_{k}")));
                     for i in 1..=self.obstacles {
                         names.extend((1..=SECTIONS).map(|k| format!("away{i}_action_{k}")));
+                    }
+                }
+                if self.preset == ObservationPreset::Body {
+                    for i in 1..=self.obstacles {
+                        names.extend([
+                            format!("(x_obs{i}-x_near{i})/L"),
+                            format!("(y_obs{i}-y_near{i})/L"),
+                            format!("(d_near{i}-d_col)/L"),
+                            format!("s_near{i}/L"),
+                        ]);
                     }
                 }
             }
@@ -103,7 +129,7 @@ impl ObservationLayout {
                     *o = *d as f32;
                 }
             }
-            ObservationPreset::Rich | ObservationPreset::Kinematic => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body => {
                 let s = 1.0 / self.length_scale;
                 out[0] = (tx * s) as f32;
                 out[1] = (ty * s) as f32;
@@ -119,9 +145,19 @@ impl ObservationLayout {
                     rest[3 * i + 1] = ((c[1] - ty) * s) as f32;
                     rest[3 * i + 2] = ((d - self.d_col) * s) as f32;
                 }
-                if self.preset == ObservationPreset::Kinematic {
+                if self.preset != ObservationPreset::Rich {
                     let start = 4 + SECTIONS + 3 * self.obstacles;
-                    self.write_features(x, &mut out[start..]);
+                    self.write_features(x, &mut out[start..start + SECTIONS * (1 + self.obstacles)]);
+                }
+                if self.preset == ObservationPreset::Body {
+                    let start = 4 + 2 * SECTIONS + 6 * self.obstacles;
+                    for (i, ((c, n), d)) in x.obstacles.iter().zip(x.nearest).zip(x.contact_distances).enumerate() {
+                        let o = &mut out[start + 4 * i..start + 4 * i + 4];
+                        o[0] = ((c[0] - n.point[0]) * s) as f32;
+                        o[1] = ((c[1] - n.point[1]) * s) as f32;
+                        o[2] = ((d - self.d_col) * s) as f32;
+                        o[3] = n.arc as f32;
+                    }
                 }
             }
         }
@@ -159,7 +195,7 @@ mod tests {
 
     #[test]
     fn sizes_and_names_agree_for_both_presets() {
-        for preset in [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic] {
+        for preset in [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic, ObservationPreset::Body] {
             for n in 0..4 {
                 let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
                 let l = ObservationLayout::new(&cfg, n);
@@ -177,7 +213,7 @@ mod tests {
         let q = [2.0, 3.0, -1.0];
         let tip = crate::kinematics::forward(&q, &cfg.robot.section_lengths).point();
         let goal = [tip[0] + 0.1, tip[1]];
-        let x = ObservationInputs { tip, goal, q: &q, obstacles: &[[tip[0] + 0.05, tip[1]]], tip_distances: &[0.05] };
+        let x = ObservationInputs { tip, goal, q: &q, obstacles: &[[tip[0] + 0.05, tip[1]]], tip_distances: &[0.05], contact_distances: &[0.05], nearest: &[] };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
         let ga = &out[10..13];
@@ -201,7 +237,7 @@ mod tests {
         let cfg = EnvConfig { observation: ObservationPreset::Rich, ..EnvConfig::default() };
         let l = ObservationLayout::new(&cfg, 1);
         let q = [16.0, -4.0, 6.0];
-        let x = ObservationInputs { tip: [0.3, 0.0], goal: [0.0, 0.3], q: &q, obstacles: &[[0.3, 0.3]], tip_distances: &[0.3] };
+        let x = ObservationInputs { tip: [0.3, 0.0], goal: [0.0, 0.3], q: &q, obstacles: &[[0.3, 0.3]], tip_distances: &[0.3], contact_distances: &[0.3], nearest: &[] };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
         let want = [1.0, 0.0, -1.0, 1.0, 1.0, -1.0, 0.0, 0.0, 1.0, (0.3 - 0.025) / 0.3];

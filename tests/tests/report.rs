@@ -8,12 +8,13 @@ use std::path::Path;
 use crl_tests::crl;
 
 /// The sections `docs/results.md` promises (issue 8), in order.
-const SECTIONS: [&str; 8] = [
+const SECTIONS: [&str; 9] = [
     "## Table 5: the paper beside ours",
     "## The oracle: what is solvable, and in how few steps",
     "## Table 2 re-run: architectures",
     "## Table 3 re-run: learning rates",
     "## The choices the paper leaves open",
+    "## Beyond the paper: whole-body collision",
     "## Time to success",
     "## Figures 4-7",
     "## Deviations from the paper",
@@ -48,6 +49,9 @@ fn check_report(md_path: &Path) -> String {
             assert!(md.contains(&format!("| {scenario} | {method}")), "no {method} row for {scenario}");
         }
         assert!(md.contains(&format!("### {scenario}")), "no figures for {scenario}");
+        for row in ["our best, whole-body collision, `body` observation", "oracle ceiling, whole-body collision"] {
+            assert!(md.contains(&format!("| {scenario} | {row}")), "no {row} row for {scenario}");
+        }
     }
     for row in [
         "A1: [256, 128] ReLU",
@@ -90,14 +94,14 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     args.extend(common.map(String::from));
     args.extend(["--runs-dir".into(), s(&runs), "--out".into(), s(&first)]);
     let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
-    assert!(log.contains("20 runs (0 already finished"), "the plan is said up front: {log}");
+    assert!(log.contains("23 runs (0 already finished"), "the plan is said up front: {log}");
     assert!(log.contains("Estimated"), "{log}");
     let a = check_report(&first);
     assert!(a.contains("--budget-minutes 2: each run up to"), "the budget is stated");
 
     let kept = first.parent().unwrap().join("results/runs");
     let kept_runs: Vec<_> = std::fs::read_dir(&kept).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
-    assert_eq!(kept_runs.len(), 20, "{kept_runs:?}");
+    assert_eq!(kept_runs.len(), 23, "{kept_runs:?}");
     for run in &kept_runs {
         assert!(run.join("report_eval.json").is_file() && run.join("config.toml").is_file(), "{}", run.display());
         assert!(
@@ -121,7 +125,7 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let out = crl(&["report", "--seeds", "1", "--from-runs", empty.to_str().unwrap(), "--out", second.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no finished run for 20 of the report's 20 runs") && err.contains("easy-paper-s0-*"), "{err}");
+    assert!(err.contains("no finished run for 23 of the report's 23 runs") && err.contains("easy-paper-s0-*"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

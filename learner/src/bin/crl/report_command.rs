@@ -16,7 +16,7 @@ use crl_learner::TrainConfig;
 use crl_shared::controller::{BaselineConfig, JacobianBaseline};
 use crl_shared::evaluation::evaluate;
 use crl_shared::seeds::evaluation_seeds;
-use crl_shared::{EnvConfig, ScenarioRegistry};
+use crl_shared::{CollisionMode, EnvConfig, ScenarioRegistry};
 
 /// Env steps per second of one local training run with one update per env step, measured on the
 /// development machine (2-core Xeon, one run per core): what the plan's time estimate assumes.
@@ -224,9 +224,11 @@ fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: Run
     Ok(())
 }
 
-/// The oracle cache's file name for these episodes and grid.
-fn oracle_file(scenario: &str, grid: f64, first_seed: u64, episodes: u64) -> String {
-    format!("oracle-{scenario}-grid{grid}-seed{first_seed}-n{episodes}.json")
+/// The oracle cache's file name for these episodes, grid and collision rule (`-body` for the
+/// whole backbone).
+fn oracle_file(env: &EnvConfig, scenario: &str, grid: f64, first_seed: u64, episodes: u64) -> String {
+    let rule = if env.collision == CollisionMode::Body { "-body" } else { "" };
+    format!("oracle-{scenario}{rule}-grid{grid}-seed{first_seed}-n{episodes}.json")
 }
 
 /// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
@@ -238,14 +240,15 @@ fn oracle_for(
     grid: f64,
 ) -> Result<OracleVerdicts> {
     let n = seeds.end - seeds.start;
-    let cache = dir.join(oracle_file(&scenario.name, grid, seeds.start, n));
+    let cache = dir.join(oracle_file(env, &scenario.name, grid, seeds.start, n));
     if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
         return Ok(v);
     }
     let t0 = Instant::now();
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let v = report::oracle_verdicts(env, scenario, seeds, grid, threads)?;
-    eprintln!("crl report: oracle on {} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
+    let rule = if env.collision == CollisionMode::Body { ", whole-body collision" } else { "" };
+    eprintln!("crl report: oracle on {}{rule} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
     // The cache only saves time; a read-only runs directory must not stop the report.
     if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&cache, serde_json::to_string(&v).unwrap_or_default())) {
         eprintln!("crl report: warning: oracle verdicts not cached in {}: {e}", cache.display());
@@ -383,11 +386,14 @@ pub fn report(a: ReportArgs) -> Result<()> {
     let stem = a.out.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "results".into());
     let fig_dir = md_dir.join(&stem);
     let (mut baseline, mut oracle, mut figures) = (BTreeMap::new(), BTreeMap::new(), BTreeMap::new());
+    let mut body_oracle = BTreeMap::new();
+    let body_env = EnvConfig { collision: CollisionMode::Body, ..env.clone() };
     for name in report::SCENARIOS {
         let scenario = reg.get(name)?;
         let (summary, _) = evaluate(&env, scenario, &mut JacobianBaseline::new(BaselineConfig::default()), seeds.clone())?;
         baseline.insert(name.to_string(), summary);
         oracle.insert(name.to_string(), oracle_for(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
+        body_oracle.insert(name.to_string(), oracle_for(&runs_dir, &body_env, scenario, seeds.clone(), a.oracle_grid)?);
     }
     // What the report read, kept beside the document (no actors or checkpoints), so that
     // `crl report --from-runs <folder>/runs` rebuilds it without training.
@@ -403,9 +409,11 @@ pub fn report(a: ReportArgs) -> Result<()> {
         if let Err(e) = std::fs::copy(runs_dir.join(TRAINED_BY), kept.join(TRAINED_BY)) {
             eprintln!("crl report: warning: {} not kept: {e}", runs_dir.join(TRAINED_BY).display());
         }
-        for (name, v) in &oracle {
-            let path = kept.join(oracle_file(name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
-            std::fs::write(&path, serde_json::to_string(v)?).with_context(|| format!("cannot write {}", path.display()))?;
+        for (env, verdicts) in [(&env, &oracle), (&body_env, &body_oracle)] {
+            for (name, v) in verdicts {
+                let path = kept.join(oracle_file(env, name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
+                std::fs::write(&path, serde_json::to_string(v)?).with_context(|| format!("cannot write {}", path.display()))?;
+            }
         }
     }
     for name in report::SCENARIOS {
@@ -448,6 +456,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         runs: &outcomes,
         baseline: &baseline,
         oracle: &oracle,
+        body_oracle: &body_oracle,
         episodes: a.episodes,
         eval_seed: a.eval_seed,
         max_steps: env.max_steps,
