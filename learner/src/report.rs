@@ -564,17 +564,13 @@ impl ReportInputs<'_> {
     /// under each rule.
     fn body_section(&self, o: &mut String) {
         let env = crl_shared::EnvConfig::default();
-        o.push_str("## Beyond the paper: whole-body collision
-
-");
+        o.push_str("## Beyond the paper: whole-body collision\n\n");
         let _ = writeln!(
             o,
             "The paper checks only the tip against the obstacles (its Fig. 4 shows the backbone crossing them). Here {} points per section along the whole backbone are checked, in training and in evaluation, on the same held-out episodes; the `body` observation adds, per obstacle, the backbone point nearest to it. \"Over solvable\" counts the episodes the oracle solves under the same rule.\n",
             env.body_points_per_section
         );
-        o.push_str("| scenario | method | success | per seed | over solvable | collision | effectiveness | env steps |
-|---|---|---|---|---|---|---|---|
-");
+        o.push_str("| scenario | method | success | per seed | over solvable | collision | effectiveness | env steps |\n|---|---|---|---|---|---|---|---|\n");
         for scenario in SCENARIOS {
             for (variant, oracle, what) in [
                 ("best", self.oracle.get(scenario), "our best, tip collision (Table 5)"),

@@ -213,7 +213,15 @@ mod tests {
         let q = [2.0, 3.0, -1.0];
         let tip = crate::kinematics::forward(&q, &cfg.robot.section_lengths).point();
         let goal = [tip[0] + 0.1, tip[1]];
-        let x = ObservationInputs { tip, goal, q: &q, obstacles: &[[tip[0] + 0.05, tip[1]]], tip_distances: &[0.05], contact_distances: &[0.05], nearest: &[] };
+        let x = ObservationInputs {
+            tip,
+            goal,
+            q: &q,
+            obstacles: &[[tip[0] + 0.05, tip[1]]],
+            tip_distances: &[0.05],
+            contact_distances: &[0.05],
+            nearest: &[],
+        };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
         let ga = &out[10..13];
@@ -237,7 +245,15 @@ mod tests {
         let cfg = EnvConfig { observation: ObservationPreset::Rich, ..EnvConfig::default() };
         let l = ObservationLayout::new(&cfg, 1);
         let q = [16.0, -4.0, 6.0];
-        let x = ObservationInputs { tip: [0.3, 0.0], goal: [0.0, 0.3], q: &q, obstacles: &[[0.3, 0.3]], tip_distances: &[0.3], contact_distances: &[0.3], nearest: &[] };
+        let x = ObservationInputs {
+            tip: [0.3, 0.0],
+            goal: [0.0, 0.3],
+            q: &q,
+            obstacles: &[[0.3, 0.3]],
+            tip_distances: &[0.3],
+            contact_distances: &[0.3],
+            nearest: &[],
+        };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
         let want = [1.0, 0.0, -1.0, 1.0, 1.0, -1.0, 0.0, 0.0, 1.0, (0.3 - 0.025) / 0.3];
