@@ -217,7 +217,7 @@ impl Parts {
             let opt2 = self.adam("critic2_opt", &critic2)?;
             let rng: RngState = self.json("td3_noise_rng")?;
             let rng = rng.restore().map_err(|e| anyhow!("checkpoint `td3_noise_rng`: {e}"))?;
-            agent = agent.with_twin(cfg.td3, critic2, Some(target2), rng)?;
+            agent = agent.with_twin(cfg.td3, critic2, target2, rng)?;
             agent.restore_twin_optimiser(opt2).map_err(|e| anyhow!("checkpoint: {e}"))?;
         }
         agent.actor_frozen_until = self.u64("actor_frozen_until")?;

@@ -194,18 +194,14 @@ impl Ddpg {
         let critic = Mlp::new(self.critic.spec().clone(), self.cfg.final_layer_init, crl_shared::seeds::mix(seed ^ 0xC2), &self.device)?;
         let target = critic.deep_clone()?;
         let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(seed ^ 0x7D3));
-        self.with_twin(cfg, critic, Some(target), rng)
+        self.with_twin(cfg, critic, target, rng)
     }
 
-    /// Attaches a given second critic (and target, else a copy) and noise stream: a checkpoint's.
-    pub fn with_twin(mut self, cfg: Td3Config, critic: Mlp, target: Option<Mlp>, rng: ChaCha8Rng) -> Result<Self> {
-        if critic.spec() != self.critic.spec() {
+    /// Attaches a given second critic, its target and noise stream: a checkpoint's.
+    pub fn with_twin(mut self, cfg: Td3Config, critic: Mlp, target: Mlp, rng: ChaCha8Rng) -> Result<Self> {
+        if critic.spec() != self.critic.spec() || target.spec() != self.critic.spec() {
             candle_core::bail!("the second critic's shape differs from the first's");
         }
-        let target = match target {
-            Some(t) => t,
-            None => critic.deep_clone()?,
-        };
         let opt = Adam::new(critic.vars(), self.cfg.critic_optim);
         self.twin = Some(TwinCritic { cfg, critic, target, opt, rng });
         Ok(self)
@@ -517,7 +513,7 @@ mod tests {
             let bias = &target.layers().last().unwrap().bias;
             bias.set(&(bias.as_tensor() + shift as f64).unwrap()).unwrap();
             let rng = ChaCha8Rng::seed_from_u64(0);
-            let mut td3 = fresh.with_twin(no_noise, Ddpg::new(small(), 5, 3, 9).unwrap().critic().clone(), Some(target), rng).unwrap();
+            let mut td3 = fresh.with_twin(no_noise, Ddpg::new(small(), 5, 3, 9).unwrap().critic().clone(), target, rng).unwrap();
             td3.step(&b).unwrap();
             let expect_shift = shift.min(0.0);
             for (i, (got, want)) in td3.td_errors().iter().zip(&reference).enumerate() {
