@@ -384,6 +384,29 @@ mod tests {
         resumes_bit_for_bit(cfg);
     }
 
+    /// Acting on a second thread beside the updates is a fixed schedule too: two fresh runs agree
+    /// bit for bit, a resumed one continues bit for bit, and it runs the updates the sequential
+    /// schedule runs, one env step later.
+    #[test]
+    fn a_run_that_acts_while_it_learns_is_reproducible_and_resumes_bit_for_bit() {
+        let mut cfg = tiny_config();
+        cfg.schedule.overlap_acting = true;
+        let a = trained_with(cfg.clone(), 45);
+        let b = trained_with(cfg.clone(), 45);
+        assert_eq!(a.progress, b.progress);
+        assert_eq!(actor_values(&a), actor_values(&b));
+        let sequential = trained_with(tiny_config(), 45);
+        assert_eq!(sequential.progress.env_steps, a.progress.env_steps);
+        let behind = sequential.progress.updates - a.progress.updates;
+        assert!(
+            a.progress.updates > 0 && behind <= cfg.worker.num_envs as u64,
+            "{} vs {}",
+            a.progress.updates,
+            sequential.progress.updates
+        );
+        resumes_bit_for_bit(cfg);
+    }
+
     fn resumes_bit_for_bit(cfg: TrainConfig) {
         let td3 = cfg.learner == crate::config::LearnerKind::Td3;
         let mut a = trained_with(cfg, 45);

@@ -23,6 +23,11 @@ pub struct ScheduleConfig {
     pub replay_capacity: usize,
     /// Workers get the new actor every this many updates.
     pub publish_every: u64,
+    /// Local mode: the worker takes its next env step on a second thread while the learner runs
+    /// the updates the earlier steps earned, so it acts with a policy one env step older. The
+    /// schedule is fixed, so a run still reproduces bit for bit; off reproduces the runs made
+    /// before it existed.
+    pub overlap_acting: bool,
     /// Evaluate the deterministic actor every this many env steps (0: only at the end).
     pub eval_every_env_steps: u64,
     /// Episodes per periodic evaluation.
@@ -67,6 +72,7 @@ impl Default for ScheduleConfig {
             updates_per_env_step: 1.0,
             replay_capacity: 1_000_000,
             publish_every: 1,
+            overlap_acting: false,
             eval_every_env_steps: 10_000,
             eval_episodes: 50,
             final_eval_episodes: 100,

@@ -1,6 +1,8 @@
-//! The local single-node trainer: one [`RolloutWorker`] and the learner core in one thread, with
-//! a fixed interleaving (one env step of every instance, then the updates it has earned), so a
-//! run is reproduced bit for bit from its seed.
+//! The local single-node trainer: one [`RolloutWorker`] and the learner core with a fixed
+//! interleaving (one env step of every instance, then the updates it has earned), so a run is
+//! reproduced bit for bit from its seed. With `schedule.overlap_acting` the worker's step runs on
+//! a second thread beside the updates the earlier steps earned: still a fixed schedule, so still
+//! reproducible, with the worker one env step behind the learner's actor.
 
 use std::time::Instant;
 
@@ -103,8 +105,12 @@ impl Trainer {
         &self.scenario
     }
 
-    /// One env step of every instance, then the updates it earned.
+    /// One env step of every instance, then the updates it earned (with `overlap_acting`: beside
+    /// the updates the earlier steps earned).
     pub fn step(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
+        if self.cfg.schedule.overlap_acting {
+            return self.step_overlapped(obs);
+        }
         let demonstrating = self.worker.is_demonstrating();
         self.worker.step(&mut self.block, &mut self.episodes)?;
         let n = self.block.len();
@@ -134,6 +140,65 @@ impl Trainer {
             if self.progress.updates.is_multiple_of(LOG_EVERY) {
                 obs.update(&self.progress, &stats);
             }
+        }
+        Ok(())
+    }
+
+    /// The overlapped step: the updates already earned run on this thread while the worker steps
+    /// on another with the actor it holds; then the new block is ingested and earns its updates,
+    /// which the next step runs. Only the last actor published during the updates reaches the
+    /// worker (it was not acting in between), so `publish_every` keeps its meaning.
+    fn step_overlapped(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
+        if self.core.ready() && !self.worker.is_demonstrating() && self.core.clone_once()? {
+            self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
+        }
+        let demonstrating = self.worker.is_demonstrating();
+        let due = self.update_credit.floor();
+        self.update_credit -= due;
+        let (acted, published) = std::thread::scope(|scope| {
+            let acting = scope.spawn(|| self.worker.step(&mut self.block, &mut self.episodes));
+            let mut published = None;
+            let mut learned = Ok(());
+            for _ in 0..due as u64 {
+                let stats = match self.core.update(self.progress.env_steps) {
+                    Ok(stats) => stats,
+                    Err(e) => {
+                        learned = Err(e);
+                        break;
+                    }
+                };
+                self.progress.updates += 1;
+                if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
+                    match MlpInference::from_mlp(self.core.agent.actor()) {
+                        Ok(actor) => published = Some((actor, self.progress.updates)),
+                        Err(e) => {
+                            learned = Err(e.into());
+                            break;
+                        }
+                    }
+                }
+                if self.progress.updates.is_multiple_of(LOG_EVERY) {
+                    obs.update(&self.progress, &stats);
+                }
+            }
+            let acted = acting.join().map_err(|_| anyhow::anyhow!("the worker thread panicked"));
+            learned.map(|()| (acted, published))
+        })?;
+        acted??;
+        if let Some((actor, version)) = published {
+            self.worker.set_actor(actor, version);
+            self.progress.policy_version = version;
+        }
+        let n = self.block.len();
+        self.core.ingest(WORKER_ID, &self.block, demonstrating);
+        self.progress.env_steps += n as u64;
+        for e in self.episodes.drain(..) {
+            self.progress.episodes += 1;
+            self.progress.successes += (e.status == Status::Success) as u64;
+            obs.episode(&self.progress, &e);
+        }
+        if self.core.ready() && !self.worker.is_demonstrating() {
+            self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         }
         Ok(())
     }
