@@ -19,6 +19,7 @@ use crate::env::Env;
 use crate::episode::Episode;
 use crate::geometry::distance;
 use crate::kinematics::{backbone, damped_inverse, forward, jacobian, rate_limited_action, Curvatures, SECTIONS};
+use crate::oracle_grid::{node_q, node_tips, NodeTest};
 
 /// Oracle parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -107,21 +108,18 @@ impl GridOracle {
         let p = n + 2;
         let mut dist = vec![UNREACHED; p * p * p];
         let mut free = vec![false; p * p * p];
-        let goal_radius = env.goal_tolerance.max(cfg.goal_radius);
         let mut queue = VecDeque::new();
+        let test = node_test(env, episode, &cfg);
+        let tips = node_tips(r, cfg.grid_step, n);
         for a in 0..n {
             for b in 0..n {
                 for c in 0..n {
-                    let q = [r.k_min + a as f64 * cfg.grid_step, r.k_min + b as f64 * cfg.grid_step, r.k_min + c as f64 * cfg.grid_step];
-                    let tip = forward(&q, &r.section_lengths).point();
-                    // Goals may lie 1 cm from an obstacle's edge (the scenario rule), where the
-                    // full margin would leave no goal node; near the goal it shrinks.
-                    let near_goal = distance(&tip, &episode.goal) <= goal_radius + NEAR_GOAL;
-                    let margin = if near_goal { cfg.node_margin.min(NEAR_GOAL_MARGIN) } else { cfg.node_margin };
-                    let clear = clearance(env, &episode.obstacles, &q) >= margin;
+                    let q = node_q(r.k_min, cfg.grid_step, a, b, c);
+                    let tip = tips.as_ref().map_or_else(|| forward(&q, &r.section_lengths).point(), |t| t[(a * n + b) * n + c]);
+                    let (clear, goal) = test.classify(&q, &tip);
                     let i = ((a + 1) * p + (b + 1)) * p + (c + 1);
                     free[i] = clear;
-                    if clear && distance(&tip, &episode.goal) <= goal_radius {
+                    if goal {
                         dist[i] = 0;
                         queue.push_back(i);
                     }
@@ -357,9 +355,24 @@ fn cosine(dir: &[f64; SECTIONS], unit: &[f64; SECTIONS]) -> f64 {
 /// Clearance the finishing step and the grid moves keep beyond `d_col`, metres.
 const FINISH_CLEARANCE: f64 = 0.001;
 
+/// The node test of one solve. Goals may lie 1 cm from an obstacle's edge (the scenario rule),
+/// where the full margin would leave no goal node, so near the goal the margin shrinks.
+fn node_test<'a>(env: &'a EnvConfig, episode: &'a Episode, cfg: &OracleConfig) -> NodeTest<'a> {
+    let goal_radius = env.goal_tolerance.max(cfg.goal_radius);
+    NodeTest::new(
+        env,
+        &episode.obstacles,
+        episode.goal,
+        goal_radius,
+        goal_radius + NEAR_GOAL,
+        cfg.node_margin,
+        cfg.node_margin.min(NEAR_GOAL_MARGIN),
+    )
+}
+
 /// The closest any checked point (the tip, or the backbone with body collision) of `q` comes to
 /// an obstacle, less `d_col`: negative means a collision.
-fn clearance(env: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures) -> f64 {
+pub(crate) fn clearance(env: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures) -> f64 {
     let r = &env.robot;
     let nearest = |p: &crate::geometry::Point| obstacles.iter().map(|o| distance(p, o)).fold(f64::INFINITY, f64::min);
     let d = match env.collision {
