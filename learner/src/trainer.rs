@@ -113,14 +113,7 @@ impl Trainer {
         }
         let demonstrating = self.worker.is_demonstrating();
         self.worker.step(&mut self.block, &mut self.episodes)?;
-        let n = self.block.len();
-        self.core.ingest(WORKER_ID, &self.block, demonstrating);
-        self.progress.env_steps += n as u64;
-        for e in self.episodes.drain(..) {
-            self.progress.episodes += 1;
-            self.progress.successes += (e.status == Status::Success) as u64;
-            obs.episode(&self.progress, &e);
-        }
+        let n = self.ingest_block(demonstrating, obs);
         if !self.core.ready() || self.worker.is_demonstrating() {
             // Demonstrations fill the replay; learning starts when they end.
             return Ok(());
@@ -189,6 +182,16 @@ impl Trainer {
             self.worker.set_actor(actor, version);
             self.progress.policy_version = version;
         }
+        let n = self.ingest_block(demonstrating, obs);
+        if self.core.ready() && !self.worker.is_demonstrating() {
+            self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
+        }
+        Ok(())
+    }
+
+    /// Hands the worker's last block to the core and counts it and its finished episodes;
+    /// returns its env steps.
+    fn ingest_block(&mut self, demonstrating: bool, obs: &mut dyn TrainObserver) -> usize {
         let n = self.block.len();
         self.core.ingest(WORKER_ID, &self.block, demonstrating);
         self.progress.env_steps += n as u64;
@@ -197,10 +200,7 @@ impl Trainer {
             self.progress.successes += (e.status == Status::Success) as u64;
             obs.episode(&self.progress, &e);
         }
-        if self.core.ready() && !self.worker.is_demonstrating() {
-            self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
-        }
-        Ok(())
+        n
     }
 
     /// Evaluates the current deterministic actor on `episodes` evaluation episodes.

@@ -359,15 +359,15 @@ const FINISH_CLEARANCE: f64 = 0.001;
 /// where the full margin would leave no goal node, so near the goal the margin shrinks.
 fn node_test<'a>(env: &'a EnvConfig, episode: &'a Episode, cfg: &OracleConfig) -> NodeTest<'a> {
     let goal_radius = env.goal_tolerance.max(cfg.goal_radius);
-    NodeTest::new(
+    NodeTest {
         env,
-        &episode.obstacles,
-        episode.goal,
+        obstacles: &episode.obstacles,
+        goal: episode.goal,
         goal_radius,
-        goal_radius + NEAR_GOAL,
-        cfg.node_margin,
-        cfg.node_margin.min(NEAR_GOAL_MARGIN),
-    )
+        near_goal_radius: goal_radius + NEAR_GOAL,
+        margin: cfg.node_margin,
+        near_goal_margin: cfg.node_margin.min(NEAR_GOAL_MARGIN),
+    }
 }
 
 /// The closest any checked point (the tip, or the backbone with body collision) of `q` comes to

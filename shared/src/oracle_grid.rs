@@ -70,33 +70,24 @@ pub(crate) fn node_tips(robot: &RobotConfig, grid_step: f64, n: usize) -> Option
 
 /// The free / goal test of one solve: an episode's obstacles and goal, a node margin.
 pub(crate) struct NodeTest<'a> {
-    env: &'a EnvConfig,
-    obstacles: &'a [Point],
-    goal: Point,
-    goal_radius: f64,
+    pub(crate) env: &'a EnvConfig,
+    pub(crate) obstacles: &'a [Point],
+    pub(crate) goal: Point,
+    /// Free nodes whose tip is within this distance of the goal are goals.
+    pub(crate) goal_radius: f64,
     /// Tips within this distance of the goal keep only `near_goal_margin`.
-    near_goal_radius: f64,
-    margin: f64,
-    near_goal_margin: f64,
+    pub(crate) near_goal_radius: f64,
+    /// Clearance beyond `d_col` a free node keeps.
+    pub(crate) margin: f64,
+    /// The same within `near_goal_radius` of the goal.
+    pub(crate) near_goal_margin: f64,
 }
 
 fn squared(x: f64) -> f64 {
     x * x
 }
 
-impl<'a> NodeTest<'a> {
-    pub(crate) fn new(
-        env: &'a EnvConfig,
-        obstacles: &'a [Point],
-        goal: Point,
-        goal_radius: f64,
-        near_goal_radius: f64,
-        margin: f64,
-        near_goal_margin: f64,
-    ) -> Self {
-        Self { env, obstacles, goal, goal_radius, near_goal_radius, margin, near_goal_margin }
-    }
-
+impl NodeTest<'_> {
     /// `(free, goal)` of the node at `q` whose tip is `tip`.
     pub(crate) fn classify(&self, q: &Curvatures, tip: &Point) -> (bool, bool) {
         // Beyond the near-goal radius the node is neither near the goal nor a goal (the goal
@@ -167,7 +158,15 @@ mod tests {
                     let e = generate(reg.get(name).unwrap(), &env, 100 * k as u64 + seed).unwrap();
                     for (margin, goal_radius) in [(0.01, 0.01), (0.003, 0.0)] {
                         let goal_radius = env.goal_tolerance.max(goal_radius);
-                        let t = NodeTest::new(&env, &e.obstacles, e.goal, goal_radius, goal_radius + 0.02, margin, margin.min(0.003));
+                        let t = NodeTest {
+                            env: &env,
+                            obstacles: &e.obstacles,
+                            goal: e.goal,
+                            goal_radius,
+                            near_goal_radius: goal_radius + 0.02,
+                            margin,
+                            near_goal_margin: margin.min(0.003),
+                        };
                         for a in 0..n {
                             for b in 0..n {
                                 for c in 0..n {
@@ -196,7 +195,15 @@ mod tests {
         let margin = 0.01;
         let limit = env.d_col() + margin;
         let obstacles = [[0.0, 0.0]];
-        let t = NodeTest::new(&env, &obstacles, [1.0, 1.0], 0.005, 0.025, margin, 0.003);
+        let t = NodeTest {
+            env: &env,
+            obstacles: &obstacles,
+            goal: [1.0, 1.0],
+            goal_radius: 0.005,
+            near_goal_radius: 0.025,
+            margin,
+            near_goal_margin: 0.003,
+        };
         for x in [limit * (1.0 - 1e-3), limit * (1.0 - 1e-12), limit, limit * (1.0 + 1e-12), limit * (1.0 + 1e-3)] {
             let tip = [x, 0.0];
             assert_eq!(t.tip_clear(&tip, margin), distance(&tip, &obstacles[0]) - env.d_col() >= margin, "x = {x}");
