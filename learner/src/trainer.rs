@@ -122,71 +122,50 @@ impl Trainer {
             self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
         }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
-        while self.update_credit >= 1.0 {
-            self.update_credit -= 1.0;
-            let stats = self.core.update(self.progress.env_steps)?;
-            self.progress.updates += 1;
-            if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
-                self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates);
-                self.progress.policy_version = self.progress.updates;
-            }
-            if self.progress.updates.is_multiple_of(LOG_EVERY) {
-                obs.update(&self.progress, &stats);
-            }
-        }
+        let due = self.take_due_updates();
+        let published = run_updates(&mut self.core, &mut self.progress, &self.cfg.schedule, due, obs)?;
+        self.publish(published);
         Ok(())
     }
 
     /// The overlapped step: the updates already earned run on this thread while the worker steps
     /// on another with the actor it holds; then the new block is ingested and earns its updates,
-    /// which the next step runs. Only the last actor published during the updates reaches the
-    /// worker (it was not acting in between), so `publish_every` keeps its meaning.
+    /// which the next step runs.
     fn step_overlapped(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
         if self.core.ready() && !self.worker.is_demonstrating() && self.core.clone_once()? {
             self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
         }
         let demonstrating = self.worker.is_demonstrating();
-        let due = self.update_credit.floor();
-        self.update_credit -= due;
-        let (acted, published) = std::thread::scope(|scope| {
+        let due = self.take_due_updates();
+        let (acted, learned) = std::thread::scope(|scope| {
             let acting = scope.spawn(|| self.worker.step(&mut self.block, &mut self.episodes));
-            let mut published = None;
-            let mut learned = Ok(());
-            for _ in 0..due as u64 {
-                let stats = match self.core.update(self.progress.env_steps) {
-                    Ok(stats) => stats,
-                    Err(e) => {
-                        learned = Err(e);
-                        break;
-                    }
-                };
-                self.progress.updates += 1;
-                if self.progress.updates.is_multiple_of(self.cfg.schedule.publish_every) {
-                    match MlpInference::from_mlp(self.core.agent.actor()) {
-                        Ok(actor) => published = Some((actor, self.progress.updates)),
-                        Err(e) => {
-                            learned = Err(e.into());
-                            break;
-                        }
-                    }
-                }
-                if self.progress.updates.is_multiple_of(LOG_EVERY) {
-                    obs.update(&self.progress, &stats);
-                }
-            }
-            let acted = acting.join().map_err(|_| anyhow::anyhow!("the worker thread panicked"));
-            learned.map(|()| (acted, published))
-        })?;
-        acted??;
-        if let Some((actor, version)) = published {
-            self.worker.set_actor(actor, version);
-            self.progress.policy_version = version;
-        }
+            let learned = run_updates(&mut self.core, &mut self.progress, &self.cfg.schedule, due, obs);
+            (acting.join(), learned)
+        });
+        let published = learned?;
+        acted.map_err(|_| anyhow::anyhow!("the worker thread panicked"))??;
+        self.publish(published);
         let n = self.ingest_block(demonstrating, obs);
         if self.core.ready() && !self.worker.is_demonstrating() {
             self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         }
         Ok(())
+    }
+
+    /// The whole updates the credit holds, taken out of it (subtracting a whole number is exact,
+    /// so this leaves the same fraction as taking them one at a time).
+    fn take_due_updates(&mut self) -> u64 {
+        let due = self.update_credit.floor();
+        self.update_credit -= due;
+        due as u64
+    }
+
+    /// Hands the worker the actor [`run_updates`] published, if any.
+    fn publish(&mut self, published: Option<(MlpInference, u64)>) {
+        if let Some((actor, version)) = published {
+            self.worker.set_actor(actor, version);
+            self.progress.policy_version = version;
+        }
     }
 
     /// Hands the worker's last block to the core and counts it and its finished episodes;
@@ -243,4 +222,29 @@ impl Trainer {
         obs.evaluation(&self.progress, &summary);
         Ok(summary)
     }
+}
+
+/// Runs `due` updates and returns the actor as of the last publishing point among them
+/// (`publish_every`), with its version. The worker does not act in between, so that is the only
+/// one it would ever see; the actor is copied out once, not at every publishing point.
+fn run_updates(
+    core: &mut LearnerCore,
+    progress: &mut Progress,
+    schedule: &crate::config::ScheduleConfig,
+    due: u64,
+    obs: &mut dyn TrainObserver,
+) -> Result<Option<(MlpInference, u64)>> {
+    let last_publish = (progress.updates + due) / schedule.publish_every * schedule.publish_every;
+    let mut published = None;
+    for _ in 0..due {
+        let stats = core.update(progress.env_steps)?;
+        progress.updates += 1;
+        if progress.updates == last_publish {
+            published = Some((MlpInference::from_mlp(core.agent.actor())?, progress.updates));
+        }
+        if progress.updates.is_multiple_of(LOG_EVERY) {
+            obs.update(progress, &stats);
+        }
+    }
+    Ok(published)
 }

@@ -273,7 +273,8 @@ impl GridOracle {
                     if d == UNREACHED || (here != UNREACHED && d >= here) {
                         continue;
                     }
-                    let node: Curvatures = [a, b, c].map(|v| self.k_min + (v - 1) as f64 * self.cfg.grid_step);
+                    // Indices here count the border node; the grid's own start at 0.
+                    let node = node_q(self.k_min, self.cfg.grid_step, a as usize - 1, b as usize - 1, c as usize - 1);
                     let e = distance(&forward(&node, &r.section_lengths).point(), &goal);
                     options.push((d, e, node));
                 }
