@@ -2,8 +2,10 @@
 
     python3 examples/load_actor.py runs/<run>/actor.safetensors [--obs 0.1,0.2,...]
 
-Prints the metadata (network shape, observation layout and field names, training scenario) and
-the action for one observation (zeros unless --obs is given). The forward pass is the paper's
+Prints the metadata (network shape, observation layout and field names, the order of the
+obstacle slots, training scenario) and the action for one observation (zeros unless --obs is
+given). With `obstacle_order` "nearest-first", slot 1 holds the obstacle nearest the tip (the
+backbone with body collision), slot 2 the next, and so on. The forward pass is the paper's
 eq. 24: hidden layers `act(W x + b)` (ReLU, leaky ReLU 0.01 or tanh, per `spec.activation`),
 then `tanh(W x + b)`.
 """
@@ -42,6 +44,7 @@ def main():
         raise SystemExit(f"observation has {len(obs)} values, the actor expects {spec['in_dim']}: {fields}")
     print(json.dumps({"format": meta["format"], "scenario": meta["scenario"], "version": int(meta["version"]),
                       "spec": spec, "observation_fields": fields,
+                      "obstacle_order": json.loads(meta["observation"]).get("order", "scenario"),
                       "action": [float(a) for a in actor_forward(tensors, spec, obs)]}))
 
 

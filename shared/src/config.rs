@@ -49,6 +49,20 @@ pub enum CollisionMode {
     Body,
 }
 
+/// The order of the observation's per-obstacle slots.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ObstacleOrder {
+    /// The scenario's own order (`hard`: the obstacle placed across the approach first).
+    #[default]
+    Scenario,
+    /// Nearest first, by the distance that collides (the tip's, or the body's with body
+    /// collision); ties keep the scenario's order. Slot 1 is then always the obstacle that
+    /// matters most, so a network's weights for it serve every obstacle that comes close, and
+    /// the observation no longer depends on the order the obstacles were generated in.
+    NearestFirst,
+}
+
 /// The observation layout (`environment.md` section 4).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -183,6 +197,8 @@ pub struct EnvConfig {
     pub body_points_per_section: usize,
     /// Observation layout.
     pub observation: ObservationPreset,
+    /// Order of the observation's per-obstacle slots.
+    pub obstacle_order: ObstacleOrder,
     /// Parameters of the `kinematic` observation's features.
     pub features: FeatureConfig,
     /// Reward weights.
@@ -202,6 +218,7 @@ impl Default for EnvConfig {
             collision: CollisionMode::Tip,
             body_points_per_section: 10,
             observation: ObservationPreset::Paper,
+            obstacle_order: ObstacleOrder::Scenario,
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             generation: GenerationConfig::default(),

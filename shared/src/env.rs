@@ -347,6 +347,40 @@ mod tests {
     }
 
     #[test]
+    fn nearest_first_slots_are_the_scenario_slots_sorted_by_what_collides() {
+        use crate::config::{ObservationPreset, ObstacleOrder};
+        let hard = ScenarioRegistry::default().get("hard").unwrap().clone();
+        for (collision, preset) in [(CollisionMode::Tip, ObservationPreset::Kinematic), (CollisionMode::Body, ObservationPreset::Body)] {
+            let cfg = EnvConfig { collision, observation: preset, ..EnvConfig::default() };
+            let sorted_cfg = EnvConfig { obstacle_order: ObstacleOrder::NearestFirst, ..cfg.clone() };
+            let mut plain = Env::new(cfg, hard.clone(), 7).unwrap();
+            let mut sorted = Env::new(sorted_cfg, hard.clone(), 7).unwrap();
+            let mut reordered = 0;
+            for seed in 0..20 {
+                plain.reset(seed).unwrap();
+                let episode = plain.episode().clone();
+                // The scenario's order, sorted by what collides: the plain layout of that episode
+                // must be the nearest-first layout of the original one.
+                let mut by_distance: Vec<usize> = (0..episode.obstacles.len()).collect();
+                by_distance.sort_by(|&a, &b| plain.contact_distances[a].total_cmp(&plain.contact_distances[b]));
+                reordered += usize::from(by_distance.windows(2).any(|w| w[0] > w[1]));
+                let mut permuted = episode.clone();
+                permuted.obstacles = by_distance.iter().map(|&i| episode.obstacles[i]).collect();
+                plain.reset_to(permuted);
+                sorted.reset_to(episode.clone());
+                assert_eq!(sorted.observation(), plain.observation(), "seed {seed}, {collision:?}");
+                // Any order of the same obstacles gives the same nearest-first observation.
+                let mut reversed = episode.clone();
+                reversed.obstacles.reverse();
+                let first = sorted.observation();
+                sorted.reset_to(reversed);
+                assert_eq!(sorted.observation(), first, "seed {seed}, {collision:?}");
+            }
+            assert!(reordered >= 5, "the cases must include episodes the sort reorders ({reordered} of 20)");
+        }
+    }
+
+    #[test]
     fn bad_actions_are_errors_that_change_nothing() {
         let mut e = env("easy", 1);
         let before = (*e.q(), e.steps());

@@ -3,7 +3,8 @@
 //!
 //! An exported actor (`format = continuum-rl.actor.v1`) holds `actor.l{i}.weight` `(out, in)` and
 //! `actor.l{i}.bias` `(out,)`, f32 little-endian, and these metadata keys (JSON strings):
-//! `spec` (the `MlpSpec`), `observation` (the `ObservationLayout`), `observation_fields` (component
+//! `spec` (the `MlpSpec`), `observation` (the `ObservationLayout`; its `order` says whether the
+//! obstacle slots are in the scenario's order or nearest first), `observation_fields` (component
 //! names), `env` (the full `EnvConfig` it was trained on), `scenario`, `version`. From Python:
 //! `safetensors.numpy.load_file(path)` and `safe_open(path, "np").metadata()`.
 

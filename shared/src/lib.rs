@@ -37,7 +37,7 @@ pub mod scenario;
 pub mod seeds;
 pub mod vec_env;
 
-pub use config::{CollisionMode, EnvConfig, ObservationPreset, RewardConfig, RobotConfig};
+pub use config::{CollisionMode, EnvConfig, ObservationPreset, ObstacleOrder, RewardConfig, RobotConfig};
 pub use env::{Env, Status, StepOutcome};
 pub use error::{ConfigError, EnvError};
 pub use scenario::{Scenario, ScenarioRegistry};

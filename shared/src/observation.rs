@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use crate::config::{EnvConfig, FeatureConfig, ObservationPreset};
+use crate::config::{EnvConfig, FeatureConfig, ObservationPreset, ObstacleOrder};
 use crate::geometry::Point;
 use crate::kinematics::{damped_inverse, jacobian, rate_limited_action, Curvatures, SECTIONS};
 
@@ -43,6 +43,8 @@ pub struct ObservationLayout {
     pub preset: ObservationPreset,
     /// Obstacles per episode.
     pub obstacles: usize,
+    /// Order of the per-obstacle slots.
+    pub order: ObstacleOrder,
     /// `rich`: positions and distances are divided by this (the robot's length, metres).
     pub length_scale: f64,
     /// `rich`: curvatures are mapped from `[k_min, k_max]` to `[-1, 1]`.
@@ -63,6 +65,7 @@ impl ObservationLayout {
         Self {
             preset: cfg.observation,
             obstacles,
+            order: cfg.obstacle_order,
             length_scale: cfg.robot.total_length(),
             k_range: [cfg.robot.k_min, cfg.robot.k_max],
             d_col: cfg.d_col(),
@@ -120,6 +123,30 @@ impl ObservationLayout {
 
     /// Writes the observation into `out`, which must be exactly [`Self::dim`] long.
     pub fn write(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
+        match self.order {
+            ObstacleOrder::Scenario => self.write_in_order(x, out),
+            ObstacleOrder::NearestFirst => {
+                let mut slots: Vec<usize> = (0..x.obstacles.len()).collect();
+                slots.sort_by(|&a, &b| x.contact_distances[a].total_cmp(&x.contact_distances[b]));
+                let pick = |v: &[f64]| slots.iter().map(|&i| v[i]).collect::<Vec<_>>();
+                let obstacles: Vec<Point> = slots.iter().map(|&i| x.obstacles[i]).collect();
+                let (tip_distances, contact_distances) = (pick(x.tip_distances), pick(x.contact_distances));
+                let nearest: Vec<NearestPoint> =
+                    if x.nearest.is_empty() { Vec::new() } else { slots.iter().map(|&i| x.nearest[i]).collect() };
+                let sorted = ObservationInputs {
+                    obstacles: &obstacles,
+                    tip_distances: &tip_distances,
+                    contact_distances: &contact_distances,
+                    nearest: &nearest,
+                    ..*x
+                };
+                self.write_in_order(&sorted, out)
+            }
+        }
+    }
+
+    /// [`Self::write`] with the obstacles in the order `x` gives them.
+    fn write_in_order(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
         debug_assert_eq!(out.len(), self.dim());
         let [tx, ty] = x.tip;
         match self.preset {
