@@ -41,6 +41,8 @@ pub struct DdpgConfig {
     /// Weight of the behaviour-cloning term on demonstrations in the actor loss (0: plain DDPG;
     /// fused kernel only).
     pub bc_weight: f64,
+    /// Loss of the regression onto labels: DAgger's update and the behaviour-cloning term.
+    pub bc_loss: BcLoss,
     /// Threads of the fused update's matrix products (the result is bit-identical for any count).
     /// 1 by default: on the development machine the hand-off to a second rayon thread costs more
     /// than it saves at these sizes (`docs/learner.md`).
@@ -62,6 +64,7 @@ impl Default for DdpgConfig {
             kernel: UpdateKernel::Fused,
             threads: 1,
             bc_weight: 0.0,
+            bc_loss: BcLoss::Mse,
         }
     }
 }
@@ -111,6 +114,19 @@ pub struct UpdateStats {
     pub actor_loss: f32,
     /// Mean `Q(s, a)` of the batch.
     pub q_mean: f32,
+}
+
+/// The loss of a regression onto demonstrated or labelled actions, per action component.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum BcLoss {
+    /// `(mu - a)^2`: fits the labels' mean. Where labels near one state disagree (two ways round
+    /// an obstacle) the mean of opposite moves is a standstill.
+    #[default]
+    Mse,
+    /// `|mu - a|`: fits the labels' median per component, which sits with the larger share of
+    /// disagreeing labels instead of between them.
+    L1,
 }
 
 /// Which implementation runs an update. Both compute the same equations; a test pins them

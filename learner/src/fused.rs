@@ -14,7 +14,7 @@
 use candle_core::{bail, CpuStorage, Result, Storage, StorageRef, Var};
 use crl_shared::network::{Activation, Mlp, OutputActivation};
 
-use crate::ddpg::{Ddpg, UpdateStats};
+use crate::ddpg::{BcLoss, Ddpg, UpdateStats};
 use crate::optim::Adam;
 use crate::replay::Batch;
 use crate::sgemm::{Matmul as Mm, Operand};
@@ -241,6 +241,17 @@ fn critic_step(critic: &Mlp, opt: &mut Adam, b: &Batch, s: &mut FusedScratch, mm
 }
 
 /// The weight of row `i`: its importance-sampling weight, or 1 for a uniform batch.
+/// `d|x|/dx`, taken as 0 at 0 (a label met exactly pulls no way).
+fn sign(x: f32) -> f32 {
+    if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
 fn row_weight(b: &Batch, i: usize) -> f32 {
     b.weights.get(i).copied().unwrap_or(1.0)
 }
@@ -375,7 +386,8 @@ impl Ddpg {
         let mu = s.actor_acts.layers.last().expect("layers");
         let count = mu.len() as f32;
         let width = self.actor.spec().out_dim;
-        let loss = mu.iter().zip(&demo.actions).map(|(m, t)| (m - t) * (m - t)).sum::<f32>() / count;
+        let l1 = self.cfg.bc_loss == BcLoss::L1;
+        let loss = mu.iter().zip(&demo.actions).map(|(m, t)| if l1 { (m - t).abs() } else { (m - t) * (m - t) }).sum::<f32>() / count;
         s.label_errors.clear();
         s.label_errors.extend(
             mu.chunks(width)
@@ -383,16 +395,17 @@ impl Ddpg {
                 .map(|(m, t)| m.iter().zip(t).map(|(m, t)| (m - t) * (m - t)).sum::<f32>().sqrt()),
         );
         s.d_mu.clear();
-        s.d_mu.extend(
-            mu.iter().zip(&demo.actions).enumerate().map(|(k, (m, t))| weight * row_weight(demo, k / width) * 2.0 * (m - t) / count),
-        );
+        s.d_mu.extend(mu.iter().zip(&demo.actions).enumerate().map(|(k, (m, t))| {
+            let slope = if l1 { sign(m - t) } else { 2.0 * (m - t) };
+            weight * row_weight(demo, k / width) * slope / count
+        }));
         grads.resize_with(ap.guards.len(), Vec::new);
         backward(&self.actor, ap, &demo.obs, demo.len, &s.actor_acts, &s.d_mu, Some(grads), None, &mut s.back, mm);
         loss
     }
 
     /// One behaviour-cloning step: the actor regresses onto the batch's actions
-    /// (`mean (mu(s) - a)^2`), through the same fused backward pass. Returns the loss.
+    /// (`mean (mu(s) - a)^2`, or `mean |mu(s) - a|` with [`BcLoss::L1`]), through the same fused backward pass. Returns the loss.
     pub fn behaviour_clone_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<f32> {
         flush_denormals();
         let mut grads = std::mem::take(&mut s.actor_grads);
@@ -535,6 +548,52 @@ mod tests {
             "per-row errors are the rows' own: {errors:?} vs {:?}",
             s.label_errors
         );
+    }
+
+    /// The fused regression gradient, for both losses, is candle autograd's on the same actor
+    /// and batch (weighted rows included).
+    #[test]
+    fn behaviour_cloning_gradients_match_candle_autograd() {
+        use candle_core::{Device, Tensor};
+        for (loss, weighted) in [(BcLoss::Mse, false), (BcLoss::L1, false), (BcLoss::L1, true)] {
+            let cfg = DdpgConfig { actor_architecture: Architecture::A2, bc_loss: loss, ..DdpgConfig::default() };
+            let agent = Ddpg::new(cfg, 9, 3, 4).unwrap();
+            let mut b = batch(32, 9, 0.7);
+            if weighted {
+                b.weights = (0..32).map(|i| 0.2 + (i as f32 * 0.9).cos().abs()).collect();
+            }
+            let (mut s, mut mm) = (FusedScratch::default(), Mm::new(best_kernel(), 1));
+            let mut fused = Vec::new();
+            let fused_loss = {
+                let vars = agent.actor.vars();
+                let ap = Params::lock(&vars).unwrap();
+                agent.clone_gradients(&ap, &b, 1.0, &mut s, &mut fused, &mut mm)
+            };
+            let obs = Tensor::from_slice(&b.obs, (32, 9), &Device::Cpu).unwrap();
+            let target = Tensor::from_slice(&b.actions, (32, 3), &Device::Cpu).unwrap();
+            let diff = (agent.actor.forward(&obs).unwrap() - target).unwrap();
+            let per = match loss {
+                BcLoss::Mse => diff.sqr().unwrap(),
+                BcLoss::L1 => diff.abs().unwrap(),
+            };
+            let w = if weighted { b.weights.clone() } else { vec![1.0; 32] };
+            let w = Tensor::from_slice(&w, (32, 1), &Device::Cpu).unwrap();
+            let weighted_loss = per.broadcast_mul(&w).unwrap().mean_all().unwrap();
+            let plain_loss = per.mean_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!((plain_loss - fused_loss).abs() <= 1e-5 * (1.0 + plain_loss), "{loss:?}: loss {plain_loss} vs {fused_loss}");
+            let grads = weighted_loss.backward().unwrap();
+            let mut worst = 0.0f32;
+            let mut scale = 0.0f32;
+            for (var, g) in agent.actor.vars().iter().zip(&fused) {
+                let plain: Vec<f32> = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+                assert_eq!(plain.len(), g.len());
+                for (p, f) in plain.iter().zip(g) {
+                    worst = worst.max((p - f).abs());
+                    scale = scale.max(p.abs());
+                }
+            }
+            assert!(scale > 0.0 && worst <= 1e-4 * scale, "{loss:?} weighted {weighted}: gradients differ by {worst} (largest {scale})");
+        }
     }
 
     #[test]

@@ -106,6 +106,16 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
     } else {
         assert!(String::from_utf8_lossy(&figs.stderr).contains("fonts-dejavu-core"));
     }
+    // The time-to-success figure of finished runs; a folder that is no run is refused by name.
+    let png = run.join("curves.png");
+    let curves = crl(&["curves", "--out", png.to_str().unwrap(), run.to_str().unwrap()]);
+    if figs.status.success() {
+        ok(&curves);
+        assert_eq!(&std::fs::read(&png).unwrap()[..4], b"\x89PNG");
+    }
+    let missing = run.join("no-such-run");
+    let refused = crl(&["curves", "--out", png.to_str().unwrap(), missing.to_str().unwrap()]);
+    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("no-such-run"), "{refused:?}");
 
     // A damaged newest checkpoint: resuming falls back to the one kept before it, says so, and
     // sets the bad file aside.

@@ -43,6 +43,8 @@ enum Command {
     Act(train_commands::ActArgs),
     /// Draw the paper's Figures 4-7 for a finished run.
     Figures(train_commands::FiguresArgs),
+    /// Evaluation success against wall time for finished runs, one panel per scenario (PNG).
+    Curves(train_commands::CurvesArgs),
     /// The paper-reproduction report: train (or load) every run, evaluate, write results.md.
     Report(report_command::ReportArgs),
     /// Train with remote rollout workers over gRPC, and serve policy queries.
@@ -69,6 +71,7 @@ fn main() -> ExitCode {
         Command::Train(a) => train_commands::train(a),
         Command::Eval(a) => train_commands::eval(a),
         Command::Figures(a) => train_commands::figures(a),
+        Command::Curves(a) => train_commands::curves(a),
         Command::Act(a) => train_commands::act(a),
         Command::Report(a) => report_command::report(a),
         Command::Learner(a) => service_commands::learner(a),

@@ -306,6 +306,35 @@ pub fn figures(a: FiguresArgs) -> Result<()> {
 }
 
 #[derive(Debug, Args)]
+pub struct CurvesArgs {
+    /// Output PNG.
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+    /// Run directories (each with `actor.safetensors` and `evals.csv`); each is one line, labelled
+    /// by its folder name, in the panel of the scenario it trained on.
+    #[arg(required = true, value_name = "RUN")]
+    runs: Vec<PathBuf>,
+}
+
+/// `crl curves`: the time-to-success figure of the report, for any runs.
+pub fn curves(a: CurvesArgs) -> Result<()> {
+    let mut panels: Vec<(String, Vec<crl_learner::figures::SuccessCurve>)> = Vec::new();
+    for run in &a.runs {
+        let scenario = load_actor(&run.join("actor.safetensors"))?.scenario;
+        let cols = crl_learner::run_dir::read_columns(&run.join("evals.csv"), &["wall_s", "success"])?;
+        let points: Vec<(f64, f64)> = cols[0].iter().copied().zip(cols[1].iter().copied()).collect();
+        let label = run.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| run.display().to_string());
+        match panels.iter_mut().find(|(s, _)| *s == scenario) {
+            Some((_, lines)) => lines.push((label, points)),
+            None => panels.push((scenario, vec![(label, points)])),
+        }
+    }
+    crl_learner::figures::time_to_success(&a.out, &panels)?;
+    println!("{}", a.out.display());
+    Ok(())
+}
+
+#[derive(Debug, Args)]
 pub struct EvalArgs {
     /// Exported actor (`actor.safetensors` of a run, or a file under policies/).
     #[arg(long, value_name = "FILE")]
