@@ -405,7 +405,8 @@ impl Ddpg {
     }
 
     /// One behaviour-cloning step: the actor regresses onto the batch's actions
-    /// (`mean (mu(s) - a)^2`, or `mean |mu(s) - a|` with [`BcLoss::L1`]), through the same fused backward pass. Returns the loss.
+    /// (`mean (mu(s) - a)^2`, or `mean |mu(s) - a|` with [`BcLoss::L1`]), through the same fused
+    /// backward pass. Returns the loss.
     pub fn behaviour_clone_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<f32> {
         flush_denormals();
         let mut grads = std::mem::take(&mut s.actor_grads);
