@@ -128,11 +128,8 @@ impl ObservationLayout {
             ObstacleOrder::NearestFirst => {
                 let mut slots: Vec<usize> = (0..x.obstacles.len()).collect();
                 slots.sort_by(|&a, &b| x.contact_distances[a].total_cmp(&x.contact_distances[b]));
-                let pick = |v: &[f64]| slots.iter().map(|&i| v[i]).collect::<Vec<_>>();
-                let obstacles: Vec<Point> = slots.iter().map(|&i| x.obstacles[i]).collect();
-                let (tip_distances, contact_distances) = (pick(x.tip_distances), pick(x.contact_distances));
-                let nearest: Vec<NearestPoint> =
-                    if x.nearest.is_empty() { Vec::new() } else { slots.iter().map(|&i| x.nearest[i]).collect() };
+                let (obstacles, nearest) = (by_slot(x.obstacles, &slots), by_slot(x.nearest, &slots));
+                let (tip_distances, contact_distances) = (by_slot(x.tip_distances, &slots), by_slot(x.contact_distances, &slots));
                 let sorted = ObservationInputs {
                     obstacles: &obstacles,
                     tip_distances: &tip_distances,
@@ -213,6 +210,15 @@ impl ObservationLayout {
                 out[SECTIONS * (i + 1) + k] = a[k] as f32;
             }
         }
+    }
+}
+
+/// `v` in the order `slots` gives; an empty `v` (`nearest` outside body mode) stays empty.
+fn by_slot<T: Copy>(v: &[T], slots: &[usize]) -> Vec<T> {
+    if v.is_empty() {
+        Vec::new()
+    } else {
+        slots.iter().map(|&i| v[i]).collect()
     }
 }
 
