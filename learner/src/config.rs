@@ -214,6 +214,13 @@ impl TrainConfig {
         if self.worker.num_envs == 0 {
             return bad("worker.num_envs", "must be at least 1, got 0".into());
         }
+        let o = &self.worker.oracle;
+        if !(o.grid_step.is_finite() && o.grid_step > 0.0) {
+            return bad("worker.oracle.grid_step", format!("must be a positive number, got {}", o.grid_step));
+        }
+        if !(o.replan_distance.is_finite() && o.replan_distance > 0.0) {
+            return bad("worker.oracle.replan_distance", format!("must be a positive number, got {}", o.replan_distance));
+        }
         let s = &self.schedule;
         if s.replay_capacity == 0 {
             return bad("schedule.replay_capacity", "must be at least 1, got 0".into());
@@ -296,6 +303,15 @@ mod tests {
             let mut cfg = TrainConfig::default();
             edit(&mut cfg.prioritized_replay);
             assert!(cfg.validate().unwrap_err().contains(&format!("prioritized_replay.{field}")), "{field}");
+        }
+        for (value, field) in [(0.0, "grid_step"), (f64::NAN, "replan_distance"), (-1.0, "replan_distance")] {
+            let mut cfg = TrainConfig::default();
+            if field == "grid_step" {
+                cfg.worker.oracle.grid_step = value;
+            } else {
+                cfg.worker.oracle.replan_distance = value;
+            }
+            assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");
         }
     }
 

@@ -199,6 +199,12 @@ pub struct EnvConfig {
     pub observation: ObservationPreset,
     /// Order of the observation's per-obstacle slots.
     pub obstacle_order: ObstacleOrder,
+    /// Append each obstacle's velocity to the observation (`vx / velocity_scale`,
+    /// `vy / velocity_scale`, per slot after every other field; zeros where obstacles stay put),
+    /// for scenarios with moving obstacles.
+    pub observe_velocities: bool,
+    /// The speed, m/s, that an observed velocity component of 1 stands for.
+    pub velocity_scale: f64,
     /// Parameters of the `kinematic` observation's features.
     pub features: FeatureConfig,
     /// Reward weights.
@@ -219,6 +225,8 @@ impl Default for EnvConfig {
             body_points_per_section: 10,
             observation: ObservationPreset::Paper,
             obstacle_order: ObstacleOrder::Scenario,
+            observe_velocities: false,
+            velocity_scale: 0.01,
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             generation: GenerationConfig::default(),
@@ -276,6 +284,7 @@ impl EnvConfig {
         if self.collision == CollisionMode::Body && self.body_points_per_section == 0 {
             return Err(ConfigError::invalid("body_points_per_section", "must be at least 1 with collision = \"body\""));
         }
+        positive("velocity_scale", self.velocity_scale)?;
         positive("features.step_length", self.features.step_length)?;
         positive("features.damping", self.features.damping)?;
         let w = &self.reward;

@@ -70,7 +70,7 @@ impl JacobianBaseline {
         let scale = if e > c.step_length { c.step_length / e } else { 1.0 };
         let mut dx = [to_goal[0] * scale, to_goal[1] * scale];
         let d_col = env.config().d_col();
-        for o in &env.episode().obstacles {
+        for o in env.obstacles() {
             let away = [tip[0] - o[0], tip[1] - o[1]];
             let d = away[0].hypot(away[1]);
             if d >= c.influence || d == 0.0 {

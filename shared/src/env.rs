@@ -4,6 +4,9 @@
 //! A step clips the action to `[-1, 1]^3`, integrates `q <- clip(q + kdot_max a dt)`, takes the
 //! tip from exact forward kinematics, then tests collision (tip or body), success and the step cap
 //! in that order: a step that both collides and reaches the goal is a collision.
+//!
+//! In a scenario with `motion`, every obstacle first moves by `v dt` in the same step, bouncing
+//! off the walls of the scenario's box, and the tests see where it moved to.
 
 use crate::config::{CollisionMode, EnvConfig};
 use crate::episode::{generate, Episode};
@@ -65,6 +68,12 @@ pub struct EnvState {
     pub status: Status,
     /// Clipped action of the last step.
     pub last_action: [f32; SECTIONS],
+    /// Where the obstacles are now, when they move (empty: where the episode placed them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub obstacles: Vec<Point>,
+    /// Their velocities now, when they move (a bounce flips a component).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub velocities: Vec<Point>,
 }
 
 /// A single simulated robot among the obstacles of one scenario.
@@ -74,6 +83,10 @@ pub struct Env {
     scenario: Scenario,
     layout: ObservationLayout,
     episode: Episode,
+    /// Obstacle centres now: the episode's, moved in a scenario with motion.
+    obstacles: Vec<Point>,
+    /// Obstacle velocities now (empty: they do not move).
+    velocities: Vec<Point>,
     q: Curvatures,
     tip: Point,
     error: f64,
@@ -111,6 +124,8 @@ impl Env {
             scenario,
             layout,
             episode: episode.clone(),
+            obstacles: Vec::with_capacity(n),
+            velocities: Vec::with_capacity(n),
             q: [0.0; SECTIONS],
             tip: [0.0; 2],
             error: 0.0,
@@ -135,9 +150,16 @@ impl Env {
     }
 
     /// Starts a given episode (for `Rollout` requests and replays). Its obstacle count must match
-    /// the scenario's, since the observation size depends on it.
+    /// the scenario's, since the observation size depends on it; without velocities its
+    /// obstacles stay put, whatever the scenario's motion.
     pub fn reset_to(&mut self, episode: Episode) {
         debug_assert_eq!(episode.obstacles.len(), self.scenario.obstacle_count());
+        debug_assert!(episode.velocities.is_empty() || episode.velocities.len() == episode.obstacles.len());
+        self.obstacles.clone_from(&episode.obstacles);
+        self.velocities.clone_from(&episode.velocities);
+        if self.scenario.motion.is_none() {
+            self.velocities.clear();
+        }
         self.q = episode.q0;
         self.tip = forward(&self.q, &self.cfg.robot.section_lengths).point();
         self.error = distance(&self.tip, &episode.goal);
@@ -151,7 +173,16 @@ impl Env {
 
     /// The state to checkpoint.
     pub fn state(&self) -> EnvState {
-        EnvState { episode: self.episode.clone(), q: self.q, steps: self.steps, status: self.status, last_action: self.last_action }
+        let moving = !self.velocities.is_empty();
+        EnvState {
+            episode: self.episode.clone(),
+            q: self.q,
+            steps: self.steps,
+            status: self.status,
+            last_action: self.last_action,
+            obstacles: if moving { self.obstacles.clone() } else { Vec::new() },
+            velocities: self.velocities.clone(),
+        }
     }
 
     /// Resumes from a checkpointed state; it must belong to this scenario (same obstacle count).
@@ -164,8 +195,18 @@ impl Env {
                 self.scenario.obstacle_count()
             )));
         }
+        let n = s.episode.obstacles.len();
+        for (what, v) in [("velocities", &s.velocities), ("obstacles", &s.obstacles), ("episode velocities", &s.episode.velocities)] {
+            if !v.is_empty() && v.len() != n {
+                return Err(EnvError::InvalidConfig(format!("checkpointed state has {} {what} for {n} obstacles", v.len())));
+            }
+        }
         let initial_error = distance(&s.episode.start, &s.episode.goal);
         self.reset_to(s.episode);
+        if !s.velocities.is_empty() && self.scenario.motion.is_some() {
+            self.obstacles = s.obstacles;
+            self.velocities = s.velocities;
+        }
         self.initial_error = initial_error;
         self.q = s.q;
         self.tip = forward(&self.q, &self.cfg.robot.section_lengths).point();
@@ -190,6 +231,7 @@ impl Env {
             return Err(EnvError::EpisodeOver);
         }
         let r = self.cfg.robot;
+        self.move_obstacles();
         for i in 0..SECTIONS {
             let a = action[i].clamp(-1.0, 1.0);
             self.last_action[i] = a;
@@ -228,8 +270,27 @@ impl Env {
         Ok(StepOutcome { reward, status: self.status })
     }
 
+    /// Advances moving obstacles by one control period, reflecting them at the box walls.
+    fn move_obstacles(&mut self) {
+        let Some(motion) = &self.scenario.motion else { return };
+        let dt = self.cfg.robot.dt;
+        for (c, v) in self.obstacles.iter_mut().zip(&mut self.velocities) {
+            for k in 0..2 {
+                let [lo, hi] = motion.bounds[k];
+                c[k] += v[k] * dt;
+                if c[k] < lo {
+                    c[k] = 2.0 * lo - c[k];
+                    v[k] = v[k].abs();
+                } else if c[k] > hi {
+                    c[k] = 2.0 * hi - c[k];
+                    v[k] = -v[k].abs();
+                }
+            }
+        }
+    }
+
     fn update_distances(&mut self) {
-        for (d, c) in self.tip_distances.iter_mut().zip(&self.episode.obstacles) {
+        for (d, c) in self.tip_distances.iter_mut().zip(&self.obstacles) {
             *d = distance(&self.tip, c);
         }
         match self.cfg.collision {
@@ -241,7 +302,7 @@ impl Env {
                 self.body.clear();
                 let (lengths, per) = (&self.cfg.robot.section_lengths, self.cfg.body_points_per_section);
                 backbone_into(&self.q, lengths, per, &mut self.body);
-                for ((d, n), c) in self.contact_distances.iter_mut().zip(&mut self.nearest).zip(&self.episode.obstacles) {
+                for ((d, n), c) in self.contact_distances.iter_mut().zip(&mut self.nearest).zip(&self.obstacles) {
                     let (at, d2) = self
                         .body
                         .iter()
@@ -265,7 +326,8 @@ impl Env {
                 tip: self.tip,
                 goal: self.episode.goal,
                 q: &self.q,
-                obstacles: &self.episode.obstacles,
+                obstacles: &self.obstacles,
+                velocities: &self.velocities,
                 tip_distances: &self.tip_distances,
                 contact_distances: &self.contact_distances,
                 nearest: &self.nearest,
@@ -297,9 +359,17 @@ impl Env {
     pub fn scenario(&self) -> &Scenario {
         &self.scenario
     }
-    /// The current episode's definition.
+    /// The current episode's definition (its obstacles where they started).
     pub fn episode(&self) -> &Episode {
         &self.episode
+    }
+    /// Obstacle centres now (the episode's, unless they move).
+    pub fn obstacles(&self) -> &[Point] {
+        &self.obstacles
+    }
+    /// Obstacle velocities now, m/s (empty when they do not move).
+    pub fn velocities(&self) -> &[Point] {
+        &self.velocities
     }
     /// Current curvatures.
     pub fn q(&self) -> &Curvatures {
@@ -377,6 +447,130 @@ mod tests {
                 assert_eq!(sorted.observation(), first, "seed {seed}, {collision:?}");
             }
             assert!(reordered >= 5, "the cases must include episodes the sort reorders ({reordered} of 20)");
+        }
+    }
+
+    /// A moving scenario in a small box, so that bounces happen within a short episode.
+    fn in_a_box(name: &str, bounds: [[f64; 2]; 2]) -> Scenario {
+        let s = ScenarioRegistry::default().get(name).unwrap().clone();
+        Scenario { motion: Some(crate::scenario::Motion { speed: [0.05, 0.1], bounds }), ..s }
+    }
+
+    #[test]
+    fn moving_obstacles_travel_straight_and_bounce_off_the_box_at_constant_speed() {
+        let bounds = crate::scenario::BUILTIN_MOTION.bounds;
+        let cfg = EnvConfig::default();
+        let mut bounces = 0;
+        for seed in 0..40 {
+            let mut e = Env::new(cfg.clone(), in_a_box("hard", bounds), seed).unwrap();
+            let speeds: Vec<f64> = e.velocities().iter().map(|v| v[0].hypot(v[1])).collect();
+            while !e.status().done() {
+                let (before, v_before) = (e.obstacles().to_vec(), e.velocities().to_vec());
+                e.step(&[0.0; SECTIONS]).unwrap();
+                for (i, (c, v)) in e.obstacles().iter().zip(e.velocities()).enumerate() {
+                    assert!((0..2).all(|k| (bounds[k][0]..=bounds[k][1]).contains(&c[k])), "seed {seed}: {c:?} left the box");
+                    assert!((v[0].hypot(v[1]) - speeds[i]).abs() < 1e-12, "a bounce keeps the speed");
+                    for k in 0..2 {
+                        let straight = before[i][k] + v_before[i][k] * cfg.robot.dt;
+                        if v[k] == v_before[i][k] {
+                            assert!((c[k] - straight).abs() < 1e-12, "seed {seed}: off the straight line");
+                        } else {
+                            // Reflected: as far inside the wall as the straight step went past it.
+                            let wall = if v[k] > 0.0 { bounds[k][0] } else { bounds[k][1] };
+                            assert!((c[k] - wall + (straight - wall)).abs() < 1e-12, "seed {seed}: not a mirror image");
+                            assert_eq!(v[k], -v_before[i][k]);
+                            bounces += 1;
+                        }
+                    }
+                }
+                assert_eq!(e.obstacles().len(), 3);
+            }
+        }
+        assert!(bounces >= 20, "{bounces} bounces");
+    }
+
+    #[test]
+    fn a_moving_obstacle_can_run_into_a_robot_that_stands_still() {
+        // Hand-made: an obstacle 3.1 cm from the tip heading straight at it.
+        let s = in_a_box("easy", [[-1.0, 1.0], [-1.0, 1.0]]);
+        let mut e = Env::new(EnvConfig::default(), s, 5).unwrap();
+        let mut ep = e.episode().clone();
+        let tip = e.tip();
+        ep.obstacles = vec![[tip[0] + 0.031, tip[1]]];
+        ep.velocities = vec![[-0.05, 0.0]];
+        e.reset_to(ep);
+        let mut status = Status::Running;
+        for _ in 0..100 {
+            status = e.step(&[0.0; SECTIONS]).unwrap().status;
+            if status.done() {
+                break;
+            }
+        }
+        assert_eq!(status, Status::Collision);
+        // 6 mm to close at 2.5 mm per step: the third step collides.
+        assert_eq!(e.steps(), 3);
+    }
+
+    #[test]
+    fn a_restored_moving_episode_continues_as_the_uninterrupted_one() {
+        let s = in_a_box("medium", [[-0.1, 0.3], [-0.1, 0.3]]);
+        let mut a = Env::new(EnvConfig::default(), s.clone(), 11).unwrap();
+        let action = |t: u32| [0.3 * (t as f32 * 0.1).sin(), -0.2, 0.5];
+        for t in 0..30 {
+            a.step(&action(t)).unwrap();
+        }
+        let state = a.state();
+        assert_eq!(state.obstacles, a.obstacles());
+        assert_ne!(state.obstacles, state.episode.obstacles, "the obstacles have moved");
+        let json = serde_json::to_string(&state).unwrap();
+        let mut b = Env::new(EnvConfig::default(), s, 0).unwrap();
+        b.restore(serde_json::from_str(&json).unwrap()).unwrap();
+        for t in 30..60 {
+            if a.status().done() {
+                break;
+            }
+            assert_eq!(a.step(&action(t)).unwrap(), b.step(&action(t)).unwrap());
+            assert_eq!((a.obstacles(), a.velocities(), a.observation()), (b.obstacles(), b.velocities(), b.observation()));
+        }
+        // A state of still obstacles stores no positions, so its JSON is what it was before motion.
+        let still = env("medium", 11).state();
+        assert!(still.obstacles.is_empty() && still.velocities.is_empty());
+        assert!(!serde_json::to_string(&still).unwrap().contains("velocities"));
+        // A state whose counts disagree is refused, not run.
+        let mut bad = a.state();
+        bad.velocities.pop();
+        assert!(b.restore(bad).unwrap_err().to_string().contains("velocities"));
+    }
+
+    #[test]
+    fn observed_velocities_end_the_vector_and_follow_their_obstacle_slot() {
+        use crate::config::{ObservationPreset, ObstacleOrder};
+        let s = ScenarioRegistry::default().get("hard-moving").unwrap().clone();
+        for order in [ObstacleOrder::Scenario, ObstacleOrder::NearestFirst] {
+            let cfg = EnvConfig { observation: ObservationPreset::Kinematic, obstacle_order: order, ..EnvConfig::default() };
+            let seeing = EnvConfig { observe_velocities: true, ..cfg.clone() };
+            let (blind, mut e) = (Env::new(cfg, s.clone(), 3).unwrap(), Env::new(seeing.clone(), s.clone(), 3).unwrap());
+            assert_eq!(e.obs_dim(), blind.obs_dim() + 6);
+            assert_eq!(
+                e.layout().field_names()[blind.obs_dim()..],
+                ["vx_obs1/V", "vy_obs1/V", "vx_obs2/V", "vy_obs2/V", "vx_obs3/V", "vy_obs3/V"]
+            );
+            let (x, y) = (e.observation(), blind.observation());
+            assert_eq!(x[..y.len()], y[..], "the other fields are unchanged");
+            // Slot i's velocity belongs to the obstacle whose offset is in slot i.
+            let tip = e.tip();
+            let len = seeing.robot.total_length();
+            for slot in 0..3 {
+                let (dx, dy) = (x[7 + 3 * slot] as f64 * len + tip[0], x[8 + 3 * slot] as f64 * len + tip[1]);
+                let i = e.obstacles().iter().position(|c| (c[0] - dx).abs() < 1e-6 && (c[1] - dy).abs() < 1e-6).unwrap();
+                let v = e.velocities()[i];
+                let got = &x[y.len() + 2 * slot..y.len() + 2 * slot + 2];
+                assert_eq!(got, [(v[0] / 0.01) as f32, (v[1] / 0.01) as f32], "{order:?} slot {slot}");
+            }
+            // Without motion the fields are there, and zero.
+            let still = ScenarioRegistry::default().get("hard").unwrap().clone();
+            e = Env::new(seeing, still, 3).unwrap();
+            assert!(e.observation()[y.len()..].iter().all(|&v| v == 0.0));
         }
     }
 

@@ -12,6 +12,10 @@
 //!    goal, `min_separation_radii * r_obs` from the earlier ones. An obstacle that exhausts its
 //!    tries redraws the goal; `goal_tries` goals exhaust the start; `start_tries` starts give
 //!    [`EnvError::GenerationFailed`].
+//!
+//! A scenario with `motion` then draws each obstacle's velocity (speed, then direction) from a
+//! second ChaCha8 stream of the same seed (stream 1), so its start, goal and obstacles are
+//! exactly those of the same scenario without motion.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -21,7 +25,7 @@ use crate::config::{CollisionMode, EnvConfig};
 use crate::error::EnvError;
 use crate::geometry::{distance, Point};
 use crate::kinematics::{backbone, forward, Curvatures};
-use crate::scenario::{Placement, Scenario};
+use crate::scenario::{Motion, Placement, Scenario};
 
 /// Everything that defines one episode.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,8 +40,12 @@ pub struct Episode {
     pub goal_q: Curvatures,
     /// Goal point `[x, y]` in metres.
     pub goal: Point,
-    /// Obstacle centres `[x, y]` in metres.
+    /// Obstacle centres `[x, y]` in metres, at the start.
     pub obstacles: Vec<Point>,
+    /// Obstacle velocities `[vx, vy]` in m/s at the start, one per obstacle; empty when they do
+    /// not move.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub velocities: Vec<Point>,
 }
 
 /// Draws `U[lo, hi]` (and `lo` when the range is empty, which `Rng::random_range` would refuse).
@@ -79,11 +87,25 @@ pub fn generate(scenario: &Scenario, cfg: &EnvConfig, seed: u64) -> Result<Episo
             }
             let admissible = |c: &Point| clear_of(c, &start_points) && distance(c, &goal) >= keep;
             if let Some(obstacles) = place_obstacles(&scenario.placement, cfg, &mut rng, start, goal, admissible) {
-                return Ok(Episode { seed, q0, start, goal_q, goal, obstacles });
+                let velocities = scenario.motion.as_ref().map(|m| draw_velocities(m, seed, obstacles.len())).unwrap_or_default();
+                return Ok(Episode { seed, q0, start, goal_q, goal, obstacles, velocities });
             }
         }
     }
     Err(EnvError::GenerationFailed { scenario: scenario.name.clone(), seed, starts: cfg.generation.start_tries })
+}
+
+/// Each obstacle's velocity: a speed from `motion.speed`, then a uniform direction.
+fn draw_velocities(motion: &Motion, seed: u64, n: usize) -> Vec<Point> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(1);
+    (0..n)
+        .map(|_| {
+            let speed = uniform(&mut rng, motion.speed[0], motion.speed[1]);
+            let a = uniform(&mut rng, -std::f64::consts::PI, std::f64::consts::PI);
+            [speed * a.cos(), speed * a.sin()]
+        })
+        .collect()
 }
 
 /// Places every obstacle of the rule, or `None` when one exhausts its tries.
@@ -184,6 +206,49 @@ mod tests {
                 assert!(diff.abs() <= first_within_deg.to_radians() + 1e-9, "seed {}: first at {diff} rad", e.seed);
             }
             Placement::Fixed { centres } => assert_eq!(&e.obstacles, centres),
+        }
+        match &s.motion {
+            None => assert!(e.velocities.is_empty(), "seed {}", e.seed),
+            Some(m) => {
+                assert_eq!(e.velocities.len(), e.obstacles.len());
+                for (c, v) in e.obstacles.iter().zip(&e.velocities) {
+                    let speed = v[0].hypot(v[1]);
+                    assert!(speed >= m.speed[0] - 1e-12 && speed <= m.speed[1] + 1e-12, "seed {}: speed {speed}", e.seed);
+                    let inside = (0..2).all(|k| (m.bounds[k][0]..=m.bounds[k][1]).contains(&c[k]));
+                    assert!(inside, "seed {}: {c:?} starts outside the motion box", e.seed);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn motion_changes_nothing_but_the_velocities() {
+        let cfg = EnvConfig::default();
+        let reg = ScenarioRegistry::default();
+        for name in ["easy", "medium", "hard"] {
+            let (still, moving) = (reg.get(name).unwrap(), reg.get(&format!("{name}-moving")).unwrap());
+            for seed in 0..200u64 {
+                let (a, b) = (generate(still, &cfg, seed).unwrap(), generate(moving, &cfg, seed).unwrap());
+                assert_eq!(Episode { velocities: vec![], ..b.clone() }, a, "{name} seed {seed}");
+                assert_eq!(b, generate(moving, &cfg, seed).unwrap());
+            }
+        }
+    }
+
+    /// The built-in box holds every tip the robot can reach, so obstacles bounce outside the
+    /// robot's reach, never inside it.
+    #[test]
+    fn moving_bounds_hold_the_workspace() {
+        let cfg = EnvConfig::default();
+        let b = crate::scenario::BUILTIN_MOTION.bounds;
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for _ in 0..20_000 {
+            let q = random_q(&mut rng, &cfg);
+            for p in backbone(&q, &cfg.robot.section_lengths, 4) {
+                for k in 0..2 {
+                    assert!(p[k] > b[k][0] + cfg.d_col() && p[k] < b[k][1] - cfg.d_col(), "{p:?} at {q:?}");
+                }
+            }
         }
     }
 

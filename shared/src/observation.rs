@@ -18,6 +18,8 @@ pub struct ObservationInputs<'a> {
     pub q: &'a Curvatures,
     /// Obstacle centres, metres.
     pub obstacles: &'a [Point],
+    /// Obstacle velocities, m/s (empty: they stay put; read only with `observe_velocities`).
+    pub velocities: &'a [Point],
     /// Tip-to-centre distance of each obstacle, metres.
     pub tip_distances: &'a [f64],
     /// Per obstacle, the distance from its centre to the nearest checked point (the tip with tip
@@ -57,6 +59,8 @@ pub struct ObservationLayout {
     pub max_step: f64,
     /// `kinematic`: feature parameters.
     pub features: FeatureConfig,
+    /// When set, each obstacle's velocity divided by this (m/s) ends the vector.
+    pub velocity_scale: Option<f64>,
 }
 
 impl ObservationLayout {
@@ -72,17 +76,30 @@ impl ObservationLayout {
             section_lengths: cfg.robot.section_lengths,
             max_step: cfg.robot.kdot_max * cfg.robot.dt,
             features: cfg.features,
+            velocity_scale: cfg.observe_velocities.then_some(cfg.velocity_scale),
         }
     }
 
     /// Length of the vector: `4 + N` (`paper`), `7 + 3N` (`rich`), `10 + 6N` (`kinematic`) or
-    /// `10 + 10N` (`body`).
+    /// `10 + 10N` (`body`), plus `2N` with observed velocities.
     pub fn dim(&self) -> usize {
+        self.dim_without_velocities() + self.velocity_fields()
+    }
+
+    fn dim_without_velocities(&self) -> usize {
         match self.preset {
             ObservationPreset::Paper => 4 + self.obstacles,
             ObservationPreset::Rich => 4 + SECTIONS + 3 * self.obstacles,
             ObservationPreset::Kinematic => 4 + 2 * SECTIONS + 6 * self.obstacles,
             ObservationPreset::Body => 4 + 2 * SECTIONS + 10 * self.obstacles,
+        }
+    }
+
+    fn velocity_fields(&self) -> usize {
+        if self.velocity_scale.is_some() {
+            2 * self.obstacles
+        } else {
+            0
         }
     }
 
@@ -118,6 +135,11 @@ impl ObservationLayout {
                 }
             }
         }
+        if self.velocity_scale.is_some() {
+            for i in 1..=self.obstacles {
+                names.extend([format!("vx_obs{i}/V"), format!("vy_obs{i}/V")]);
+            }
+        }
         names
     }
 
@@ -130,8 +152,10 @@ impl ObservationLayout {
                 slots.sort_by(|&a, &b| x.contact_distances[a].total_cmp(&x.contact_distances[b]));
                 let (obstacles, nearest) = (by_slot(x.obstacles, &slots), by_slot(x.nearest, &slots));
                 let (tip_distances, contact_distances) = (by_slot(x.tip_distances, &slots), by_slot(x.contact_distances, &slots));
+                let velocities = by_slot(x.velocities, &slots);
                 let sorted = ObservationInputs {
                     obstacles: &obstacles,
+                    velocities: &velocities,
                     tip_distances: &tip_distances,
                     contact_distances: &contact_distances,
                     nearest: &nearest,
@@ -145,6 +169,15 @@ impl ObservationLayout {
     /// [`Self::write`] with the obstacles in the order `x` gives them.
     fn write_in_order(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
         debug_assert_eq!(out.len(), self.dim());
+        let (out, velocity_out) = out.split_at_mut(self.dim_without_velocities());
+        if let Some(scale) = self.velocity_scale {
+            // Obstacles that stay put have no velocities: zeros.
+            velocity_out.fill(0.0);
+            for (o, v) in velocity_out.chunks_exact_mut(2).zip(x.velocities) {
+                o[0] = (v[0] / scale) as f32;
+                o[1] = (v[1] / scale) as f32;
+            }
+        }
         let [tx, ty] = x.tip;
         match self.preset {
             ObservationPreset::Paper => {
@@ -233,6 +266,9 @@ mod tests {
                 let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
                 let l = ObservationLayout::new(&cfg, n);
                 assert_eq!(l.field_names().len(), l.dim());
+                let seeing = ObservationLayout::new(&EnvConfig { observe_velocities: true, ..cfg }, n);
+                assert_eq!(seeing.field_names().len(), seeing.dim());
+                assert_eq!(seeing.dim(), l.dim() + 2 * n);
             }
         }
         let paper = ObservationLayout::new(&EnvConfig::paper(), 3);
@@ -251,6 +287,7 @@ mod tests {
             goal,
             q: &q,
             obstacles: &[[tip[0] + 0.05, tip[1]]],
+            velocities: &[],
             tip_distances: &[0.05],
             contact_distances: &[0.05],
             nearest: &[],
@@ -283,6 +320,7 @@ mod tests {
             goal: [0.0, 0.3],
             q: &q,
             obstacles: &[[0.3, 0.3]],
+            velocities: &[],
             tip_distances: &[0.3],
             contact_distances: &[0.3],
             nearest: &[],

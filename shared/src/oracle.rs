@@ -49,11 +49,23 @@ pub struct OracleConfig {
     /// a boundary in state space, and a regression learns their mean, which heads into the
     /// obstacle; following the learner's side removes the flip. Unset: the fewest moves.
     pub follow_learner: Option<u16>,
+    /// With moving obstacles, the controller solves the grid again, from where the robot is,
+    /// once any obstacle has moved this many metres since the last solve. The grid itself treats
+    /// the obstacles as still.
+    pub replan_distance: f64,
 }
 
 impl Default for OracleConfig {
     fn default() -> Self {
-        Self { grid_step: 0.1, approach_radius: 0.01, node_margin: 0.003, goal_radius: 0.0, horizon: 1, follow_learner: None }
+        Self {
+            grid_step: 0.1,
+            approach_radius: 0.01,
+            node_margin: 0.003,
+            goal_radius: 0.0,
+            horizon: 1,
+            follow_learner: None,
+            replan_distance: 0.003,
+        }
     }
 }
 
@@ -180,7 +192,7 @@ impl GridOracle {
         let cfg = env.config();
         let r = &cfg.robot;
         let goal = env.episode().goal;
-        let obstacles = &env.episode().obstacles;
+        let obstacles = env.obstacles();
         let here = self.dist[self.nearest(&q)];
         let follow = match (self.cfg.follow_learner, learner) {
             (Some(slack), Some(a)) => unit(a).map(|a| (slack, a)),
@@ -239,7 +251,7 @@ impl GridOracle {
             // removes the offset from the grid that brought the robot this close.
             // Pressed against an obstacle with nowhere to go: back away; otherwise close in.
             _ => self.steer_to_node(env, here).unwrap_or_else(|| {
-                if clearance(env.config(), &env.episode().obstacles, env.q()) < self.cfg.node_margin {
+                if clearance(env.config(), env.obstacles(), env.q()) < self.cfg.node_margin {
                     escape_action(env)
                 } else {
                     finishing_action(env)
@@ -291,7 +303,7 @@ impl GridOracle {
             let clear = (1..=steps).all(|i| {
                 let t = (i as f64 / steps as f64).min(1.0);
                 let qi: Curvatures = std::array::from_fn(|s| q[s] + delta[s] * t);
-                clearance(cfg, &env.episode().obstacles, &qi) > FINISH_CLEARANCE
+                clearance(cfg, env.obstacles(), &qi) > FINISH_CLEARANCE
             });
             clear.then(|| delta.map(|v| (v / span) as f32))
         })
@@ -397,7 +409,7 @@ fn escape_action(env: &Env) -> [f32; SECTIONS] {
     let mut best: Option<(f64, f64, [f64; SECTIONS])> = None;
     for m in MOVES {
         let next: Curvatures = std::array::from_fn(|s| (q[s] + m[s] * max_step).clamp(r.k_min, r.k_max));
-        let c = clearance(cfg, &env.episode().obstacles, &next);
+        let c = clearance(cfg, env.obstacles(), &next);
         let e = distance(&forward(&next, &r.section_lengths).point(), &goal);
         if best.is_none_or(|(bc, be, _)| (-c, e) < (-bc, be)) {
             best = Some((c, e, m));
@@ -439,7 +451,7 @@ pub fn finishing_action(env: &Env) -> [f32; SECTIONS] {
         .iter()
         .map(|a| {
             let next: Curvatures = std::array::from_fn(|s| (q[s] + a[s] * max_step).clamp(r.k_min, r.k_max));
-            let unsafe_ = clearance(cfg, &env.episode().obstacles, &next) <= FINISH_CLEARANCE;
+            let unsafe_ = clearance(cfg, env.obstacles(), &next) <= FINISH_CLEARANCE;
             let e = distance(&forward(&next, &r.section_lengths).point(), &goal);
             let room = next.iter().fold(f64::INFINITY, |m, k| m.min((k - r.k_min).min(r.k_max - k)));
             (unsafe_, e, room, *a)
@@ -479,12 +491,37 @@ const MOVES: [[f64; SECTIONS]; 26] = {
 };
 
 /// The oracle as a controller: it solves each new episode's grid once (keyed by seed, start and
-/// goal) and follows it.
+/// goal) and follows it; with moving obstacles it solves again whenever one has moved
+/// [`OracleConfig::replan_distance`] since the last solve.
 #[derive(Default)]
 pub struct OracleController {
     cfg: OracleConfig,
     /// One solved grid per environment slot of the batch, with the episode it belongs to.
-    solved: Vec<Option<(Episode, GridOracle)>>,
+    solved: Vec<Option<Solved>>,
+}
+
+/// A grid solved for one episode, with the obstacle centres it was solved for.
+struct Solved {
+    episode: Episode,
+    obstacles: Vec<crate::geometry::Point>,
+    grid: GridOracle,
+}
+
+impl Solved {
+    fn new(env: &Env, cfg: OracleConfig) -> Self {
+        let grid = if env.velocities().is_empty() {
+            GridOracle::solve(env.config(), env.episode(), cfg)
+        } else {
+            // The episode as it stands: obstacles where they are, starting from here.
+            let now = Episode { q0: *env.q(), obstacles: env.obstacles().to_vec(), ..env.episode().clone() };
+            GridOracle::solve(env.config(), &now, cfg)
+        };
+        Self { episode: env.episode().clone(), obstacles: env.obstacles().to_vec(), grid }
+    }
+
+    fn serves(&self, env: &Env, replan_distance: f64) -> bool {
+        &self.episode == env.episode() && self.obstacles.iter().zip(env.obstacles()).all(|(a, b)| distance(a, b) < replan_distance)
+    }
 }
 
 impl OracleController {
@@ -506,11 +543,11 @@ impl OracleController {
     pub fn label_batch(&mut self, envs: &[&Env], learner: Option<&[f32]>, actions: &mut [f32]) {
         self.solved.resize_with(envs.len().max(self.solved.len()), || None);
         for (slot, (env, out)) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)).enumerate() {
-            let fresh = !matches!(&self.solved[slot], Some((e, _)) if e == env.episode());
+            let fresh = !matches!(&self.solved[slot], Some(s) if s.serves(env, self.cfg.replan_distance));
             if fresh {
-                self.solved[slot] = Some((env.episode().clone(), GridOracle::solve(env.config(), env.episode(), self.cfg)));
+                self.solved[slot] = Some(Solved::new(env, self.cfg));
             }
-            let (_, grid) = self.solved[slot].as_ref().expect("solved above");
+            let grid = &self.solved[slot].as_ref().expect("solved above").grid;
             let own = learner.map(|a| std::array::from_fn(|s| a[slot * SECTIONS + s]));
             out.copy_from_slice(&grid.smoothed_action_following(env, own));
         }
@@ -593,6 +630,54 @@ mod tests {
         }
         assert!(successes >= 5, "{successes} of 6 episodes succeeded");
         assert!(differing > 0, "following the learner never changed a label");
+    }
+
+    /// Runs the oracle controller over `seeds` of `scenario`: (successes, collisions, solves,
+    /// steps of each episode).
+    fn control(scenario: &crate::Scenario, oc: OracleConfig, seeds: std::ops::Range<u64>) -> (usize, usize, usize, Vec<u32>) {
+        let cfg = EnvConfig::default();
+        let mut ctrl = OracleController::new(oc);
+        let (mut successes, mut collisions, mut solves, mut steps) = (0, 0, 0, Vec::new());
+        for seed in seeds {
+            let mut env = Env::new(cfg.clone(), scenario.clone(), seed).unwrap();
+            let status = loop {
+                let mut a = [0.0; SECTIONS];
+                let before = ctrl.solved.first().and_then(|s| s.as_ref()).map(|s| s.obstacles.clone());
+                ctrl.act_batch(&[&env], &[], &mut a);
+                let after = ctrl.solved[0].as_ref().map(|s| s.obstacles.clone());
+                solves += usize::from(before != after);
+                let out = env.step(&a).unwrap();
+                if out.status.done() {
+                    break out.status;
+                }
+            };
+            successes += usize::from(status == crate::env::Status::Success);
+            collisions += usize::from(status == crate::env::Status::Collision);
+            steps.push(if status == crate::env::Status::Success { env.steps() } else { u32::MAX });
+        }
+        (successes, collisions, solves, steps)
+    }
+
+    /// With obstacles at 1-2 cm/s, twice the built-in scenarios' top speed, the controller that
+    /// solves again as they move reaches the goal without a collision, and sooner than the same
+    /// controller solving once per episode, whose path goes round where the obstacles were.
+    #[test]
+    fn solving_again_as_obstacles_move_finds_shorter_ways_without_collision() {
+        let hard = ScenarioRegistry::default().get("hard-moving").unwrap().clone();
+        let fast =
+            crate::Scenario { motion: Some(crate::scenario::Motion { speed: [0.01, 0.02], ..crate::scenario::BUILTIN_MOTION }), ..hard };
+        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, replan_distance: 0.01, ..OracleConfig::default() };
+        let seeds = 0..16;
+        let (successes, collisions, solves, steps) = control(&fast, oc, seeds.clone());
+        let once = control(&fast, OracleConfig { replan_distance: 1e9, ..oc }, seeds.clone());
+        assert_eq!(once.2, 16, "one solve per episode");
+        assert!(solves > 2 * 16, "it solved again within episodes ({solves} solves)");
+        assert_eq!(collisions, 0, "{successes} successes");
+        assert!(successes >= 14 && successes >= once.0, "{successes} of 16, against {} solving once", once.0);
+        let both: Vec<(u32, u32)> =
+            steps.iter().zip(&once.3).filter(|(a, b)| **a < u32::MAX && **b < u32::MAX).map(|(a, b)| (*a, *b)).collect();
+        let (again, single) = both.iter().fold((0, 0), |(x, y), (a, b)| (x + a, y + b));
+        assert!((again as f64) < 0.9 * single as f64, "steps on the episodes both solve: {again} against {single}");
     }
 
     #[test]

@@ -14,7 +14,19 @@
 //! [scenario.placement]
 //! kind = "near-goal"
 //! count = 4
+//!
+//! [[scenario]]
+//! name = "drifting"
+//! [scenario.placement]
+//! kind = "near-path"
+//! slots = [{ u = [0.3, 0.5], v = [-0.01, 0.01] }]
+//! [scenario.motion]
+//! speed = [0.002, 0.01]
+//! bounds = [[-0.25, 0.35], [-0.2, 0.4]]
 //! ```
+//!
+//! A scenario with `motion` has moving obstacles (the paper's future work): each keeps a constant
+//! velocity, drawn per episode, and is reflected at the walls of the bounding box.
 
 use serde::{Deserialize, Serialize};
 
@@ -72,6 +84,18 @@ fn default_min_separation_radii() -> f64 {
     2.0
 }
 
+/// Moving obstacles: each obstacle of an episode moves at a constant velocity, with a speed
+/// drawn uniformly from `speed` and a uniform direction, and bounces off the walls of `bounds`
+/// (the velocity component across a wall flips). Obstacles pass through each other.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Motion {
+    /// Speed in m/s, drawn uniformly from `[low, high]`.
+    pub speed: [f64; 2],
+    /// The box obstacle centres stay in: `[[x_low, x_high], [y_low, y_high]]`, metres.
+    pub bounds: [[f64; 2]; 2],
+}
+
 /// A named obstacle scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -80,10 +104,19 @@ pub struct Scenario {
     pub name: String,
     /// The placement rule.
     pub placement: Placement,
+    /// Moving obstacles; absent: they stay where they were placed (every scenario of the paper).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion: Option<Motion>,
 }
 
 /// The authors' fixed obstacle points mirrored into this project's convention.
 const FIXED_CENTRES: [[f64; 2]; 3] = [[0.16, 0.22], [0.22, 0.02], [0.16, 0.08]];
+
+/// The motion of the built-in `-moving` scenarios: 2 to 10 mm/s (0.1 to 0.5 mm per control step),
+/// inside a box that holds the robot's reach (x in [-0.16, 0.27],
+/// y in [-0.11, 0.30]) with a collision distance to spare, and every obstacle's start
+/// (`moving_bounds_hold_the_workspace` and the episode rules check both).
+pub const BUILTIN_MOTION: Motion = Motion { speed: [0.002, 0.01], bounds: [[-0.25, 0.35], [-0.2, 0.4]] };
 
 impl Scenario {
     /// Number of obstacles every episode of this scenario has.
@@ -98,28 +131,35 @@ impl Scenario {
     /// The built-in scenarios: `easy`, `medium`, `hard`, their `-fixed` variants, and `free`.
     pub fn builtins() -> Vec<Scenario> {
         let slot = |u: [f64; 2], v: f64| PathSlot { u, v: [-v, v] };
-        let fixed =
-            |name: &str, n: usize| Scenario { name: name.into(), placement: Placement::Fixed { centres: FIXED_CENTRES[..n].to_vec() } };
-        vec![
-            Scenario { name: "easy".into(), placement: Placement::NearPath { slots: vec![slot([0.35, 0.65], 0.01)] } },
-            Scenario {
-                name: "medium".into(),
-                placement: Placement::NearPath { slots: vec![slot([0.25, 0.45], 0.015), slot([0.55, 0.75], 0.015)] },
-            },
-            Scenario {
-                name: "hard".into(),
-                placement: Placement::NearGoal {
+        let fixed = |name: &str, n: usize| Scenario::still(name, Placement::Fixed { centres: FIXED_CENTRES[..n].to_vec() });
+        let paper = [
+            Scenario::still("easy", Placement::NearPath { slots: vec![slot([0.35, 0.65], 0.01)] }),
+            Scenario::still("medium", Placement::NearPath { slots: vec![slot([0.25, 0.45], 0.015), slot([0.55, 0.75], 0.015)] }),
+            Scenario::still(
+                "hard",
+                Placement::NearGoal {
                     count: 3,
                     rho: default_rho(),
                     first_within_deg: default_first_within_deg(),
                     min_separation_radii: default_min_separation_radii(),
                 },
-            },
+            ),
+        ];
+        let moving = paper.clone().map(|s| Scenario { name: format!("{}-moving", s.name), motion: Some(BUILTIN_MOTION), ..s });
+        let mut all = paper.to_vec();
+        all.extend([
             fixed("easy-fixed", 1),
             fixed("medium-fixed", 2),
             fixed("hard-fixed", 3),
-            Scenario { name: "free".into(), placement: Placement::Fixed { centres: vec![] } },
-        ]
+            Scenario::still("free", Placement::Fixed { centres: vec![] }),
+        ]);
+        all.extend(moving);
+        all
+    }
+
+    /// A scenario whose obstacles stay where they are placed.
+    pub fn still(name: &str, placement: Placement) -> Self {
+        Self { name: name.into(), placement, motion: None }
     }
 
     /// Checks names and ranges; `field` prefixes the error path (e.g. `scenario[2]`).
@@ -166,6 +206,16 @@ impl Scenario {
                     if !(c[0].is_finite() && c[1].is_finite()) {
                         return Err(ConfigError::invalid(format!("{p}.centres[{i}]"), format!("must be finite, got {c:?}")));
                     }
+                }
+            }
+        }
+        if let Some(m) = &self.motion {
+            range(&format!("{field}.motion.speed"), m.speed, Some((0.0, f64::INFINITY)))?;
+            for (axis, b) in ["x", "y"].iter().zip(m.bounds) {
+                let name = format!("{field}.motion.bounds ({axis})");
+                range(&name, b, None)?;
+                if b[0] >= b[1] {
+                    return Err(ConfigError::invalid(name, format!("must be [low, high] with low < high, got {b:?}")));
                 }
             }
         }
@@ -250,7 +300,36 @@ mod tests {
             let s = reg.get(name).unwrap();
             s.validate(name).unwrap();
             assert_eq!(s.obstacle_count(), n, "{name}");
+            assert_eq!(s.motion, None, "{name}: the paper's obstacles stay put");
+            let moving = reg.get(&format!("{name}-moving"));
+            if n > 0 && !name.ends_with("-fixed") {
+                let m = moving.unwrap();
+                m.validate(name).unwrap();
+                assert_eq!((&m.placement, m.motion.as_ref()), (&s.placement, Some(&BUILTIN_MOTION)), "{name}-moving is {name} in motion");
+            } else {
+                assert!(moving.is_err(), "{name}-moving");
+            }
         }
+    }
+
+    #[test]
+    fn bad_motion_names_the_field() {
+        let text = |motion: &str| {
+            format!("[[scenario]]\nname = \"m\"\n[scenario.placement]\nkind = \"fixed\"\ncentres = []\n[scenario.motion]\n{motion}\n")
+        };
+        let mut reg = ScenarioRegistry::default();
+        reg.load_toml_str(&text("speed = [0.0, 0.01]\nbounds = [[-0.1, 0.3], [-0.1, 0.3]]")).unwrap();
+        for (motion, field) in [
+            ("speed = [-0.01, 0.01]\nbounds = [[-0.1, 0.3], [-0.1, 0.3]]", "scenario[0].motion.speed"),
+            ("speed = [0.02, 0.01]\nbounds = [[-0.1, 0.3], [-0.1, 0.3]]", "scenario[0].motion.speed"),
+            ("speed = [0.0, 0.01]\nbounds = [[-0.1, 0.3], [0.3, 0.3]]", "scenario[0].motion.bounds (y)"),
+            ("speed = [0.0, 0.01]\nbounds = [[0.5, 0.3], [-0.1, 0.3]]", "scenario[0].motion.bounds (x)"),
+        ] {
+            let err = reg.load_toml_str(&text(motion)).unwrap_err().to_string();
+            assert!(err.contains(field), "{motion}: {err}");
+        }
+        let err = reg.load_toml_str(&text("speed = [0.0, 0.01]\nbound = [[-0.1, 0.3], [-0.1, 0.3]]")).unwrap_err().to_string();
+        assert!(err.contains("bound"), "{err}");
     }
 
     #[test]
@@ -308,6 +387,6 @@ count = 4
             .unwrap_err()
             .to_string();
         assert!(err.contains("scenario[0].name"), "{err}");
-        assert_eq!(reg.names().len(), 7, "nothing was added by the failed loads");
+        assert_eq!(reg.names().len(), 10, "nothing was added by the failed loads");
     }
 }

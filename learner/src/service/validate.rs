@@ -158,6 +158,8 @@ pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episod
         goal_q: q0,
         goal: [t.goal_x, t.goal_y],
         obstacles: t.obstacles.iter().map(|o| [o.x, o.y]).collect(),
+        // A task's obstacles stay where it puts them, even in a scenario with motion.
+        velocities: Vec::new(),
     })
 }
 

@@ -78,7 +78,8 @@ pub fn fk(a: FkArgs) -> Result<()> {
 
 #[derive(Debug, Args)]
 pub struct EpisodeArgs {
-    /// Scenario name (built in: easy, medium, hard, easy-fixed, medium-fixed, hard-fixed, free).
+    /// Scenario name (built in: easy, medium, hard, easy-fixed, medium-fixed, hard-fixed, free,
+    /// easy-moving, medium-moving, hard-moving).
     #[arg(long)]
     scenario: String,
     /// Episode seed.
@@ -91,7 +92,7 @@ pub struct EpisodeArgs {
 pub fn episode(a: EpisodeArgs) -> Result<()> {
     let (cfg, s) = a.env.scenario(&a.scenario)?;
     let e = crl_shared::episode::generate(&s, &cfg, a.seed)?;
-    let out = json!({
+    let mut out = json!({
         "scenario": s.name,
         "seed": e.seed,
         "q0": e.q0,
@@ -105,6 +106,9 @@ pub fn episode(a: EpisodeArgs) -> Result<()> {
         "d_safe": cfg.d_safe(),
         "goal_tolerance": cfg.goal_tolerance,
     });
+    if !e.velocities.is_empty() {
+        out["velocities"] = json!(e.velocities);
+    }
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())
 }
@@ -147,6 +151,10 @@ pub struct SimulateArgs {
     /// The oracle acts with the mean of its next this many actions (`--policy oracle`).
     #[arg(long, default_value_t = 1)]
     horizon: u32,
+    /// With moving obstacles, the oracle solves again once one has moved this many metres
+    /// (`--policy oracle`).
+    #[arg(long, default_value_t = 0.003)]
+    replan_distance: f64,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -161,11 +169,15 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
     if !(a.grid_step > 0.0 && a.grid_step.is_finite() && a.node_margin >= 0.0) {
         bail!("--grid-step must be a positive number and --node-margin 0 or more, got {} and {}", a.grid_step, a.node_margin);
     }
+    if !(a.replan_distance > 0.0 && a.replan_distance.is_finite()) {
+        bail!("--replan-distance must be a positive number, got {}", a.replan_distance);
+    }
     let oracle_cfg = crl_shared::oracle::OracleConfig {
         grid_step: a.grid_step,
         node_margin: a.node_margin,
         goal_radius: a.goal_radius,
         horizon: a.horizon,
+        replan_distance: a.replan_distance,
         ..Default::default()
     };
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
