@@ -201,6 +201,14 @@ impl Env {
                 return Err(EnvError::InvalidConfig(format!("checkpointed state has {} {what} for {n} obstacles", v.len())));
             }
         }
+        // Positions and velocities of moving obstacles are stored together, or not at all.
+        if s.obstacles.is_empty() != s.velocities.is_empty() {
+            return Err(EnvError::InvalidConfig(format!(
+                "checkpointed state has {} obstacle positions but {} velocities",
+                s.obstacles.len(),
+                s.velocities.len()
+            )));
+        }
         let initial_error = distance(&s.episode.start, &s.episode.goal);
         self.reset_to(s.episode);
         if !s.velocities.is_empty() && self.scenario.motion.is_some() {
@@ -458,7 +466,8 @@ mod tests {
 
     #[test]
     fn moving_obstacles_travel_straight_and_bounce_off_the_box_at_constant_speed() {
-        let bounds = crate::scenario::BUILTIN_MOTION.bounds;
+        let motion = crate::scenario::BUILTIN_MOTION;
+        let bounds = motion.bounds;
         let cfg = EnvConfig::default();
         let mut bounces = 0;
         for seed in 0..40 {
@@ -468,7 +477,7 @@ mod tests {
                 let (before, v_before) = (e.obstacles().to_vec(), e.velocities().to_vec());
                 e.step(&[0.0; SECTIONS]).unwrap();
                 for (i, (c, v)) in e.obstacles().iter().zip(e.velocities()).enumerate() {
-                    assert!((0..2).all(|k| (bounds[k][0]..=bounds[k][1]).contains(&c[k])), "seed {seed}: {c:?} left the box");
+                    assert!(motion.holds(c), "seed {seed}: {c:?} left the box");
                     assert!((v[0].hypot(v[1]) - speeds[i]).abs() < 1e-12, "a bounce keeps the speed");
                     for k in 0..2 {
                         let straight = before[i][k] + v_before[i][k] * cfg.robot.dt;
@@ -540,6 +549,9 @@ mod tests {
         let mut bad = a.state();
         bad.velocities.pop();
         assert!(b.restore(bad).unwrap_err().to_string().contains("velocities"));
+        let mut bad = a.state();
+        bad.obstacles.clear();
+        assert!(b.restore(bad).unwrap_err().to_string().contains("positions"));
     }
 
     #[test]

@@ -214,8 +214,7 @@ mod tests {
                 for (c, v) in e.obstacles.iter().zip(&e.velocities) {
                     let speed = v[0].hypot(v[1]);
                     assert!(speed >= m.speed[0] - 1e-12 && speed <= m.speed[1] + 1e-12, "seed {}: speed {speed}", e.seed);
-                    let inside = (0..2).all(|k| (m.bounds[k][0]..=m.bounds[k][1]).contains(&c[k]));
-                    assert!(inside, "seed {}: {c:?} starts outside the motion box", e.seed);
+                    assert!(m.holds(c), "seed {}: {c:?} starts outside the motion box", e.seed);
                 }
             }
         }

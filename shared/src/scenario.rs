@@ -96,6 +96,13 @@ pub struct Motion {
     pub bounds: [[f64; 2]; 2],
 }
 
+impl Motion {
+    /// Whether `p` lies in the box, walls included.
+    pub fn holds(&self, p: &[f64; 2]) -> bool {
+        (0..2).all(|k| (self.bounds[k][0]..=self.bounds[k][1]).contains(&p[k]))
+    }
+}
+
 /// A named obstacle scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
