@@ -7,7 +7,8 @@
 //! Metadata (JSON strings): `format`, `config`, `scenario`, `progress`, `sample_rng`,
 //! `update_credit`, `worker_state`, `actor_opt_t`, `critic_opt_t`, `replay_inserts`,
 //! `nstep_pending` (steps held back for n-step targets), `cloned`, `actor_frozen_until`,
-//! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning).
+//! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning),
+//! `scenarios` (only for a run across several: the list, whose first is `scenario`).
 //! TD3 adds `critic2.*`, `critic2_target.*`, `critic2_opt.{m,v}.*`, `critic2_opt_t` and
 //! `td3_noise_rng` (the target-smoothing noise stream).
 //!
@@ -239,7 +240,10 @@ impl Parts {
 
 /// Serialises the trainer's whole state.
 pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
-    let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, t.scenario(), &t.core, &t.progress)?;
+    let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, &t.scenarios()[0], &t.core, &t.progress)?;
+    if t.scenarios().len() > 1 {
+        meta.insert("scenarios".into(), serde_json::to_string(t.scenarios())?);
+    }
     tensors.extend(weight_tensors("worker_actor", t.worker.actor().to_weights()));
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
@@ -251,8 +255,10 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
 pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let parts = Parts::decode(bytes, CHECKPOINT_FORMAT)?;
     let cfg: TrainConfig = parts.json("config")?;
-    let scenario: Scenario = parts.json("scenario")?;
-    let mut trainer = Trainer::new(cfg.clone(), scenario)?;
+    // A mix saves its whole list under `scenarios` (and its first under `scenario`).
+    let scenarios: Vec<Scenario> =
+        if parts.meta.contains_key("scenarios") { parts.json("scenarios")? } else { vec![parts.json("scenario")?] };
+    let mut trainer = Trainer::mixed(cfg.clone(), scenarios)?;
     trainer.progress = parts.restore_core(&cfg, &mut trainer.core)?;
     let (actor_spec, _) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
     let worker_actor = parts.net("worker_actor", &actor_spec)?;
@@ -357,8 +363,8 @@ mod tests {
     }
 
     fn trained_with(cfg: TrainConfig, steps: usize) -> Trainer {
-        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let mut t = Trainer::new(cfg, scenario).unwrap();
+        let scenarios = ScenarioRegistry::default().get_mix(&cfg.scenario).unwrap();
+        let mut t = Trainer::mixed(cfg, scenarios).unwrap();
         for _ in 0..steps {
             t.step(&mut Quiet).unwrap();
         }
@@ -404,6 +410,21 @@ mod tests {
             a.progress.updates,
             sequential.progress.updates
         );
+        resumes_bit_for_bit(cfg);
+    }
+
+    /// A run across a mix saves the whole list, and each instance goes on in its own scenario.
+    #[test]
+    fn a_run_across_scenarios_resumes_bit_for_bit_in_the_same_scenarios() {
+        let mut cfg = tiny_config();
+        cfg.scenario = "hard+easy".into();
+        cfg.env.obstacle_slots = 3;
+        let a = trained_with(cfg.clone(), 20);
+        let b = from_bytes(&to_bytes(&a).unwrap()).unwrap();
+        let names = |t: &Trainer| t.scenarios().iter().map(|s| s.name.clone()).collect::<Vec<_>>();
+        assert_eq!(names(&b), ["hard", "easy"]);
+        let counts: Vec<usize> = b.worker.state().envs.envs.iter().map(|e| e.episode.obstacles.len()).collect();
+        assert_eq!(counts, [3, 1], "instance 0 runs hard, instance 1 easy");
         resumes_bit_for_bit(cfg);
     }
 

@@ -8,7 +8,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
-use crl_shared::evaluation::{evaluate, Summary};
+use crl_shared::evaluation::{evaluate_mix, Summary};
 use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{Scenario, Status};
@@ -68,7 +68,8 @@ pub struct Trainer {
     pub progress: Progress,
     /// Updates earned but not yet run (fractional replay ratios).
     pub update_credit: f64,
-    scenario: Scenario,
+    /// What the worker's instances run, round robin (one scenario, or a mix).
+    scenarios: Vec<Scenario>,
     block: TransitionBlock,
     episodes: Vec<EpisodeSummary>,
 }
@@ -82,27 +83,35 @@ pub(crate) const WORKER_ID: u64 = 0;
 impl Trainer {
     /// A fresh run.
     pub fn new(cfg: TrainConfig, scenario: Scenario) -> Result<Self> {
+        Self::mixed(cfg, vec![scenario])
+    }
+
+    /// A fresh run across several scenarios: the worker's instance `i` runs `scenarios[i % len]`,
+    /// and evaluations cover each of them on the same seeds ([`evaluate_mix`]). Their observations
+    /// must have one size (`env.obstacle_slots`).
+    pub fn mixed(cfg: TrainConfig, scenarios: Vec<Scenario>) -> Result<Self> {
         cfg.validate().map_err(anyhow::Error::msg)?;
-        let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
+        let first = scenarios.first().context("no scenario to train on")?;
+        let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, first.obstacle_count()).dim();
         let mut core = LearnerCore::new(&cfg, obs_dim)?;
         core.nstep_for(WORKER_ID, cfg.worker.num_envs);
         let actor = MlpInference::from_mlp(core.agent.actor())?;
-        let worker = RolloutWorker::new(WORKER_ID, &cfg.env, &scenario, cfg.worker.clone(), actor, cfg.seed)?;
+        let worker = RolloutWorker::mixed(WORKER_ID, &cfg.env, &scenarios, cfg.worker.clone(), actor, cfg.seed)?;
         Ok(Self {
             core,
             worker,
             progress: Progress::default(),
             update_credit: 0.0,
-            scenario,
+            scenarios,
             block: TransitionBlock::default(),
             episodes: Vec::new(),
             cfg,
         })
     }
 
-    /// The scenario trained on.
-    pub fn scenario(&self) -> &Scenario {
-        &self.scenario
+    /// The scenarios trained on (one, or the mix in its order).
+    pub fn scenarios(&self) -> &[Scenario] {
+        &self.scenarios
     }
 
     /// One env step of every instance, then the updates it earned (with `overlap_acting`: beside
@@ -182,11 +191,12 @@ impl Trainer {
         n
     }
 
-    /// Evaluates the current deterministic actor on `episodes` evaluation episodes.
+    /// Evaluates the current deterministic actor on `episodes` evaluation episodes (of each
+    /// scenario of a mix).
     pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
         let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
         let mut policy = ActorPolicy::from_mlp(self.core.agent.actor())?;
-        let (summary, _) = evaluate(&self.cfg.env, &self.scenario, &mut policy, seeds).context("evaluation")?;
+        let (summary, _) = evaluate_mix(&self.cfg.env, &self.scenarios, &mut policy, seeds).context("evaluation")?;
         Ok(summary)
     }
 

@@ -45,3 +45,28 @@ fn a_small_budget_lifts_success_clearly_above_the_untrained_policy() {
     assert!(after.success.rate >= before.success.rate + 0.2, "untrained {:.2}, trained {:.2}", before.success.rate, after.success.rate);
     assert!(after.success.low > before.success.high, "the intervals must separate");
 }
+
+/// One policy across scenarios with different obstacle counts (`env.obstacle_slots`), taught by
+/// the oracle as the shipped configs/dagger-mixed.toml does, on a small budget: the mix's
+/// evaluation (each scenario on the same seeds) rises clearly above the untrained actor's.
+#[test]
+fn one_policy_learns_across_scenarios_with_fixed_obstacle_slots() {
+    let mut cfg = TrainConfig::from_toml_str(include_str!("../../configs/dagger-mixed.toml")).unwrap();
+    cfg.seed = 3;
+    cfg.scenario = "free+easy".into();
+    cfg.env.max_steps = 200;
+    cfg.worker.num_envs = 4;
+    cfg.worker.demo_steps = 3000;
+    cfg.schedule.total_env_steps = 12_000;
+    cfg.schedule.eval_every_env_steps = 0;
+    cfg.schedule.final_eval_episodes = 30;
+    let mix = ScenarioRegistry::default().get_mix(&cfg.scenario).unwrap();
+    let mut trainer = Trainer::mixed(cfg, mix).unwrap();
+    let before = trainer.evaluate(30).unwrap();
+    let after = trainer.run(&mut Quiet).unwrap();
+    eprintln!("untrained success {:.2}, trained {:.2}", before.success.rate, after.success.rate);
+    // Measured: 0.47, 0.53, 0.47 for seeds 3, 4, 5 (the untrained actor 0.00), in 9 s.
+    assert_eq!((after.scenario.as_str(), after.episodes), ("free+easy", 60));
+    assert!(after.success.rate >= before.success.rate + 0.2, "untrained {:.2}, trained {:.2}", before.success.rate, after.success.rate);
+    assert!(after.success.low > before.success.high, "the intervals must separate");
+}

@@ -174,9 +174,22 @@ impl RolloutWorker {
         actor: MlpInference,
         run_seed: u64,
     ) -> std::result::Result<Self, EnvError> {
+        Self::mixed(id, env, std::slice::from_ref(scenario), cfg, actor, run_seed)
+    }
+
+    /// [`Self::new`] across several scenarios, instance `i` running `scenarios[i % len]`
+    /// ([`VecEnv::mixed`]).
+    pub fn mixed(
+        id: u64,
+        env: &EnvConfig,
+        scenarios: &[Scenario],
+        cfg: WorkerConfig,
+        actor: MlpInference,
+        run_seed: u64,
+    ) -> std::result::Result<Self, EnvError> {
         let n = cfg.num_envs;
         let oracle = OracleController::new(cfg.oracle);
-        let envs = VecEnv::new(env, scenario, n, run_seed, id << 32)?;
+        let envs = VecEnv::mixed(env, scenarios, n, run_seed, id << 32)?;
         let noise = (0..n).map(|_| ActionNoise::new(cfg.noise, SECTIONS)).collect();
         let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(run_seed ^ crl_shared::seeds::mix(id ^ 0x5eed)));
         Ok(Self {

@@ -177,6 +177,10 @@ impl Default for GenerationConfig {
     }
 }
 
+/// The most obstacle slots an observation may have (an exported actor's obstacle count is found
+/// by trying layouts up to this size).
+pub const MAX_OBSTACLE_SLOTS: usize = 64;
+
 /// Everything the simulator needs besides the scenario.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -199,6 +203,11 @@ pub struct EnvConfig {
     pub observation: ObservationPreset,
     /// Order of the observation's per-obstacle slots.
     pub obstacle_order: ObstacleOrder,
+    /// Observation slots for obstacles; 0: one per obstacle of the scenario. Set, the layout has
+    /// this many slots whatever the scenario, with one more field per slot (1: an obstacle is
+    /// there, 0: the slot is empty and all its fields are 0), so one actor fits scenarios with
+    /// different obstacle counts (at most this many).
+    pub obstacle_slots: usize,
     /// Append each obstacle's velocity to the observation (`vx / velocity_scale`,
     /// `vy / velocity_scale`, per slot after every other field; zeros where obstacles stay put),
     /// for scenarios with moving obstacles.
@@ -225,6 +234,7 @@ impl Default for EnvConfig {
             body_points_per_section: 10,
             observation: ObservationPreset::Paper,
             obstacle_order: ObstacleOrder::Scenario,
+            obstacle_slots: 0,
             observe_velocities: false,
             velocity_scale: 0.01,
             features: FeatureConfig::default(),
@@ -285,6 +295,12 @@ impl EnvConfig {
             return Err(ConfigError::invalid("body_points_per_section", "must be at least 1 with collision = \"body\""));
         }
         positive("velocity_scale", self.velocity_scale)?;
+        if self.obstacle_slots > MAX_OBSTACLE_SLOTS {
+            return Err(ConfigError::invalid(
+                "obstacle_slots",
+                format!("must be at most {MAX_OBSTACLE_SLOTS}, got {}", self.obstacle_slots),
+            ));
+        }
         positive("features.step_length", self.features.step_length)?;
         positive("features.damping", self.features.damping)?;
         let w = &self.reward;
@@ -382,6 +398,8 @@ mod tests {
         assert!(err.contains("reward.d_safe"), "{err}");
         let err = EnvConfig::from_toml_str("dt = 0.1\n").unwrap_err().to_string();
         assert!(err.contains("dt"), "{err}");
+        let err = EnvConfig::from_toml_str("obstacle_slots = 65\n").unwrap_err().to_string();
+        assert!(err.contains("obstacle_slots") && err.contains("at most 64"), "{err}");
     }
 
     #[test]

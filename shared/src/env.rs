@@ -111,6 +111,13 @@ impl Env {
     pub fn new(cfg: EnvConfig, scenario: Scenario, seed: u64) -> Result<Self, EnvError> {
         cfg.validate().map_err(config_to_env)?;
         scenario.validate("scenario").map_err(config_to_env)?;
+        let n = scenario.obstacle_count();
+        if cfg.obstacle_slots > 0 && n > cfg.obstacle_slots {
+            return Err(EnvError::InvalidConfig(format!(
+                "scenario `{}` has {n} obstacles but env.obstacle_slots is {}; raise it to at least {n}",
+                scenario.name, cfg.obstacle_slots
+            )));
+        }
         let episode = generate(&scenario, &cfg, seed)?;
         Ok(Self::with_episode(cfg, scenario, episode))
     }

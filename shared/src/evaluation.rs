@@ -297,6 +297,30 @@ pub fn evaluate(
     Ok((Summary::of(&scenario.name, &records, cfg.max_steps), records))
 }
 
+/// [`evaluate`] on each of `scenarios` with the same seeds, summarised together under the
+/// scenarios' names joined by `+`. The records interleave the scenarios (episode 0 of each, then
+/// episode 1 of each, ...), so the effectiveness score's first episodes come from all of them.
+pub fn evaluate_mix(
+    cfg: &EnvConfig,
+    scenarios: &[Scenario],
+    ctrl: &mut dyn Controller,
+    seeds: Range<u64>,
+) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
+    if let [one] = scenarios {
+        return evaluate(cfg, one, ctrl, seeds);
+    }
+    let mut each = Vec::with_capacity(scenarios.len());
+    for s in scenarios {
+        each.push(evaluate(cfg, s, ctrl, seeds.clone())?.1.into_iter());
+    }
+    let mut records = Vec::with_capacity(each.iter().map(|r| r.len()).sum());
+    for _ in seeds {
+        records.extend(each.iter_mut().filter_map(Iterator::next));
+    }
+    let name: Vec<&str> = scenarios.iter().map(|s| s.name.as_str()).collect();
+    Ok((Summary::of(&name.join("+"), &records, cfg.max_steps), records))
+}
+
 /// Episodes the training-return moving average of [`convergence_episode`] spans.
 pub const CONVERGENCE_WINDOW: usize = 100;
 
@@ -321,6 +345,22 @@ pub fn convergence_episode(returns: &[f64]) -> Option<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mixed_evaluation_is_each_scenarios_evaluation_interleaved() {
+        let reg = crate::ScenarioRegistry::default();
+        let mix = reg.get_mix("easy+hard").unwrap();
+        let cfg = EnvConfig::default();
+        let mut ctrl = crate::controller::JacobianBaseline::default();
+        let (summary, records) = evaluate_mix(&cfg, &mix, &mut ctrl, 10..14).unwrap();
+        let (easy, easy_records) = evaluate(&cfg, &mix[0], &mut ctrl, 10..14).unwrap();
+        let (hard, hard_records) = evaluate(&cfg, &mix[1], &mut ctrl, 10..14).unwrap();
+        assert_eq!((summary.scenario.as_str(), summary.episodes), ("easy+hard", 8));
+        assert_eq!(summary.success.count, easy.success.count + hard.success.count);
+        let interleaved: Vec<EpisodeRecord> = easy_records.into_iter().zip(hard_records).flat_map(|(e, h)| [e, h]).collect();
+        assert_eq!(records, interleaved);
+        assert_eq!(evaluate_mix(&cfg, &mix[..1], &mut ctrl, 10..14).unwrap().0, easy, "one scenario is plain evaluate");
+    }
 
     #[test]
     fn convergence_is_where_the_moving_average_settles_for_good() {

@@ -113,8 +113,19 @@ impl ExportedActor {
     }
 
     /// Whether this actor can act in `scenario`: its input is laid out for the scenario's
-    /// obstacle count. The error says both counts.
+    /// obstacle count, or has at least that many fixed slots. The error says both counts.
     pub fn check_fits(&self, scenario: &crate::Scenario) -> Result<(), String> {
+        let slots = self.env.obstacle_slots;
+        if slots > 0 {
+            if scenario.obstacle_count() > slots {
+                return Err(format!(
+                    "policy has {slots} obstacle slots but scenario `{}` has {}",
+                    scenario.name,
+                    scenario.obstacle_count()
+                ));
+            }
+            return Ok(());
+        }
         let needed = self.obstacles()?;
         if scenario.obstacle_count() != needed {
             return Err(format!("policy expects {needed} obstacles but scenario `{}` has {}", scenario.name, scenario.obstacle_count()));
@@ -122,10 +133,14 @@ impl ExportedActor {
         Ok(())
     }
 
-    /// Obstacle count implied by the network input size and the observation preset.
+    /// Obstacle count (or fixed slot count) implied by the network input size and the
+    /// observation preset.
     pub fn obstacles(&self) -> Result<usize, String> {
         let in_dim = self.weights.spec.in_dim;
-        (0..64)
+        let slots = self.env.obstacle_slots;
+        let candidates = if slots > 0 { slots..=slots } else { 0..=crate::config::MAX_OBSTACLE_SLOTS };
+        candidates
+            .into_iter()
             .find(|&n| ObservationLayout::new(&self.env, n).dim() == in_dim)
             .ok_or_else(|| format!("actor input size {in_dim} matches no {:?} observation layout", self.env.observation))
     }
@@ -164,6 +179,24 @@ mod tests {
         let layout: serde_json::Value = serde_json::from_str(&meta["observation"]).unwrap();
         assert_eq!(layout["length_scale"].as_f64().unwrap(), 0.30000000000000004);
         assert_eq!(b.obstacles().unwrap(), 2);
+    }
+
+    #[test]
+    fn an_actor_with_fixed_slots_fits_every_scenario_with_no_more_obstacles() {
+        let reg = crate::ScenarioRegistry::default();
+        let plain = actor();
+        assert!(plain.check_fits(reg.get("medium").unwrap()).is_ok());
+        assert_eq!(plain.check_fits(reg.get("hard").unwrap()).unwrap_err(), "policy expects 2 obstacles but scenario `hard` has 3");
+        let env = EnvConfig { obstacle_slots: 2, ..plain.env.clone() };
+        let spec = MlpSpec { in_dim: ObservationLayout::new(&env, 2).dim(), ..plain.weights.spec.clone() };
+        let net = Mlp::new(spec, 3e-3, 4, &Device::Cpu).unwrap();
+        let slotted = ExportedActor { weights: net.to_weights().unwrap(), env, scenario: "easy+medium".into(), version: 1 };
+        let back = ExportedActor::from_bytes(&slotted.to_bytes().unwrap()).unwrap();
+        assert_eq!(back.obstacles().unwrap(), 2);
+        for name in ["free", "easy", "medium"] {
+            back.check_fits(reg.get(name).unwrap()).unwrap();
+        }
+        assert_eq!(back.check_fits(reg.get("hard").unwrap()).unwrap_err(), "policy has 2 obstacle slots but scenario `hard` has 3");
     }
 
     #[test]

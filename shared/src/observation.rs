@@ -43,8 +43,10 @@ pub struct NearestPoint {
 pub struct ObservationLayout {
     /// The preset.
     pub preset: ObservationPreset,
-    /// Obstacles per episode.
+    /// Obstacle slots: the scenario's obstacle count, or `env.obstacle_slots` when set.
     pub obstacles: usize,
+    /// Whether a presence flag per slot ends the vector (`env.obstacle_slots` set).
+    pub masked: bool,
     /// Order of the per-obstacle slots.
     pub order: ObstacleOrder,
     /// `rich`: positions and distances are divided by this (the robot's length, metres).
@@ -64,11 +66,14 @@ pub struct ObservationLayout {
 }
 
 impl ObservationLayout {
-    /// The layout for `cfg` with `obstacles` obstacles.
+    /// The layout for `cfg` in a scenario with `obstacles` obstacles (with `cfg.obstacle_slots`
+    /// set, the slot count is that whatever `obstacles` is).
     pub fn new(cfg: &EnvConfig, obstacles: usize) -> Self {
+        let masked = cfg.obstacle_slots > 0;
         Self {
             preset: cfg.observation,
-            obstacles,
+            obstacles: if masked { cfg.obstacle_slots } else { obstacles },
+            masked,
             order: cfg.obstacle_order,
             length_scale: cfg.robot.total_length(),
             k_range: [cfg.robot.k_min, cfg.robot.k_max],
@@ -81,9 +86,18 @@ impl ObservationLayout {
     }
 
     /// Length of the vector: `4 + N` (`paper`), `7 + 3N` (`rich`), `10 + 6N` (`kinematic`) or
-    /// `10 + 10N` (`body`), plus `2N` with observed velocities.
+    /// `10 + 10N` (`body`), plus `2N` with observed velocities, plus `N` presence flags with
+    /// fixed slots.
     pub fn dim(&self) -> usize {
-        self.dim_without_velocities() + self.velocity_fields()
+        self.dim_without_velocities() + self.velocity_fields() + self.mask_fields()
+    }
+
+    fn mask_fields(&self) -> usize {
+        if self.masked {
+            self.obstacles
+        } else {
+            0
+        }
     }
 
     fn dim_without_velocities(&self) -> usize {
@@ -140,10 +154,15 @@ impl ObservationLayout {
                 names.extend([format!("vx_obs{i}/V"), format!("vy_obs{i}/V")]);
             }
         }
+        if self.masked {
+            names.extend((1..=self.obstacles).map(|i| format!("present_{i}")));
+        }
         names
     }
 
-    /// Writes the observation into `out`, which must be exactly [`Self::dim`] long.
+    /// Writes the observation into `out`, which must be exactly [`Self::dim`] long. With fixed
+    /// slots, `x` may hold fewer obstacles than there are slots: they fill the first slots and the
+    /// rest are zeros with a presence flag of 0.
     pub fn write(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
         match self.order {
             ObstacleOrder::Scenario => self.write_in_order(x, out),
@@ -169,6 +188,15 @@ impl ObservationLayout {
     /// [`Self::write`] with the obstacles in the order `x` gives them.
     fn write_in_order(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
         debug_assert_eq!(out.len(), self.dim());
+        debug_assert!(x.obstacles.len() <= self.obstacles);
+        let (out, mask_out) = out.split_at_mut(out.len() - self.mask_fields());
+        if self.masked {
+            // Empty slots are all zeros; the writers below fill only the slots in use.
+            out.fill(0.0);
+            for (i, m) in mask_out.iter_mut().enumerate() {
+                *m = if i < x.obstacles.len() { 1.0 } else { 0.0 };
+            }
+        }
         let (out, velocity_out) = out.split_at_mut(self.dim_without_velocities());
         if let Some(scale) = self.velocity_scale {
             // Obstacles that stay put have no velocities: zeros.
@@ -273,6 +301,44 @@ mod tests {
         }
         let paper = ObservationLayout::new(&EnvConfig::paper(), 3);
         assert_eq!(paper.dim(), 7, "4 + N, not the 6 + N of the paper's text");
+    }
+
+    #[test]
+    fn fixed_slots_hold_the_obstacles_first_and_zeros_with_a_flag_after() {
+        let q = [2.0, 3.0, -1.0];
+        let (nearest, far) = (NearestPoint { point: [0.1, 0.2], arc: 0.7 }, NearestPoint { point: [0.0, 0.1], arc: 0.3 });
+        let x = ObservationInputs {
+            tip: [0.05, 0.2],
+            goal: [0.1, 0.15],
+            q: &q,
+            obstacles: &[[0.12, 0.22], [0.0, 0.12]],
+            velocities: &[[0.004, -0.002], [0.001, 0.003]],
+            tip_distances: &[0.07, 0.09],
+            contact_distances: &[0.03, 0.02],
+            nearest: &[nearest, far],
+        };
+        let presets = [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic, ObservationPreset::Body];
+        for (preset, order) in presets.into_iter().flat_map(|p| [(p, ObstacleOrder::Scenario), (p, ObstacleOrder::NearestFirst)]) {
+            let cfg = EnvConfig { observation: preset, obstacle_order: order, observe_velocities: true, ..EnvConfig::default() };
+            let plain = ObservationLayout::new(&cfg, 2);
+            let slotted = ObservationLayout::new(&EnvConfig { obstacle_slots: 4, ..cfg.clone() }, 2);
+            assert_eq!(slotted, ObservationLayout::new(&EnvConfig { obstacle_slots: 4, ..cfg }, 3), "the slot count fixes the layout");
+            assert_eq!((slotted.obstacles, slotted.dim()), (4, ObservationLayout { masked: false, ..slotted.clone() }.dim() + 4));
+            let (mut a, mut b) = (vec![f32::NAN; plain.dim()], vec![f32::NAN; slotted.dim()]);
+            plain.write(&x, &mut a);
+            slotted.write(&x, &mut b);
+            let value: std::collections::HashMap<String, f32> = plain.field_names().into_iter().zip(a).collect();
+            for (name, v) in slotted.field_names().iter().zip(&b) {
+                let slot: Option<usize> = name.chars().filter(char::is_ascii_digit).collect::<String>().parse().ok();
+                let expected = match (value.get(name), name.starts_with("present_")) {
+                    (Some(&v), _) => v,
+                    (None, true) => f32::from(slot.is_some_and(|s| s <= 2)),
+                    // Fields of slots 3 and 4: nothing is there.
+                    (None, false) => 0.0,
+                };
+                assert_eq!(*v, expected, "{preset:?} {order:?} {name}");
+            }
+        }
     }
 
     #[test]

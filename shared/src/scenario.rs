@@ -290,6 +290,15 @@ impl ScenarioRegistry {
             .ok_or_else(|| EnvError::UnknownScenario { name: name.to_string(), known: self.names().join(", ") })
     }
 
+    /// The scenarios `name` lists, joined by `+` (`easy+medium+hard`: training across all three);
+    /// a plain name gives that one scenario.
+    pub fn get_mix(&self, name: &str) -> Result<Vec<Scenario>, EnvError> {
+        if let Ok(s) = self.get(name) {
+            return Ok(vec![s.clone()]);
+        }
+        name.split('+').map(|part| self.get(part.trim()).cloned()).collect()
+    }
+
     /// All names, in registration order.
     pub fn names(&self) -> Vec<&str> {
         self.scenarios.iter().map(|s| s.name.as_str()).collect()
@@ -299,6 +308,16 @@ impl ScenarioRegistry {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mix_is_its_scenarios_in_order_and_every_part_must_exist() {
+        let reg = ScenarioRegistry::default();
+        let names = |v: Vec<Scenario>| v.into_iter().map(|s| s.name).collect::<Vec<_>>();
+        assert_eq!(names(reg.get_mix("hard").unwrap()), ["hard"]);
+        assert_eq!(names(reg.get_mix("hard+easy+medium").unwrap()), ["hard", "easy", "medium"]);
+        let err = reg.get_mix("easy+hardest").unwrap_err().to_string();
+        assert!(err.contains("unknown scenario `hardest`"), "{err}");
+    }
 
     #[test]
     fn builtins_are_valid_and_have_the_spec_counts() {

@@ -48,10 +48,30 @@ pub struct VecEnv {
 impl VecEnv {
     /// `count` instances whose training seeds come from `(run_seed, first_stream + i)`.
     pub fn new(cfg: &EnvConfig, scenario: &Scenario, count: usize, run_seed: u64, first_stream: u64) -> Result<Self, EnvError> {
-        let mut envs = Vec::with_capacity(count);
+        Self::mixed(cfg, std::slice::from_ref(scenario), count, run_seed, first_stream)
+    }
+
+    /// [`Self::new`] across several scenarios: instance `i` runs `scenarios[i % len]` (so
+    /// `count` a multiple of the length gives each the same share, and a scenario listed twice
+    /// gets twice the share). All must give one observation size (`env.obstacle_slots`).
+    pub fn mixed(cfg: &EnvConfig, scenarios: &[Scenario], count: usize, run_seed: u64, first_stream: u64) -> Result<Self, EnvError> {
+        if scenarios.is_empty() {
+            return Err(EnvError::InvalidConfig("no scenario to run".into()));
+        }
+        let mut envs: Vec<Env> = Vec::with_capacity(count);
         let streams: Vec<u64> = (0..count as u64).map(|i| first_stream + i).collect();
-        for &s in &streams {
-            envs.push(Env::new(cfg.clone(), scenario.clone(), training_episode_seed(run_seed, s, 0))?);
+        for (i, &s) in streams.iter().enumerate() {
+            let env = Env::new(cfg.clone(), scenarios[i % scenarios.len()].clone(), training_episode_seed(run_seed, s, 0))?;
+            if let Some(first) = envs.first().filter(|f| f.obs_dim() != env.obs_dim()) {
+                return Err(EnvError::InvalidConfig(format!(
+                    "scenarios `{}` ({} obstacles) and `{}` ({}) give observations of different sizes; set env.obstacle_slots to the larger count",
+                    first.scenario().name,
+                    first.scenario().obstacle_count(),
+                    env.scenario().name,
+                    env.scenario().obstacle_count()
+                )));
+            }
+            envs.push(env);
         }
         let obs_dim = envs.first().map_or(0, Env::obs_dim);
         let mut v = Self { envs, run_seed, streams, episodes: vec![1; count], obs: vec![0.0; count * obs_dim], obs_dim };
@@ -141,6 +161,32 @@ impl VecEnv {
 mod tests {
     use super::*;
     use crate::scenario::ScenarioRegistry;
+
+    #[test]
+    fn a_mix_runs_its_scenarios_round_robin_in_one_observation_size() {
+        let mix = ScenarioRegistry::default().get_mix("easy+medium+hard").unwrap();
+        let err = VecEnv::mixed(&EnvConfig::default(), &mix, 3, 1, 0).unwrap_err().to_string();
+        assert!(err.contains("`easy` (1 obstacles) and `medium` (2)") && err.contains("env.obstacle_slots"), "{err}");
+        let too_few = EnvConfig { obstacle_slots: 2, ..EnvConfig::default() };
+        let err = VecEnv::mixed(&too_few, &mix, 3, 1, 0).unwrap_err().to_string();
+        assert!(err.contains("scenario `hard` has 3 obstacles but env.obstacle_slots is 2"), "{err}");
+        let cfg = EnvConfig { obstacle_slots: 3, max_steps: 5, ..EnvConfig::default() };
+        let mut v = VecEnv::mixed(&cfg, &mix, 7, 1, 40).unwrap();
+        let names: Vec<String> = v.envs().iter().map(|e| e.scenario().name.clone()).collect();
+        assert_eq!(names, ["easy", "medium", "hard", "easy", "medium", "hard", "easy"]);
+        // Each instance is the plain instance of its scenario: same seeds, same episodes.
+        for (i, e) in v.envs().iter().enumerate() {
+            let single = Env::new(cfg.clone(), mix[i % 3].clone(), training_episode_seed(1, 40 + i as u64, 0)).unwrap();
+            assert_eq!(e.episode(), single.episode());
+        }
+        // The episodes that follow stay in each instance's scenario.
+        let mut out = VecStep::default();
+        for _ in 0..6 {
+            v.step(&[0.5; 21], &mut out).unwrap();
+        }
+        assert!(v.envs().iter().enumerate().all(|(i, e)| e.episode().obstacles.len() == i % 3 + 1 && e.scenario().name == names[i]));
+        assert_eq!(v.obs_dim(), crate::observation::ObservationLayout::new(&cfg, 1).dim());
+    }
 
     #[test]
     fn vectorised_steps_match_single_instances_and_restart_finished_episodes() {

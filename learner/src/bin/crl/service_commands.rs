@@ -138,7 +138,9 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
             (snap, dir.clone(), run)
         }
         (pinned, _) => {
-            let FreshRun { cfg, scenario, path, run } = start_run(&a.run, pinned.as_deref())?;
+            let FreshRun { cfg, scenarios, path, run } = start_run(&a.run, pinned.as_deref())?;
+            let [scenario] = <[_; 1]>::try_from(scenarios)
+                .map_err(|_| anyhow::anyhow!("the gRPC learner trains one scenario; train a mix ({}) with `crl train`", cfg.scenario))?;
             (crl_learner::service::fresh(cfg, scenario)?, path, run)
         }
     };
@@ -184,7 +186,10 @@ pub fn serve(a: ServeArgs) -> Result<()> {
     init_tracing();
     let actor = load_actor(&a.policy)?;
     let reg = crl_shared::ScenarioRegistry::default();
-    let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
+    let name = a.scenario.as_deref().unwrap_or(&actor.scenario);
+    let [scenario] = <[_; 1]>::try_from(reg.get_mix(name)?)
+        .map_err(|_| anyhow::anyhow!("this policy was trained on the mix {name}; pass --scenario to pick the one to serve"))?;
+    actor.check_fits(&scenario).map_err(anyhow::Error::msg)?;
     eprintln!("crl: serving {} (version {}) on {}", a.policy.display(), actor.version, a.listen);
     crl_learner::service::serve_policy(actor, scenario, a.listen, a.access.access()?)
 }

@@ -11,7 +11,7 @@ use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
-use crl_shared::evaluation::{evaluate, Summary};
+use crl_shared::evaluation::{evaluate_mix, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::seeds::evaluation_seeds;
@@ -22,7 +22,8 @@ use crate::sim_commands::EnvSource;
 
 #[derive(Debug, Args)]
 pub struct TrainArgs {
-    /// Scenario (overrides the config file's `scenario`).
+    /// Scenario (overrides the config file's `scenario`); `easy+medium+hard` trains one policy
+    /// across several (with `env.obstacle_slots`).
     #[arg(long)]
     scenario: Option<String>,
     /// Training configuration (TOML; any subset of `TrainConfig`).
@@ -165,7 +166,8 @@ fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
 /// `<scenario>-<name>-s<seed>-<UTC time>`, holding `config.toml`).
 pub(crate) struct FreshRun {
     pub(crate) cfg: TrainConfig,
-    pub(crate) scenario: crl_shared::Scenario,
+    /// One scenario, or a mix (`easy+medium+hard`).
+    pub(crate) scenarios: Vec<crl_shared::Scenario>,
     pub(crate) path: PathBuf,
     pub(crate) run: RunDir,
 }
@@ -175,7 +177,7 @@ pub(crate) struct FreshRun {
 pub(crate) fn start_run(a: &TrainArgs, pinned: Option<&Path>) -> Result<FreshRun> {
     let cfg = load_config(a)?;
     let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
-    let scenario = reg.get(&cfg.scenario)?.clone();
+    let scenarios = reg.get_mix(&cfg.scenario)?;
     let now = SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let path = match pinned {
         Some(p) => p.to_path_buf(),
@@ -183,7 +185,7 @@ pub(crate) fn start_run(a: &TrainArgs, pinned: Option<&Path>) -> Result<FreshRun
     };
     let run = RunDir::open(&path, false)?;
     std::fs::write(path.join("config.toml"), toml::to_string_pretty(&cfg)?)?;
-    Ok(FreshRun { cfg, scenario, path, run })
+    Ok(FreshRun { cfg, scenarios, path, run })
 }
 
 pub fn train(a: TrainArgs) -> Result<()> {
@@ -197,7 +199,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
         }
         None => {
             let fresh = start_run(&a, None)?;
-            (Trainer::new(fresh.cfg, fresh.scenario)?, fresh.path, fresh.run)
+            (Trainer::mixed(fresh.cfg, fresh.scenarios)?, fresh.path, fresh.run)
         }
     };
     let cfg = trainer.cfg.clone();
@@ -232,7 +234,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let report = json!({ "progress": trainer.progress, "final_evaluation": summary });
     std::fs::write(run_path.join("final_eval.json"), serde_json::to_string_pretty(&report)?)?;
     store.save(&crl_learner::checkpoint::to_bytes(&trainer)?)?;
-    match crl_learner::figures::write_run_figures(&run_path, &actor, trainer.scenario(), cfg.schedule.eval_seed) {
+    // A mix draws its last scenario (the hardest, in the usual easy+medium+hard order).
+    let drawn = trainer.scenarios().last().context("a trainer has a scenario")?;
+    match crl_learner::figures::write_run_figures(&run_path, &actor, drawn, cfg.schedule.eval_seed) {
         Ok(files) => eprintln!("crl: figures in {}", files[0].parent().map(|p| p.display().to_string()).unwrap_or_default()),
         // Figures are a convenience; a missing font must not throw away a finished run.
         Err(e) => eprintln!("crl: warning: figures not drawn: {e:#}"),
@@ -298,8 +302,9 @@ pub struct FiguresArgs {
 pub fn figures(a: FiguresArgs) -> Result<()> {
     let actor = load_actor(&a.run.join("actor.safetensors"))?;
     let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
-    let scenario = reg.get(&actor.scenario)?.clone();
-    for f in crl_learner::figures::write_run_figures(&a.run, &actor, &scenario, a.seed)? {
+    let mix = reg.get_mix(&actor.scenario)?;
+    let scenario = mix.last().context("a mix names at least one scenario")?;
+    for f in crl_learner::figures::write_run_figures(&a.run, &actor, scenario, a.seed)? {
         println!("{}", f.display());
     }
     Ok(())
@@ -339,7 +344,7 @@ pub struct EvalArgs {
     /// Exported actor (`actor.safetensors` of a run, or a file under policies/).
     #[arg(long, value_name = "FILE")]
     policy: PathBuf,
-    /// Scenario; defaults to the one the actor was trained on.
+    /// Scenario; defaults to the one the actor was trained on (each of a mix, with one summary).
     #[arg(long)]
     scenario: Option<String>,
     /// Evaluation episodes.
@@ -373,11 +378,14 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if let Some(p) = &a.scenarios {
         reg.load_toml_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)?;
     }
-    let scenario = reg.get(a.scenario.as_deref().unwrap_or(&actor.scenario))?.clone();
-    actor.check_fits(&scenario).map_err(anyhow::Error::msg)?;
+    // Without --scenario, a policy trained on a mix is evaluated on every scenario of it.
+    let scenarios = reg.get_mix(a.scenario.as_deref().unwrap_or(&actor.scenario))?;
+    for s in &scenarios {
+        actor.check_fits(s).map_err(anyhow::Error::msg)?;
+    }
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
     let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
-    let (summary, records) = evaluate(&actor.env, &scenario, &mut policy, seeds)?;
+    let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?);
     } else {
