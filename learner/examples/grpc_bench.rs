@@ -94,7 +94,7 @@ fn start_learner(cfg: TrainConfig) -> String {
         checkpoint: None,
         access: Default::default(),
     };
-    let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
+    let snap = crl_learner::service::fresh(cfg, vec![scenario]).unwrap();
     std::thread::spawn(move || crl_learner::service::train(snap, opts, Box::new(Quiet)));
     format!("http://{listen}")
 }

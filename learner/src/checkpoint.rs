@@ -59,10 +59,11 @@ fn adam_tensors(prefix: &str, net: &Mlp, st: &AdamState) -> Vec<NamedTensor> {
 fn core_parts(
     format: &str,
     cfg: &TrainConfig,
-    scenario: &Scenario,
+    scenarios: &[Scenario],
     core: &LearnerCore,
     progress: &Progress,
 ) -> Result<(Vec<NamedTensor>, HashMap<String, String>)> {
+    let first = scenarios.first().ok_or_else(|| anyhow!("a run trains at least one scenario"))?;
     let a = &core.agent;
     let (at, ct) = a.targets();
     let (aopt, copt) = a.optimiser_states();
@@ -94,7 +95,11 @@ fn core_parts(
     };
     meta.insert("format".to_string(), format.to_string());
     meta.insert("config".into(), serde_json::to_string(cfg)?);
-    meta.insert("scenario".into(), serde_json::to_string(scenario)?);
+    meta.insert("scenario".into(), serde_json::to_string(first)?);
+    if scenarios.len() > 1 {
+        // A mix saves its whole list too (its first is `scenario`, which older readers read).
+        meta.insert("scenarios".into(), serde_json::to_string(scenarios)?);
+    }
     meta.insert("progress".into(), serde_json::to_string(progress)?);
     meta.insert("sample_rng".into(), serde_json::to_string(&RngState::of(&core.sample_rng))?);
     meta.insert("actor_opt_t".into(), aopt.t.to_string());
@@ -150,6 +155,19 @@ struct Parts {
 }
 
 impl Parts {
+    /// The scenarios saved: a mix's list, or the one `scenario`.
+    fn scenarios(&self) -> Result<Vec<Scenario>> {
+        if self.meta.contains_key("scenarios") {
+            let mix: Vec<Scenario> = self.json("scenarios")?;
+            if mix.is_empty() {
+                return Err(anyhow!("checkpoint `scenarios` is empty"));
+            }
+            Ok(mix)
+        } else {
+            Ok(vec![self.json("scenario")?])
+        }
+    }
+
     fn decode(bytes: &[u8], format: &str) -> Result<Self> {
         let (tensors, meta) = from_safetensors(bytes).map_err(|e| anyhow!(e))?;
         if let Some(want) = meta.get("checksum") {
@@ -240,10 +258,7 @@ impl Parts {
 
 /// Serialises the trainer's whole state.
 pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
-    let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, &t.scenarios()[0], &t.core, &t.progress)?;
-    if t.scenarios().len() > 1 {
-        meta.insert("scenarios".into(), serde_json::to_string(t.scenarios())?);
-    }
+    let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, t.scenarios(), &t.core, &t.progress)?;
     tensors.extend(weight_tensors("worker_actor", t.worker.actor().to_weights()));
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
@@ -255,9 +270,7 @@ pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
 pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let parts = Parts::decode(bytes, CHECKPOINT_FORMAT)?;
     let cfg: TrainConfig = parts.json("config")?;
-    // A mix saves its whole list under `scenarios` (and its first under `scenario`).
-    let scenarios: Vec<Scenario> =
-        if parts.meta.contains_key("scenarios") { parts.json("scenarios")? } else { vec![parts.json("scenario")?] };
+    let scenarios = parts.scenarios()?;
     let mut trainer = Trainer::mixed(cfg.clone(), scenarios)?;
     trainer.progress = parts.restore_core(&cfg, &mut trainer.core)?;
     let (actor_spec, _) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
@@ -283,8 +296,8 @@ pub const LEARNER_CHECKPOINT_FORMAT: &str = "continuum-rl.learner-checkpoint.v1"
 pub struct LearnerSnapshot {
     /// The run's configuration.
     pub cfg: TrainConfig,
-    /// The scenario it trains.
-    pub scenario: Scenario,
+    /// The scenarios it trains (one, or a mix).
+    pub scenarios: Vec<Scenario>,
     /// Replay, labels and the agent.
     pub core: LearnerCore,
     /// Counters.
@@ -292,8 +305,8 @@ pub struct LearnerSnapshot {
 }
 
 /// Serialises a gRPC learner's state.
-pub fn learner_to_bytes(cfg: &TrainConfig, scenario: &Scenario, core: &LearnerCore, progress: &Progress) -> Result<Vec<u8>> {
-    let (tensors, meta) = core_parts(LEARNER_CHECKPOINT_FORMAT, cfg, scenario, core, progress)?;
+pub fn learner_to_bytes(cfg: &TrainConfig, scenarios: &[Scenario], core: &LearnerCore, progress: &Progress) -> Result<Vec<u8>> {
+    let (tensors, meta) = core_parts(LEARNER_CHECKPOINT_FORMAT, cfg, scenarios, core, progress)?;
     encode(&tensors, meta)
 }
 
@@ -302,11 +315,11 @@ pub fn learner_from_bytes(bytes: &[u8]) -> Result<LearnerSnapshot> {
     let parts = Parts::decode(bytes, LEARNER_CHECKPOINT_FORMAT)?;
     let cfg: TrainConfig = parts.json("config")?;
     cfg.validate().map_err(|e| anyhow!("checkpoint `config`: {e}"))?;
-    let scenario: Scenario = parts.json("scenario")?;
-    let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
+    let scenarios = parts.scenarios()?;
+    let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, scenarios[0].obstacle_count()).dim();
     let mut core = LearnerCore::new(&cfg, obs_dim)?;
     let progress = parts.restore_core(&cfg, &mut core)?;
-    Ok(LearnerSnapshot { cfg, scenario, core, progress })
+    Ok(LearnerSnapshot { cfg, scenarios, core, progress })
 }
 
 /// File stem of a local run's checkpoints in its run directory.
@@ -426,6 +439,27 @@ mod tests {
         let counts: Vec<usize> = b.worker.state().envs.envs.iter().map(|e| e.episode.obstacles.len()).collect();
         assert_eq!(counts, [3, 1], "instance 0 runs hard, instance 1 easy");
         resumes_bit_for_bit(cfg);
+    }
+
+    /// A gRPC learner's checkpoint keeps a mix too; one with an empty list is refused.
+    #[test]
+    fn a_learner_checkpoint_keeps_the_mix_it_trains() {
+        let mut cfg = tiny_config();
+        cfg.scenario = "free+easy".into();
+        cfg.env.obstacle_slots = 1;
+        let mix = ScenarioRegistry::default().get_mix(&cfg.scenario).unwrap();
+        let snap = crate::service::fresh(cfg, mix.clone()).unwrap();
+        let bytes = learner_to_bytes(&snap.cfg, &snap.scenarios, &snap.core, &snap.progress).unwrap();
+        assert_eq!(learner_from_bytes(&bytes).unwrap().scenarios, mix);
+        let (tensors, mut meta) = from_safetensors(&bytes).unwrap();
+        meta.remove("checksum");
+        meta.insert("scenarios".into(), "[]".into());
+        let err = learner_from_bytes(&to_safetensors(&tensors, meta).unwrap()).err().unwrap().to_string();
+        assert!(err.contains("`scenarios` is empty"), "{err}");
+        let mut unslotted = tiny_config();
+        unslotted.scenario = "free+easy".into();
+        let err = crate::service::fresh(unslotted, mix).err().unwrap().to_string();
+        assert!(err.contains("env.obstacle_slots"), "{err}");
     }
 
     fn resumes_bit_for_bit(cfg: TrainConfig) {

@@ -221,8 +221,8 @@ fn small_checkpoint() -> &'static [u8] {
         )
         .unwrap();
         let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
-        let snap = crl_learner::service::fresh(cfg, scenario).unwrap();
-        crl_learner::checkpoint::learner_to_bytes(&snap.cfg, &snap.scenario, &snap.core, &snap.progress).unwrap()
+        let snap = crl_learner::service::fresh(cfg, vec![scenario]).unwrap();
+        crl_learner::checkpoint::learner_to_bytes(&snap.cfg, &snap.scenarios, &snap.core, &snap.progress).unwrap()
     })
 }
 

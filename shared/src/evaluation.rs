@@ -317,8 +317,7 @@ pub fn evaluate_mix(
     for _ in seeds {
         records.extend(each.iter_mut().filter_map(Iterator::next));
     }
-    let name: Vec<&str> = scenarios.iter().map(|s| s.name.as_str()).collect();
-    Ok((Summary::of(&name.join("+"), &records, cfg.max_steps), records))
+    Ok((Summary::of(&crate::scenario::mix_name(scenarios), &records, cfg.max_steps), records))
 }
 
 /// Episodes the training-return moving average of [`convergence_episode`] spans.

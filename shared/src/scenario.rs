@@ -256,6 +256,11 @@ impl Default for ScenarioRegistry {
     }
 }
 
+/// The name of a mix: its scenarios' names joined by `+` (one scenario: its name).
+pub fn mix_name(scenarios: &[Scenario]) -> String {
+    scenarios.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join("+")
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ScenarioFile {

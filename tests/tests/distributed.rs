@@ -101,6 +101,38 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// One learner trains one policy across a mix (`free+easy`, one obstacle slot): each worker
+/// names the scenario it runs, or is given one by its id; the status says which each runs; a
+/// worker asking for a scenario outside the mix is refused; the policy is published under the
+/// mix's name.
+#[tokio::test(flavor = "current_thread")]
+async fn one_learner_trains_a_mix_with_workers_per_scenario() {
+    let dir = fresh_dir("crl-mix");
+    let cfg = dir.join("mix.toml");
+    std::fs::write(&cfg, format!("scenario = \"free+easy\"\n[env]\nobstacle_slots = 1\n{SMALL_CONFIG}")).unwrap();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let addr = format!("http://{listen}");
+    let _learner = learner_in(&dir, &cfg, &listen, &[]);
+    let mut c = connect(&addr).await;
+    let _free = worker_with(&addr, 1, &["--scenario", "free"]);
+    let _easy = worker_with(&addr, 2, &["--scenario", "easy"]);
+    let _by_id = worker(&addr, 5); // no --scenario: 5 mod 2 picks the mix's second, easy
+    let s = wait_for(&mut c, "three workers of the mix training", |s| {
+        s.workers.len() == 3 && s.workers.iter().all(|w| w.transitions > 0) && s.updates >= 50
+    })
+    .await;
+    assert_eq!(s.scenario, "free+easy");
+    let runs: Vec<(u64, &str)> = s.workers.iter().map(|w| (w.worker_id, w.scenario.as_str())).collect();
+    assert_eq!(runs, [(1, "free"), (2, "easy"), (5, "easy")]);
+    let err = hello_only(&mut c, pb::Hello { worker_id: 9, scenario: "hard".into(), num_envs: 2 }).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
+    assert!(err.message().contains("\"hard\"") && err.message().contains("free+easy"), "{}", err.message());
+    let p = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner();
+    assert_eq!(p.scenario, "free+easy");
+    assert!(p.observation_layout.last().is_some_and(|f| f == "present_1"), "{:?}", p.observation_layout);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `--run-dir`: SIGTERM makes the learner checkpoint and exit; started again on the same
 /// directory it resumes at the counters and version it stopped at, and its worker rides through
 /// the restart by reconnecting.

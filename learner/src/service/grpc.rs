@@ -109,12 +109,13 @@ impl pb::learner_server::Learner for LearnerService {
             Some(Err(e)) => return Err(e),
             None => return Err(Status::invalid_argument("the worker session ended before its Hello")),
         };
-        if !hello.scenario.is_empty() && hello.scenario != shared.scenario.name {
-            return Err(Status::invalid_argument(format!(
-                "worker expects scenario {:?} but this learner trains {:?}",
-                hello.scenario, shared.scenario.name
-            )));
-        }
+        // A worker that names no scenario gets one of the mix by its id (round robin).
+        let scenario = match hello.scenario.as_str() {
+            "" => &shared.mix[(hello.worker_id % shared.mix.len() as u64) as usize],
+            name => shared.mix.iter().find(|s| s.name == name).ok_or_else(|| {
+                Status::invalid_argument(format!("worker expects scenario {name:?} but this learner trains {:?}", shared.trained))
+            })?,
+        };
         let num_envs = if hello.num_envs == 0 { shared.worker_cfg.num_envs as u32 } else { hello.num_envs };
         if num_envs > validate::MAX_NUM_ENVS {
             return Err(Status::invalid_argument(format!("num_envs must lie in 1..={}, got {num_envs}", validate::MAX_NUM_ENVS)));
@@ -132,13 +133,13 @@ impl pb::learner_server::Learner for LearnerService {
                     w.len()
                 )));
             }
-            w.insert(id, WorkerInfo { num_envs, since: Some(Instant::now()), ..WorkerInfo::default() });
+            w.insert(id, WorkerInfo { num_envs, since: Some(Instant::now()), scenario: scenario.name.clone(), ..WorkerInfo::default() });
         }
-        tracing::info!(worker = id, num_envs, "worker connected");
+        tracing::info!(worker = id, num_envs, scenario = %scenario.name, "worker connected");
         let (tx, rx) = mpsc::channel::<Result<pb::LearnerMessage, Status>>(16);
         let welcome = pb::Welcome {
             env_json: serde_json::to_string(&shared.env).unwrap_or_default(),
-            scenario_json: serde_json::to_string(&shared.scenario).unwrap_or_default(),
+            scenario_json: serde_json::to_string(scenario).unwrap_or_default(),
             worker_json: serde_json::to_string(&shared.worker_cfg).unwrap_or_default(),
             run_seed: shared.run_seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15),
             obs_dim: shared.obs_dim as u32,
@@ -264,7 +265,7 @@ impl pb::learner_server::Learner for LearnerService {
             obs_dim: s.obs_dim as u32,
             act_dim: crl_shared::kinematics::SECTIONS as u32,
             observation_layout: s.layout.clone(),
-            scenario: s.scenario.name.clone(),
+            scenario: s.trained.clone(),
         }))
     }
 
@@ -342,6 +343,7 @@ impl pb::learner_server::Learner for LearnerService {
                 episodes: w.episodes,
                 env_steps_per_s: w.env_steps_per_s(),
                 acting_version: w.acting_version,
+                scenario: w.scenario.clone(),
             })
             .collect();
         let last_evaluation = c.last_evaluation.as_ref().map(|(steps, e)| pb::Evaluation {
@@ -352,7 +354,7 @@ impl pb::learner_server::Learner for LearnerService {
             timeout: e.timeout.rate,
         });
         Ok(Response::new(pb::StatusResponse {
-            scenario: s.scenario.name.clone(),
+            scenario: s.trained.clone(),
             training: s.training(),
             policy_version: s.current().version,
             updates: c.updates,

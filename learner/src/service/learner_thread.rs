@@ -40,7 +40,7 @@ pub fn run(
     checkpoint: Option<CheckpointStore>,
 ) -> Result<Ended> {
     crate::fused::flush_denormals();
-    let LearnerSnapshot { cfg, scenario, mut core, progress: mut p } = snap;
+    let LearnerSnapshot { cfg, scenarios, mut core, progress: mut p } = snap;
     let s = cfg.schedule.clone();
     // Wall time accumulates across restarts.
     let start = Instant::now() - std::time::Duration::from_secs_f64(p.wall_s);
@@ -54,7 +54,7 @@ pub fn run(
         }
         match &checkpoint {
             Some(store) => {
-                let path = store.save(&crate::checkpoint::learner_to_bytes(&cfg, &scenario, core, p)?)?;
+                let path = store.save(&crate::checkpoint::learner_to_bytes(&cfg, &scenarios, core, p)?)?;
                 tracing::info!(updates = p.updates, env_steps = p.env_steps, path = %path.display(), "checkpoint written");
                 Ok(())
             }
@@ -206,7 +206,7 @@ fn handle(
 }
 
 fn publish(core: &LearnerCore, shared: &Shared, version: u64) -> Result<()> {
-    let published = Published::new(core.agent.actor().to_weights()?, version, &shared.env, &shared.scenario.name)?;
+    let published = Published::new(core.agent.actor().to_weights()?, version, &shared.env, &shared.trained)?;
     shared.policy.send_replace(Arc::new(published));
     Ok(())
 }
@@ -221,7 +221,7 @@ fn evaluate(
 ) -> Result<()> {
     let seeds = evaluation_seeds(cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
     let mut policy = ActorPolicy::from_mlp(core.agent.actor())?;
-    let (summary, _) = crl_shared::evaluation::evaluate(&cfg.env, &shared.scenario, &mut policy, seeds)?;
+    let (summary, _) = crl_shared::evaluation::evaluate_mix(&cfg.env, &shared.mix, &mut policy, seeds)?;
     obs.evaluation(p, &summary);
     shared.counters.lock().unwrap().last_evaluation = Some((p.env_steps, summary));
     Ok(())

@@ -47,11 +47,17 @@ const SHUTDOWN_GRACE: std::time::Duration = std::time::Duration::from_secs(5);
 /// Transitions the workers may run ahead of the updates (the limiter's band).
 const RATE_TOLERANCE: u64 = 2_000;
 
-fn shared_state(cfg: &TrainConfig, scenario: Scenario, first: Published, inbox: Option<mpsc::Sender<Inbound>>) -> Arc<Shared> {
+/// The state handlers share; `mix` holds one scenario, or the several a mix trains (workers
+/// choose among them; the first is what queries are checked against).
+fn shared_state(cfg: &TrainConfig, mix: Vec<Scenario>, first: Published, inbox: Option<mpsc::Sender<Inbound>>) -> Arc<Shared> {
+    let scenario = mix[0].clone();
     let layout = ObservationLayout::new(&cfg.env, scenario.obstacle_count());
+    let trained = crl_shared::scenario::mix_name(&mix);
     Arc::new(Shared {
         env: cfg.env.clone(),
         scenario,
+        mix,
+        trained,
         worker_cfg: cfg.worker.clone(),
         run_seed: cfg.seed,
         obs_dim: layout.dim(),
@@ -146,12 +152,22 @@ pub struct ServeOptions {
     pub access: Access,
 }
 
-/// A fresh learner's state: a new core, zero counters.
-pub fn fresh(cfg: TrainConfig, scenario: Scenario) -> Result<LearnerSnapshot> {
+/// A fresh learner's state: a new core, zero counters. With several scenarios (a mix) their
+/// observations must have one size (`env.obstacle_slots`).
+pub fn fresh(cfg: TrainConfig, scenarios: Vec<Scenario>) -> Result<LearnerSnapshot> {
     cfg.validate().map_err(anyhow::Error::msg)?;
-    let obs_dim = ObservationLayout::new(&cfg.env, scenario.obstacle_count()).dim();
+    let obs_dim = check_mix(&cfg, &scenarios)?;
     let core = LearnerCore::new(&cfg, obs_dim)?;
-    Ok(LearnerSnapshot { cfg, scenario, core, progress: Default::default() })
+    Ok(LearnerSnapshot { cfg, scenarios, core, progress: Default::default() })
+}
+
+/// The observation size every scenario of `scenarios` shares, or why there is none.
+pub(crate) fn check_mix(cfg: &TrainConfig, scenarios: &[Scenario]) -> Result<usize> {
+    let first = scenarios.first().ok_or_else(|| anyhow::anyhow!("no scenario to train on"))?;
+    // Building one environment of each checks the slot count against its obstacles.
+    let envs = crl_shared::vec_env::VecEnv::mixed(&cfg.env, scenarios, scenarios.len(), cfg.seed, 0)?;
+    debug_assert_eq!(envs.obs_dim(), ObservationLayout::new(&cfg.env, first.obstacle_count()).dim());
+    Ok(envs.obs_dim())
 }
 
 /// Resolves on SIGTERM (what `docker stop` and Kubernetes send) or Ctrl-C.
@@ -176,9 +192,11 @@ async fn shutdown_signal() {
 pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainObserver + Send>) -> Result<(Arc<Shared>, Ended)> {
     snap.cfg.validate().map_err(anyhow::Error::msg)?;
     let version = snap.progress.updates;
-    let first = Published::new(snap.core.agent.actor().to_weights()?, version, &snap.cfg.env, &snap.scenario.name)?;
+    check_mix(&snap.cfg, &snap.scenarios)?;
+    let first =
+        Published::new(snap.core.agent.actor().to_weights()?, version, &snap.cfg.env, &crl_shared::scenario::mix_name(&snap.scenarios))?;
     let (tx, rx) = mpsc::channel(64);
-    let shared = shared_state(&snap.cfg, snap.scenario.clone(), first, Some(tx.clone()));
+    let shared = shared_state(&snap.cfg, snap.scenarios.clone(), first, Some(tx.clone()));
     let thread_shared = shared.clone();
     let checkpoint = opts.checkpoint.clone();
     // `done` tells workers training is over (they exit); a stop for a restart only ends the
@@ -240,7 +258,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
 pub fn serve_policy(actor: ExportedActor, scenario: Scenario, listen: SocketAddr, access: Access) -> Result<()> {
     let cfg = TrainConfig { env: actor.env.clone(), scenario: scenario.name.clone(), ..TrainConfig::default() };
     let first = Published::new(actor.weights, actor.version, &cfg.env, &scenario.name)?;
-    let shared = shared_state(&cfg, scenario, first, None);
+    let shared = shared_state(&cfg, vec![scenario], first, None);
     let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build()?;
     rt.block_on(serve(shared, listen, access, async {
         let _ = tokio::signal::ctrl_c().await;

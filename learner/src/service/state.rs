@@ -62,6 +62,8 @@ pub struct WorkerInfo {
     pub since: Option<std::time::Instant>,
     /// Latest policy version it acted with.
     pub acting_version: u64,
+    /// The scenario it runs.
+    pub scenario: String,
 }
 
 impl WorkerInfo {
@@ -109,8 +111,13 @@ pub struct Counters {
 pub struct Shared {
     /// The environment the policy acts in.
     pub env: EnvConfig,
-    /// The scenario trained (or served).
+    /// The scenario trained (or served); for a mix, its first (what `Rollout` tasks and `Act`
+    /// tasks are checked against).
     pub scenario: Scenario,
+    /// Every scenario trained: `scenario` alone, or the mix workers choose from.
+    pub mix: Vec<Scenario>,
+    /// The name policies are published under: `scenario`'s, or the mix's (`easy+medium+hard`).
+    pub trained: String,
     /// What workers run (sent in the welcome).
     pub worker_cfg: WorkerConfig,
     /// Run seed.

@@ -139,9 +139,7 @@ pub fn learner(a: LearnerArgs) -> Result<()> {
         }
         (pinned, _) => {
             let FreshRun { cfg, scenarios, path, run } = start_run(&a.run, pinned.as_deref())?;
-            let [scenario] = <[_; 1]>::try_from(scenarios)
-                .map_err(|_| anyhow::anyhow!("the gRPC learner trains one scenario; train a mix ({}) with `crl train`", cfg.scenario))?;
-            (crl_learner::service::fresh(cfg, scenario)?, path, run)
+            (crl_learner::service::fresh(cfg, scenarios)?, path, run)
         }
     };
     eprintln!(
@@ -206,7 +204,8 @@ pub struct WorkerArgs {
     /// Environment instances (default: the learner's `worker.num_envs`).
     #[arg(long, default_value_t = 0)]
     num_envs: u32,
-    /// Scenario this worker expects (default: whatever the learner trains).
+    /// Scenario this worker runs, one the learner trains (default: the learner's; with a mix,
+    /// the learner picks one by this worker's id, round robin).
     #[arg(long, default_value = "")]
     scenario: String,
     /// Give up after this many consecutive failed connects (0: never).
@@ -345,7 +344,8 @@ pub fn query(a: QueryArgs) -> Result<()> {
                     .iter()
                     .map(|w| {
                         serde_json::json!({"worker_id": w.worker_id, "num_envs": w.num_envs, "transitions": w.transitions,
-                        "episodes": w.episodes, "env_steps_per_s": w.env_steps_per_s, "acting_version": w.acting_version})
+                        "episodes": w.episodes, "env_steps_per_s": w.env_steps_per_s, "acting_version": w.acting_version,
+                        "scenario": w.scenario})
                     })
                     .collect();
                 let eval = s.last_evaluation.map(|e| {
