@@ -3,9 +3,10 @@
 #   deploy/build.sh                                   # images (and the base image when missing)
 #   SCENARIO=medium docker-compose -f deploy/docker-compose.yml up -d --scale rollout-worker=4
 #
-# `docker compose` (v2) reads the same file. SCENARIO (easy, medium, hard, or smoke for a quick
-# check) picks deploy/configs/$SCENARIO.toml and the run directory /runs/$SCENARIO on the `runs`
-# volume; the workers train whatever the learner trains; the learner resumes from the
+# `docker compose` (v2) reads the same file. SCENARIO (easy, medium, hard, mixed for one policy
+# across all three, or smoke for a quick check) picks deploy/configs/$SCENARIO.toml and the run
+# directory /runs/$SCENARIO on the `runs` volume; the workers train whatever the learner trains
+# (with `mixed`, each worker one of its scenarios, picked by the worker's id); the learner resumes from the
 # checkpoint there when it restarts, and the workers reconnect on their own. Set WORKER_TOKEN
 # and READER_TOKEN to require bearer tokens (workers get the worker one; `crl query` then needs
 # `CRL_TOKEN=$READER_TOKEN`); unset, the learner is open to anyone who reaches its port.

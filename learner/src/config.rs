@@ -315,20 +315,22 @@ mod tests {
         }
     }
 
-    /// Every configuration under `configs/` (the ones the docs' commands use) parses and
-    /// validates.
+    /// Every configuration under `configs/` (the ones the docs' commands use) and
+    /// `deploy/configs/` (the compose and Kubernetes ones) parses and validates.
     #[test]
     fn every_committed_configuration_is_valid() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
-        let mut seen = 0;
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
-                let text = std::fs::read_to_string(&path).unwrap();
-                TrainConfig::from_toml_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-                seen += 1;
+        for (dir, least) in [("../configs", 20), ("../deploy/configs", 4)] {
+            let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dir);
+            let mut seen = 0;
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.extension().is_some_and(|e| e == "toml") {
+                    let text = std::fs::read_to_string(&path).unwrap();
+                    TrainConfig::from_toml_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    seen += 1;
+                }
             }
+            assert!(seen >= least, "found only {seen} configurations in {}", dir.display());
         }
-        assert!(seen >= 20, "found only {seen} configurations in {}", dir.display());
     }
 }
