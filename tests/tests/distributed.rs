@@ -127,6 +127,19 @@ async fn one_learner_trains_a_mix_with_workers_per_scenario() {
     let err = hello_only(&mut c, pb::Hello { worker_id: 9, scenario: "hard".into(), num_envs: 2 }).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
     assert!(err.message().contains("\"hard\"") && err.message().contains("free+easy"), "{}", err.message());
+    // A task runs in the scenario of the mix with its obstacle count; other counts are refused.
+    let task = |n: usize| pb::Task {
+        curvatures: vec![1.0, 2.0, 3.0],
+        goal_x: 0.1,
+        goal_y: 0.2,
+        obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3 }; n],
+    };
+    for n in [0, 1] {
+        let r = c.rollout(pb::RolloutRequest { task: Some(task(n)), max_steps: 5 }).await.expect("a task of the mix runs");
+        assert!(!r.into_inner().steps.is_empty());
+    }
+    let err = c.rollout(pb::RolloutRequest { task: Some(task(2)), max_steps: 5 }).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
     let p = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner();
     assert_eq!(p.scenario, "free+easy");
     assert!(p.observation_layout.last().is_some_and(|f| f == "present_1"), "{:?}", p.observation_layout);

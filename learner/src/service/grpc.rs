@@ -82,10 +82,13 @@ fn policy_message(p: &super::state::Published) -> pb::LearnerMessage {
     }
 }
 
-/// An environment standing at the start of the episode `t` describes (validated first).
+/// An environment standing at the start of the episode `t` describes (validated first), in the
+/// scenario of the mix with the task's obstacle count (the first, whose count the error gives,
+/// when none has it).
 fn task_env(s: &Shared, t: &pb::Task) -> Result<Env, Status> {
-    let episode = validate::task(t, &s.env, &s.scenario)?;
-    let mut env = Env::new(s.env.clone(), s.scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
+    let scenario = s.mix.iter().find(|m| m.obstacle_count() == t.obstacles.len()).unwrap_or(&s.scenario);
+    let episode = validate::task(t, &s.env, scenario)?;
+    let mut env = Env::new(s.env.clone(), scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
     env.reset_to(episode);
     Ok(env)
 }

@@ -111,10 +111,10 @@ pub struct Counters {
 pub struct Shared {
     /// The environment the policy acts in.
     pub env: EnvConfig,
-    /// The scenario trained (or served); for a mix, its first (what `Rollout` tasks and `Act`
-    /// tasks are checked against).
+    /// The scenario trained (or served); for a mix, its first.
     pub scenario: Scenario,
-    /// Every scenario trained: `scenario` alone, or the mix workers choose from.
+    /// Every scenario trained: `scenario` alone, or the mix workers choose from (and tasks: a
+    /// task runs in the one with its obstacle count).
     pub mix: Vec<Scenario>,
     /// The name policies are published under: `scenario`'s, or the mix's (`easy+medium+hard`).
     pub trained: String,
