@@ -79,3 +79,22 @@ fn a_scenario_file_adds_a_usable_scenario() {
     assert_eq!(v["obstacles"].as_array().unwrap().len(), 4);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `crl simulate --json | head`: a reader that stops early ends the output; the command exits
+/// cleanly instead of panicking on the closed pipe. (The JSON, about 89 KB, is more than a pipe
+/// holds, so the write meets the closed pipe.)
+#[test]
+fn a_reader_that_stops_early_ends_the_output_without_a_panic() {
+    use std::io::Read;
+    use std::process::{Command, Stdio};
+    let args = ["simulate", "--scenario", "easy", "--policy", "baseline", "--episodes", "300", "--seed", "3", "--json"];
+    let mut child =
+        Command::new(crl_tests::binary("crl")).args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("crl starts");
+    let mut head = [0u8; 16];
+    let mut stdout = child.stdout.take().unwrap();
+    stdout.read_exact(&mut head).unwrap();
+    drop(stdout);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && !stderr.contains("panicked"), "{:?}: {stderr}", out.status);
+}

@@ -4,6 +4,21 @@
 //! Exit codes: 0 success, 2 any error (bad arguments, unreadable or invalid files, unknown
 //! scenario). Errors print once, on one line, prefixed `crl: error:`.
 
+/// `print!` that returns an error instead of panicking when stdout fails; a reader that went
+/// away (`crl eval --json | head`) ends the output without an error.
+macro_rules! out {
+    ($($arg:tt)*) => {
+        $crate::write_stdout(&std::fmt::format(format_args!($($arg)*)))
+    };
+}
+
+/// [`out!`] with a newline.
+macro_rules! outln {
+    ($($arg:tt)*) => {
+        $crate::write_stdout(&std::fmt::format(format_args!("{}\n", format_args!($($arg)*))))
+    };
+}
+
 mod report_command;
 mod service_commands;
 mod sim_commands;
@@ -55,6 +70,16 @@ enum Command {
     Serve(service_commands::ServeArgs),
     /// Call a running learner: status, act, policy.
     Query(service_commands::QueryArgs),
+}
+
+/// Writes `text` to stdout (what [`out!`] and [`outln!`] call).
+fn write_stdout(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    match stdout.write_all(text.as_bytes()).and_then(|()| stdout.flush()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => Ok(()),
+        r => r.map_err(|e| anyhow::anyhow!("cannot write to stdout: {e}")),
+    }
 }
 
 fn main() -> ExitCode {

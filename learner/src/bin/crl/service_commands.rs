@@ -310,7 +310,7 @@ async fn health_check(addr: &str, tls: Option<&tonic::transport::ClientTlsConfig
         Err(_) => bail!("no health answer from {addr} within {timeout} s"),
         Ok(Err(e)) => bail!("health check of {addr} failed: {e:#}"),
         Ok(Ok(ServingStatus::Serving)) => {
-            println!("SERVING");
+            outln!("SERVING")?;
             Ok(())
         }
         Ok(Ok(other)) => bail!("the learner at {addr} reports {other:?}"),
@@ -352,7 +352,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
                     serde_json::json!({"env_steps": e.env_steps, "episodes": e.episodes,
                     "success": e.success, "collision": e.collision, "timeout": e.timeout})
                 });
-                println!(
+                outln!(
                     "{}",
                     serde_json::to_string_pretty(&serde_json::json!({
                         "scenario": s.scenario, "training": s.training, "policy_version": s.policy_version,
@@ -360,12 +360,12 @@ pub fn query(a: QueryArgs) -> Result<()> {
                         "updates_per_s": s.updates_per_s, "inserts_per_s": s.inserts_per_s, "episodes": s.episodes,
                         "successes": s.successes, "policy_lag": s.policy_lag, "workers": workers, "last_evaluation": eval,
                     }))?
-                );
+                )?;
             }
             Query::Act { obs } => {
                 let req = pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: obs })) };
                 let r = c.act(authed(req, &token)).await.map_err(fail)?.into_inner();
-                println!("{}", serde_json::json!({"version": r.version, "action": r.actions}));
+                outln!("{}", serde_json::json!({"version": r.version, "action": r.actions}))?;
             }
             Query::Policy { out } => {
                 let p = c.get_policy(authed(pb::GetPolicyRequest {}, &token)).await.map_err(fail)?.into_inner();

@@ -72,7 +72,7 @@ pub fn fk(a: FkArgs) -> Result<()> {
         q[i] = v;
     }
     let pose = forward(&q, &cfg.robot.section_lengths);
-    println!("{}", json!({ "x": pose.x, "y": pose.y, "heading": pose.heading }));
+    outln!("{}", json!({ "x": pose.x, "y": pose.y, "heading": pose.heading }))?;
     Ok(())
 }
 
@@ -109,7 +109,7 @@ pub fn episode(a: EpisodeArgs) -> Result<()> {
     if !e.velocities.is_empty() {
         out["velocities"] = json!(e.velocities);
     }
-    println!("{}", serde_json::to_string_pretty(&out)?);
+    outln!("{}", serde_json::to_string_pretty(&out)?)?;
     Ok(())
 }
 
@@ -187,9 +187,9 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
     };
     let (summary, records) = evaluate(&cfg, &s, ctrl, seeds)?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records }))?);
+        outln!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records }))?)?;
     } else {
-        print!("{}", summary.table());
+        out!("{}", summary.table())?;
     }
     Ok(())
 }

@@ -241,12 +241,15 @@ pub fn train(a: TrainArgs) -> Result<()> {
         // Figures are a convenience; a missing font must not throw away a finished run.
         Err(e) => eprintln!("crl: warning: figures not drawn: {e:#}"),
     }
-    print!("{}", summary.table());
-    println!(
+    out!("{}", summary.table())?;
+    outln!(
         "{:<22}{:.1} s ({} env steps, {} updates)",
-        "training wall time", trainer.progress.wall_s, trainer.progress.env_steps, trainer.progress.updates
-    );
-    println!("{:<22}{}", "run directory", run_path.display());
+        "training wall time",
+        trainer.progress.wall_s,
+        trainer.progress.env_steps,
+        trainer.progress.updates
+    )?;
+    outln!("{:<22}{}", "run directory", run_path.display())?;
     Ok(())
 }
 
@@ -281,7 +284,7 @@ pub fn act(a: ActArgs) -> Result<()> {
     }
     let net = MlpInference::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let action = net.forward(&obs, 1).map_err(anyhow::Error::msg)?;
-    println!("{}", json!({ "action": action, "version": actor.version }));
+    outln!("{}", json!({ "action": action, "version": actor.version }))?;
     Ok(())
 }
 
@@ -305,7 +308,7 @@ pub fn figures(a: FiguresArgs) -> Result<()> {
     let mix = reg.get_mix(&actor.scenario)?;
     let scenario = mix.last().context("a mix names at least one scenario")?;
     for f in crl_learner::figures::write_run_figures(&a.run, &actor, scenario, a.seed)? {
-        println!("{}", f.display());
+        outln!("{}", f.display())?;
     }
     Ok(())
 }
@@ -335,7 +338,7 @@ pub fn curves(a: CurvesArgs) -> Result<()> {
         }
     }
     crl_learner::figures::time_to_success(&a.out, &panels)?;
-    println!("{}", a.out.display());
+    outln!("{}", a.out.display())?;
     Ok(())
 }
 
@@ -387,9 +390,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
     let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?);
+        outln!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?)?;
     } else {
-        print!("{}", summary.table());
+        out!("{}", summary.table())?;
     }
     Ok(())
 }
