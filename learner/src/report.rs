@@ -783,6 +783,7 @@ impl ReportInputs<'_> {
         let ours_obs = format!("ours: `{best_obs}`");
         self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", ours_obs.as_str())]);
         self.body_section(&mut o);
+        o.push_str(LONGER_RUNS);
 
         o.push_str("## Time to success\n\n");
         let _ = writeln!(
@@ -807,6 +808,14 @@ impl ReportInputs<'_> {
         o
     }
 }
+
+/// Where the runs too long for a report's budget are measured (each takes 25-45 minutes here).
+const LONGER_RUNS: &str = "## Beyond the paper, at full budgets\n\n\
+Some runs take 25-45 minutes each on this machine, too long for a report's budget, so the report does not train them. \
+Their measured results, each with the command that reproduces it, are in: \
+`policies/README.md` (the committed per-scenario policies), \
+`docs/one-policy.md` (one policy trained across easy, medium and hard, three seeds, against the per-scenario ones) and \
+`docs/moving-obstacles.md` (moving obstacles: the still policies on them, and policies trained on them).\n\n";
 
 /// The deviations from the paper (`environment.md`, last section), each with its reason.
 const DEVIATIONS: &str = "## Deviations from the paper\n\n\

@@ -8,13 +8,14 @@ use std::path::Path;
 use crl_tests::crl;
 
 /// The sections `docs/results.md` promises (issue 8), in order.
-const SECTIONS: [&str; 9] = [
+const SECTIONS: [&str; 10] = [
     "## Table 5: the paper beside ours",
     "## The oracle: what is solvable, and in how few steps",
     "## Table 2 re-run: architectures",
     "## Table 3 re-run: learning rates",
     "## The choices the paper leaves open",
     "## Beyond the paper: whole-body collision",
+    "## Beyond the paper, at full budgets",
     "## Time to success",
     "## Figures 4-7",
     "## Deviations from the paper",
