@@ -299,18 +299,25 @@ pub fn evaluate(
 
 /// [`evaluate`] on each of `scenarios` with the same seeds, summarised together under the
 /// scenarios' names joined by `+`. The records interleave the scenarios (episode 0 of each, then
-/// episode 1 of each, ...), so the effectiveness score's first episodes come from all of them.
+/// episode 1 of each, ...), so the effectiveness score's first episodes come from all of them. A
+/// scenario listed twice (a training weight) is evaluated once.
 pub fn evaluate_mix(
     cfg: &EnvConfig,
     scenarios: &[Scenario],
     ctrl: &mut dyn Controller,
     seeds: Range<u64>,
 ) -> Result<(Summary, Vec<EpisodeRecord>), EnvError> {
-    if let [one] = scenarios {
+    let mut distinct: Vec<&Scenario> = Vec::with_capacity(scenarios.len());
+    for s in scenarios {
+        if !distinct.iter().any(|d| d.name == s.name) {
+            distinct.push(s);
+        }
+    }
+    if let [one] = distinct[..] {
         return evaluate(cfg, one, ctrl, seeds);
     }
-    let mut each = Vec::with_capacity(scenarios.len());
-    for s in scenarios {
+    let mut each = Vec::with_capacity(distinct.len());
+    for s in distinct {
         each.push(evaluate(cfg, s, ctrl, seeds.clone())?.1.into_iter());
     }
     let mut records = Vec::with_capacity(each.iter().map(|r| r.len()).sum());
@@ -359,6 +366,9 @@ mod tests {
         let interleaved: Vec<EpisodeRecord> = easy_records.into_iter().zip(hard_records).flat_map(|(e, h)| [e, h]).collect();
         assert_eq!(records, interleaved);
         assert_eq!(evaluate_mix(&cfg, &mix[..1], &mut ctrl, 10..14).unwrap().0, easy, "one scenario is plain evaluate");
+        let weighted = reg.get_mix("easy+hard+hard").unwrap();
+        let (once, once_records) = evaluate_mix(&cfg, &weighted, &mut ctrl, 10..14).unwrap();
+        assert_eq!((once.episodes, once_records), (8, records), "a scenario listed twice is evaluated once");
     }
 
     #[test]
