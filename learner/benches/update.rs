@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use crl_learner::ddpg::{Ddpg, DdpgConfig, UpdateKernel};
 use crl_learner::replay::Batch;
-use crl_shared::inference::MlpInference;
+use crl_shared::inference::{DenseKernel, MlpInference};
 use crl_shared::network::act_batch;
 
 // The allocator `crl` runs on (candle allocates a tensor per operation, so it matters).
@@ -59,7 +59,7 @@ fn main() {
         }));
         medians.push(med);
         println!(
-            "update {kernel:?}, 1 thread (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)",
+            "update {kernel:?}, {threads} thread(s) (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)",
             med * 1e3,
             p90 * 1e3,
             1.0 / med
@@ -74,20 +74,32 @@ fn main() {
     let plain = MlpInference::from_mlp(agent.actor()).unwrap();
     for b in [1usize, 8, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
-        // Interleaved, so both see the same machine: candle's forward, then the inference path.
+        // Interleaved, so all see the same machine: candle's forward, then the inference path on
+        // every kernel this processor has (the default is the first).
+        let kernels: Vec<DenseKernel> = DenseKernel::ALL.into_iter().filter(|k| k.is_available()).collect();
         let mut candle_times = Vec::new();
-        let mut plain_times = Vec::new();
+        let mut kernel_times = vec![Vec::new(); kernels.len()];
         for _ in 0..10 {
             candle_times.extend(time_each(reps, || {
                 black_box(act_batch(agent.actor(), &obs, b).unwrap());
             }));
-            plain_times.extend(time_each(reps, || {
-                black_box(plain.forward(&obs, b).unwrap());
-            }));
+            for (k, times) in kernels.iter().zip(&mut kernel_times) {
+                times.extend(time_each(reps, || {
+                    black_box(plain.forward_with(*k, &obs, b).unwrap());
+                }));
+            }
         }
         let (cm, cp) = percentiles(candle_times);
-        let (pm, pp) = percentiles(plain_times);
         println!("actor inference, batch {b:<3}  candle forward median {:.1} us  p90 {:.1} us", cm * 1e6, cp * 1e6);
-        println!("actor inference, batch {b:<3}  MlpInference   median {:.1} us  p90 {:.1} us  ({:.2}x)", pm * 1e6, pp * 1e6, cm / pm);
+        for (k, times) in kernels.iter().zip(kernel_times) {
+            let (pm, pp) = percentiles(times);
+            let default = if *k == DenseKernel::best() { ", the default" } else { "" };
+            println!(
+                "actor inference, batch {b:<3}  MlpInference {k:?}{default}  median {:.1} us  p90 {:.1} us  ({:.2}x candle)",
+                pm * 1e6,
+                pp * 1e6,
+                cm / pm
+            );
+        }
     }
 }

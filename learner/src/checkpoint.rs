@@ -10,7 +10,9 @@
 //! `demo_inserts` (with tensors `demos.*`, the demonstrations kept for behaviour cloning),
 //! `scenarios` (only for a run across several: the list, whose first is `scenario`).
 //! TD3 adds `critic2.*`, `critic2_target.*`, `critic2_opt.{m,v}.*`, `critic2_opt_t` and
-//! `td3_noise_rng` (the target-smoothing noise stream).
+//! `td3_noise_rng` (the target-smoothing noise stream; SAC's policy noise). SAC has those and
+//! `sac.log_std_raw`, `sac.log_alpha`, `sac_std_opt.{m,v}`, `sac_alpha_opt.{m,v}`,
+//! `sac_std_opt_t` and `sac_alpha_opt_t`.
 //!
 //! `checksum` is a CRC-32 over every tensor and every other metadata entry, so a flipped bit is
 //! refused like a torn file (files from before it existed load without one). Writing, keeping
@@ -18,7 +20,7 @@
 
 use std::collections::HashMap;
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, bail, Context, Result};
 use candle_core::{Device, Tensor};
 use crl_rollout_worker::WorkerState;
 use crl_shared::export::{from_safetensors, to_safetensors, NamedTensor};
@@ -82,6 +84,19 @@ fn core_parts(
         tensors.extend(adam_tensors("critic2_opt", &twin.critic, &st));
         meta.insert("critic2_opt_t".into(), st.t.to_string());
         meta.insert("td3_noise_rng".into(), serde_json::to_string(&RngState::of(&twin.rng))?);
+    }
+    if let Some(sac) = a.sac() {
+        let parts = [
+            ("log_std_raw", &sac.log_std_raw, "sac_std_opt", &sac.std_opt),
+            ("log_alpha", &sac.log_alpha, "sac_alpha_opt", &sac.alpha_opt),
+        ];
+        for (name, var, prefix, opt) in parts {
+            let st = opt.state();
+            tensors.push((format!("sac.{name}"), var.dims().to_vec(), var.as_tensor().flatten_all()?.to_vec1()?));
+            tensors.push((format!("{prefix}.m"), var.dims().to_vec(), st.m[0].clone()));
+            tensors.push((format!("{prefix}.v"), var.dims().to_vec(), st.v[0].clone()));
+            meta.insert(format!("{prefix}_t"), st.t.to_string());
+        }
     }
     let (replay, inserts) = core.replay.snapshot();
     tensors.extend(replay);
@@ -218,6 +233,31 @@ impl Parts {
         Ok(st)
     }
 
+    /// SAC's parameters and their optimisers' moments.
+    fn sac_state(&self, cfg: &TrainConfig, act_dim: usize) -> Result<crate::sac::SacState> {
+        let tensor = |name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+            let (s, v) = self.lookup(name).ok_or_else(|| anyhow!("checkpoint tensor `{name}` is missing"))?;
+            if s != shape {
+                bail!("checkpoint tensor `{name}` has shape {s:?}, expected {shape:?}");
+            }
+            Ok(v)
+        };
+        let (std_shape, alpha_shape) = ([1, act_dim], [1, 1]);
+        let raw = Tensor::from_vec(tensor("sac.log_std_raw", &std_shape)?, &std_shape[..], &Device::Cpu)?;
+        let alpha = Tensor::from_vec(tensor("sac.log_alpha", &alpha_shape)?, &alpha_shape[..], &Device::Cpu)?;
+        let mut sac = crate::sac::SacState::from_tensors(cfg.sac, raw, alpha, cfg.ddpg.actor_optim)?;
+        let crate::sac::SacState { std_opt, alpha_opt, .. } = &mut sac;
+        for (prefix, shape, opt) in [("sac_std_opt", &std_shape[..], std_opt), ("sac_alpha_opt", &alpha_shape[..], alpha_opt)] {
+            let st = AdamState {
+                m: vec![tensor(&format!("{prefix}.m"), shape)?],
+                v: vec![tensor(&format!("{prefix}.v"), shape)?],
+                t: self.u64(&format!("{prefix}_t"))?,
+            };
+            opt.restore(st).map_err(|e| anyhow!("checkpoint `{prefix}`: {e}"))?;
+        }
+        Ok(sac)
+    }
+
     /// Restores the common part into `core` (made fresh for the checkpoint's config); returns
     /// the counters.
     fn restore_core(&self, cfg: &TrainConfig, core: &mut LearnerCore) -> Result<Progress> {
@@ -230,14 +270,18 @@ impl Parts {
         let progress: Progress = self.json("progress")?;
         let mut agent = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some(targets))?;
         agent.restore_optimisers(aopt, copt, progress.updates).map_err(|e| anyhow!("checkpoint: {e}"))?;
-        if cfg.learner == LearnerKind::Td3 {
+        if cfg.learner.has_twin_critic() {
             let critic2 = self.net("critic2", &critic_spec)?;
             let target2 = self.net("critic2_target", &critic_spec)?;
             let opt2 = self.adam("critic2_opt", &critic2)?;
             let rng: RngState = self.json("td3_noise_rng")?;
             let rng = rng.restore().map_err(|e| anyhow!("checkpoint `td3_noise_rng`: {e}"))?;
-            agent = agent.with_twin(cfg.td3, critic2, target2, rng)?;
+            let twin_cfg = if cfg.learner == LearnerKind::Sac { crate::sac::SacConfig::twin_config() } else { cfg.td3 };
+            agent = agent.with_twin(twin_cfg, critic2, target2, rng)?;
             agent.restore_twin_optimiser(opt2).map_err(|e| anyhow!("checkpoint: {e}"))?;
+        }
+        if cfg.learner == LearnerKind::Sac {
+            agent = agent.with_sac_state(self.sac_state(cfg, core.replay.act_dim())?)?;
         }
         agent.actor_frozen_until = self.u64("actor_frozen_until")?;
         core.agent = agent;
@@ -403,6 +447,17 @@ mod tests {
         resumes_bit_for_bit(cfg);
     }
 
+    /// SAC's second critic, its noise stream, the policy's spread, the temperature and their
+    /// optimisers are in the checkpoint too.
+    #[test]
+    fn a_sac_run_resumes_bit_for_bit_too() {
+        let mut cfg = tiny_config();
+        cfg.learner = crate::config::LearnerKind::Sac;
+        cfg.ddpg.bc_weight = 0.0;
+        cfg.validate().unwrap();
+        resumes_bit_for_bit(cfg);
+    }
+
     /// Acting on a second thread beside the updates is a fixed schedule too: two fresh runs agree
     /// bit for bit, a resumed one continues bit for bit, and it runs the updates the sequential
     /// schedule runs, one env step later.
@@ -463,9 +518,10 @@ mod tests {
     }
 
     fn resumes_bit_for_bit(cfg: TrainConfig) {
-        let td3 = cfg.learner == crate::config::LearnerKind::Td3;
+        let (twin, sac) = (cfg.learner.has_twin_critic(), cfg.learner == crate::config::LearnerKind::Sac);
         let mut a = trained_with(cfg, 45);
-        assert_eq!(a.core.agent.twin().is_some(), td3);
+        assert_eq!(a.core.agent.twin().is_some(), twin);
+        assert_eq!(a.core.agent.sac().is_some(), sac);
         assert!(a.progress.updates > 0 && a.core.replay.inserts() > a.core.replay.capacity() as u64);
         let bytes = to_bytes(&a).unwrap();
         let mut b = from_bytes(&bytes).unwrap();
@@ -481,6 +537,14 @@ mod tests {
         if let (Some(ta), Some(tb)) = (a.core.agent.twin(), b.core.agent.twin()) {
             assert_eq!(ta.critic.to_weights().unwrap(), tb.critic.to_weights().unwrap());
             assert_eq!(ta.target.to_weights().unwrap(), tb.target.to_weights().unwrap());
+        }
+        if let (Some(sa), Some(sb)) = (a.core.agent.sac(), b.core.agent.sac()) {
+            let values = |s: &crate::sac::SacState| {
+                let v = |t: &candle_core::Var| t.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (v(&s.log_std_raw), v(&s.log_alpha), s.std_opt.state(), s.alpha_opt.state())
+            };
+            assert_eq!(values(sa), values(sb), "SAC's spread, temperature and their optimisers");
+            assert_ne!(sa.alpha().unwrap(), 0.2, "the temperature has moved");
         }
     }
 

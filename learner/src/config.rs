@@ -6,6 +6,7 @@ use crl_shared::EnvConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::ddpg::{DdpgConfig, Td3Config};
+use crate::sac::SacConfig;
 
 /// How training interleaves acting and learning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -134,6 +135,17 @@ pub enum LearnerKind {
     /// TD3 (Fujimoto et al. 2018): DDPG with a second critic (clipped double-Q targets), target
     /// policy smoothing and delayed actor updates (`[td3]`); the rest of `[ddpg]` applies.
     Td3,
+    /// SAC (Haarnoja et al. 2018): two critics, a tanh-Gaussian policy and the entropy bonus
+    /// with a learned temperature (`[sac]`; `crate::sac` says where it departs); the rest of
+    /// `[ddpg]` applies.
+    Sac,
+}
+
+impl LearnerKind {
+    /// Learners with TD3's second critic.
+    pub fn has_twin_critic(self) -> bool {
+        matches!(self, Self::Td3 | Self::Sac)
+    }
 }
 
 /// Everything a training run needs.
@@ -153,6 +165,8 @@ pub struct TrainConfig {
     pub ddpg: DdpgConfig,
     /// TD3's own hyperparameters (with `learner = "td3"`).
     pub td3: Td3Config,
+    /// SAC's own hyperparameters (with `learner = "sac"`).
+    pub sac: SacConfig,
     /// How the (local) worker acts.
     pub worker: WorkerConfig,
     /// Acting/learning interleaving and budgets.
@@ -173,6 +187,7 @@ impl Default for TrainConfig {
             learner: LearnerKind::Ddpg,
             ddpg: DdpgConfig::default(),
             td3: Td3Config::default(),
+            sac: SacConfig::default(),
             worker: WorkerConfig { num_envs: 8, ..WorkerConfig::default() },
             schedule: ScheduleConfig::default(),
             prioritized_replay: PriorityConfig::default(),
@@ -267,6 +282,13 @@ impl TrainConfig {
         }
         if t.policy_delay == 0 {
             return bad("td3.policy_delay", "must be at least 1, got 0".into());
+        }
+        self.sac.validate()?;
+        if self.learner == LearnerKind::Sac && d.bc_weight > 0.0 {
+            return bad(
+                "ddpg.bc_weight",
+                format!("the behaviour-cloning term is DDPG's and TD3's; set it to 0 with learner = \"sac\" (got {})", d.bc_weight),
+            );
         }
         if self.learner == LearnerKind::Dagger && !self.worker.label_actions {
             return bad("learner", "\"dagger\" needs expert labels: set worker.label_actions = true".into());

@@ -64,8 +64,10 @@ impl LearnerCore {
     /// A fresh core for observations of `obs_dim` entries.
     pub fn new(cfg: &TrainConfig, obs_dim: usize) -> Result<Self> {
         let mut agent = Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, cfg.seed)?;
-        if cfg.learner == LearnerKind::Td3 {
-            agent = agent.with_twin_critic(cfg.td3, cfg.seed)?;
+        match cfg.learner {
+            LearnerKind::Td3 => agent = agent.with_twin_critic(cfg.td3, cfg.seed)?,
+            LearnerKind::Sac => agent = agent.with_sac(cfg.sac, cfg.seed)?,
+            LearnerKind::Ddpg | LearnerKind::Dagger => {}
         }
         if let Some(path) = &cfg.init_actor {
             agent.load_actor(&initial_actor(path, cfg)?)?;
@@ -190,8 +192,8 @@ impl LearnerCore {
         }
         match self.cfg.learner {
             LearnerKind::Dagger => self.imitation_update(),
-            // TD3 is the same update; the agent holds its second critic.
-            LearnerKind::Ddpg | LearnerKind::Td3 => self.ddpg_update(),
+            // TD3 and SAC share the replay side; the agent holds their own parameters.
+            LearnerKind::Ddpg | LearnerKind::Td3 | LearnerKind::Sac => self.replay_update(),
         }
     }
 
@@ -204,9 +206,9 @@ impl LearnerCore {
         Ok(UpdateStats { actor_loss: bc_loss, ..UpdateStats::default() })
     }
 
-    /// One DDPG update on a replay batch (with a batch of demonstrations or labels for the
-    /// behaviour-cloning term when `ddpg.bc_weight > 0`).
-    fn ddpg_update(&mut self) -> Result<UpdateStats> {
+    /// One DDPG, TD3 or SAC update on a replay batch (with a batch of demonstrations or labels
+    /// for the behaviour-cloning term when `ddpg.bc_weight > 0`).
+    fn replay_update(&mut self) -> Result<UpdateStats> {
         self.replay.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
         let demos = match &self.demos {
             Some(d) if self.cfg.ddpg.bc_weight > 0.0 && !d.is_empty() => {
@@ -284,7 +286,7 @@ mod tests {
             core.ingest(0, &block, false);
             let (main, other) = match learner {
                 LearnerKind::Dagger => (core.demos.as_ref().unwrap(), &core.replay),
-                LearnerKind::Ddpg | LearnerKind::Td3 => (&core.replay, core.demos.as_ref().unwrap()),
+                LearnerKind::Ddpg | LearnerKind::Td3 | LearnerKind::Sac => (&core.replay, core.demos.as_ref().unwrap()),
             };
             assert_eq!(main.priority(0), Some(1.0), "{learner:?}: new rows start at the largest priority");
             assert_eq!(other.priority(0), None, "{learner:?}: the other buffer is uniform");

@@ -116,6 +116,24 @@ pub struct UpdateStats {
     pub q_mean: f32,
 }
 
+/// A prioritised batch's importance-sampling weights as an `(n, 1)` column; `None` for a
+/// uniform batch (which carries no weights).
+pub(crate) fn weight_column(weights: &[f32], device: &Device) -> Result<Option<Tensor>> {
+    match weights.is_empty() {
+        true => Ok(None),
+        false => Tensor::from_slice(weights, (weights.len(), 1), device).map(Some),
+    }
+}
+
+/// Eq. 20's critic loss, `mean(w td^2)`, with `w = 1` when the batch is uniform: the one
+/// regression every critic of DDPG, TD3 and SAC descends.
+pub(crate) fn weighted_mse(td: &Tensor, weights: Option<&Tensor>) -> Result<Tensor> {
+    match weights {
+        None => td.sqr()?.mean_all(),
+        Some(w) => (td.sqr()? * w)?.mean_all(),
+    }
+}
+
 /// The loss of a regression onto demonstrated or labelled actions, per action component.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -152,12 +170,14 @@ pub struct Ddpg {
     pub(crate) critic_opt: Adam,
     pub(crate) updates: u64,
     device: Device,
-    scratch: crate::fused::FusedScratch,
+    pub(crate) scratch: crate::fused::FusedScratch,
     matmul: Option<crate::sgemm::Matmul>,
     /// Updates before this count train only the critic (warm-up after behaviour cloning).
     pub(crate) actor_frozen_until: u64,
-    /// TD3's second critic; `None` is DDPG.
+    /// TD3's second critic; `None` is DDPG. SAC has one too.
     pub(crate) twin: Option<TwinCritic>,
+    /// SAC's policy spread and temperature; `Some` makes every update SAC's (`crate::sac`).
+    pub(crate) sac: Option<crate::sac::SacState>,
 }
 
 /// Network shapes for an observation and action size.
@@ -202,6 +222,7 @@ impl Ddpg {
             matmul: None,
             actor_frozen_until: 0,
             twin: None,
+            sac: None,
         })
     }
 
@@ -249,6 +270,11 @@ impl Ddpg {
 
     /// One update, with a demonstration batch for the behaviour-cloning term when configured.
     pub fn step_with_demos(&mut self, b: &Batch, demos: Option<&Batch>) -> Result<UpdateStats> {
+        if self.sac.is_some() {
+            // SAC runs on candle's autograd whatever the kernel (`config::validate` refuses a
+            // behaviour-cloning term with it).
+            return self.update_sac(b);
+        }
         match self.cfg.kernel {
             UpdateKernel::Candle => self.update(b),
             UpdateKernel::Fused => self.with_fused_buffers(|agent, scratch, mm| agent.update_fused_with_demos(b, demos, scratch, mm)),
@@ -287,17 +313,11 @@ impl Ddpg {
         // Eq. 20: critic regression onto y, each row weighted by its importance-sampling weight
         // under prioritised replay (1 when uniform).
         let sa = Tensor::cat(&[&obs, &actions], 1)?;
-        let weights = match b.weights.is_empty() {
-            true => None,
-            false => Some(Tensor::from_slice(&b.weights, (n, 1), &self.device)?),
-        };
+        let weights = weight_column(&b.weights, &self.device)?;
         let regress = |critic: &Mlp| -> Result<(Tensor, Tensor, Tensor)> {
             let q = critic.forward(&sa)?;
             let td = (&q - &y)?;
-            let loss = match &weights {
-                None => td.sqr()?.mean_all()?,
-                Some(w) => (td.sqr()? * w)?.mean_all()?,
-            };
+            let loss = weighted_mse(&td, weights.as_ref())?;
             Ok((q, td, loss))
         };
         if let Some(twin) = self.twin.as_mut() {
@@ -374,6 +394,9 @@ impl Ddpg {
         if let Some(t) = self.twin.as_mut() {
             t.opt.set_lr(self.cfg.critic_optim.lr * scale);
         }
+        if let Some(s) = self.sac.as_mut() {
+            s.std_opt.set_lr(self.cfg.actor_optim.lr * scale);
+        }
     }
 
     /// The next `updates` updates train only the critic (the fused kernel's warm-up).
@@ -435,10 +458,11 @@ impl Ddpg {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn batch(n: usize, obs_dim: usize, discount: f32, reward: f32) -> Batch {
+    /// A deterministic batch of `n` rows with a constant reward and discount.
+    pub(crate) fn batch(n: usize, obs_dim: usize, discount: f32, reward: f32) -> Batch {
         Batch {
             len: n,
             obs: (0..n * obs_dim).map(|i| (i as f32 * 0.13).sin()).collect(),
@@ -450,7 +474,8 @@ mod tests {
         }
     }
 
-    fn small() -> DdpgConfig {
+    /// The paper's settings with the small A1 networks.
+    pub(crate) fn small() -> DdpgConfig {
         DdpgConfig { actor_architecture: Architecture::A1, critic_architecture: Architecture::A1, ..DdpgConfig::default() }
     }
 

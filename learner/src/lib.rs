@@ -17,6 +17,7 @@ pub mod priority;
 pub mod replay;
 pub mod report;
 pub mod run_dir;
+pub mod sac;
 pub mod service;
 pub mod sgemm;
 pub mod tensorboard;

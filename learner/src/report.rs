@@ -14,6 +14,7 @@ use crl_shared::export::ExportedActor;
 use crl_shared::inference::ActorPolicy;
 use crl_shared::network::Architecture;
 use crl_shared::oracle::{GridOracle, OracleConfig};
+use crl_shared::scenario::BUILTIN_MOTION;
 use crl_shared::{EnvConfig, Scenario, Status};
 use serde::{Deserialize, Serialize};
 
@@ -74,11 +75,29 @@ pub fn variants(best: &TrainConfig, best_source: &str) -> Vec<Variant> {
             cfg: with(&paper, &|c| c.learner = LearnerKind::Td3),
         },
         Variant {
+            name: "sac",
+            what: "SAC with the paper's settings (two critics, learned temperature; `[sac]` defaults)".into(),
+            cfg: with(&paper, &|c| c.learner = LearnerKind::Sac),
+        },
+        Variant {
             name: "body",
             what: "our best with whole-body collision and the `body` observation".into(),
             cfg: with(best, &|c| {
                 c.env.collision = CollisionMode::Body;
                 c.env.observation = ObservationPreset::Body;
+            }),
+        },
+        Variant {
+            name: "per",
+            what: "DDPG with the paper's settings and prioritised replay (`[prioritized_replay] enabled = true`: proportional, alpha 0.6, beta 0.4 annealed to 1)".into(),
+            cfg: with(&paper, &|c| c.prioritized_replay.enabled = true),
+        },
+        Variant {
+            name: "moving",
+            what: "our best on moving obstacles (`<scenario>-moving`), their velocities observed, the oracle solving again after 1 cm of motion".into(),
+            cfg: with(best, &|c| {
+                c.env.observe_velocities = true;
+                c.worker.oracle.replan_distance = 0.01;
             }),
         },
         Variant { name: "arch-a1", what: "A1: [256, 128] ReLU".into(), cfg: arch(Architecture::A1) },
@@ -137,11 +156,23 @@ impl Job {
 
 /// The methods of Table 5: the paper's DDPG, TD3 with the same settings (beyond the paper), our
 /// best.
-pub const TABLE5_VARIANTS: [&str; 3] = ["paper", "td3", "best"];
+pub const TABLE5_VARIANTS: [&str; 4] = ["paper", "td3", "sac", "best"];
 
-/// The variants trained on every scenario over `--seeds` seeds: Table 5's and our best with
-/// whole-body collision (the rest are ablations on [`ABLATION_SCENARIO`]).
-pub const EVERY_SCENARIO_VARIANTS: [&str; 4] = ["paper", "td3", "best", "body"];
+/// The variants trained on every scenario over `--seeds` seeds: Table 5's and the future work
+/// of the paper (whole-body collision, prioritised replay, moving obstacles); the rest are
+/// ablations on [`ABLATION_SCENARIO`].
+pub const EVERY_SCENARIO_VARIANTS: [&str; 7] = ["paper", "td3", "sac", "best", "body", "per", "moving"];
+
+/// The variants whose runs train and evaluate on each scenario in motion, `<scenario>-moving`.
+pub const MOVING_VARIANTS: [&str; 1] = ["moving"];
+
+/// The scenario the runs of `variant` for the report's `scenario` train and evaluate on.
+pub fn run_scenario(variant: &str, scenario: &str) -> String {
+    match MOVING_VARIANTS.contains(&variant) {
+        true => format!("{scenario}-moving"),
+        false => scenario.to_string(),
+    }
+}
 
 /// Whether `variant` is one of Table 5's methods.
 pub fn in_table5(variant: &str) -> bool {
@@ -159,7 +190,7 @@ pub fn jobs(variants: &[Variant], seeds: u64, ablation_seeds: u64) -> Vec<Job> {
     let mut out = Vec::new();
     for v in variants.iter().filter(|v| on_every_scenario(v.name)) {
         for s in SCENARIOS {
-            out.extend((0..seeds).map(|seed| Job { variant: v.name, scenario: s.into(), seed }));
+            out.extend((0..seeds).map(|seed| Job { variant: v.name, scenario: run_scenario(v.name, s), seed }));
         }
     }
     for v in variants.iter().filter(|v| !on_every_scenario(v.name)) {
@@ -555,10 +586,33 @@ fn learner_name(cfg: &TrainConfig) -> String {
         LearnerKind::Ddpg => "DDPG".into(),
         LearnerKind::Dagger => "DAgger".into(),
         LearnerKind::Td3 => "TD3".into(),
+        LearnerKind::Sac => "SAC".into(),
     }
 }
 
 impl ReportInputs<'_> {
+    /// One row of a method table: the runs of `variant` for `scenario` (on the scenario they
+    /// ran, [`run_scenario`]) over their seeds, "over solvable" judged by `oracle` (a dash
+    /// without one).
+    fn method_row(&self, o: &mut String, scenario: &str, variant: &str, oracle: Option<&OracleVerdicts>, what: &str) {
+        let runs = self.runs_of(variant, &run_scenario(variant, scenario));
+        if runs.is_empty() {
+            let _ = writeln!(o, "| {scenario} | {what} | not run | | | | | |");
+            return;
+        }
+        let a = aggregate(&runs, oracle, self.max_steps);
+        let solvable = oracle.map_or("-".to_string(), |_| a.solvable.to_string());
+        let _ = writeln!(
+            o,
+            "| {scenario} | {what} | {} | {} | {solvable} | {} | {:.1} | {:.0} |",
+            interval(&a),
+            seeds_list(&a),
+            pct(a.collision),
+            a.effectiveness,
+            a.env_steps
+        );
+    }
+
     /// Whole-body collision (the paper's future work): our best with the tip checked (Table 5)
     /// beside our best trained and evaluated with the whole backbone checked, and the oracle
     /// under each rule.
@@ -570,29 +624,10 @@ impl ReportInputs<'_> {
             "The paper checks only the tip against the obstacles (its Fig. 4 shows the backbone crossing them). Here {} points per section along the whole backbone are checked, in training and in evaluation, on the same held-out episodes; the `body` observation adds, per obstacle, the backbone point nearest to it. \"Over solvable\" counts the episodes the oracle solves under the same rule.\n",
             env.body_points_per_section
         );
-        o.push_str("| scenario | method | success | per seed | over solvable | collision | effectiveness | env steps |\n|---|---|---|---|---|---|---|---|\n");
+        o.push_str(METHOD_HEADER);
         for scenario in SCENARIOS {
-            for (variant, oracle, what) in [
-                ("best", self.oracle.get(scenario), "our best, tip collision (Table 5)"),
-                ("body", self.body_oracle.get(scenario), "our best, whole-body collision, `body` observation"),
-            ] {
-                let runs = self.runs_of(variant, scenario);
-                if runs.is_empty() {
-                    let _ = writeln!(o, "| {scenario} | {what} | not run | | | | | |");
-                    continue;
-                }
-                let a = aggregate(&runs, oracle, self.max_steps);
-                let _ = writeln!(
-                    o,
-                    "| {scenario} | {what} | {} | {} | {} | {} | {:.1} | {:.0} |",
-                    interval(&a),
-                    seeds_list(&a),
-                    a.solvable,
-                    pct(a.collision),
-                    a.effectiveness,
-                    a.env_steps
-                );
-            }
+            self.method_row(o, scenario, "best", self.oracle.get(scenario), "our best, tip collision (Table 5)");
+            self.method_row(o, scenario, "body", self.body_oracle.get(scenario), "our best, whole-body collision, `body` observation");
             for (oracle, rule) in [(self.oracle.get(scenario), "tip"), (self.body_oracle.get(scenario), "whole-body")] {
                 if let Some(v) = oracle {
                     let _ = writeln!(
@@ -603,6 +638,38 @@ impl ReportInputs<'_> {
                     );
                 }
             }
+        }
+        o.push('\n');
+    }
+
+    /// Prioritised replay (beyond the paper): the paper's DDPG sampling uniformly (Table 5) and
+    /// by priority, on the same budget and episodes.
+    fn priority_section(&self, o: &mut String) {
+        o.push_str("## Beyond the paper: prioritised replay\n\n");
+        o.push_str("DDPG with the paper's settings, its replay sampled uniformly (Table 5) and by priority (Schaul et al. 2016, proportional: a sum tree, priority `(|TD error| + epsilon)^alpha`, importance-sampling weights with beta annealed to 1 over the run; `learner/src/priority.rs`), with the same budget and held-out episodes.\n\n");
+        o.push_str(METHOD_HEADER);
+        for scenario in SCENARIOS {
+            let oracle = self.oracle.get(scenario);
+            self.method_row(o, scenario, "paper", oracle, "DDPG, paper settings, uniform replay (Table 5)");
+            self.method_row(o, scenario, "per", oracle, "DDPG, paper settings, prioritised replay");
+        }
+        o.push('\n');
+    }
+
+    /// Moving obstacles (the paper's future work): our best on still obstacles (Table 5) beside
+    /// our best trained and evaluated with the same episodes in motion.
+    fn moving_section(&self, o: &mut String) {
+        o.push_str("## Beyond the paper: moving obstacles\n\n");
+        let _ = writeln!(
+            o,
+            "In `<scenario>-moving` every obstacle keeps a constant velocity ({:.0}-{:.0} mm/s) and is reflected at a bounding box; an episode seed gives the same goal and starting obstacles as in the still scenario (`docs/moving-obstacles.md`). Our best trained and evaluated on moving obstacles sees each obstacle's velocity, and its oracle teacher solves again whenever an obstacle has moved 1 cm. The oracle's solvability is judged on still obstacles, so moving rows have no \"over solvable\" (a dash).\n",
+            BUILTIN_MOTION.speed[0] * 1e3,
+            BUILTIN_MOTION.speed[1] * 1e3
+        );
+        o.push_str(METHOD_HEADER);
+        for scenario in SCENARIOS {
+            self.method_row(o, scenario, "best", self.oracle.get(scenario), "our best, still obstacles (Table 5)");
+            self.method_row(o, scenario, "moving", None, "our best, moving obstacles, velocities observed");
         }
         o.push('\n');
     }
@@ -687,6 +754,7 @@ impl ReportInputs<'_> {
                 let what = match variant {
                     "paper" => "DDPG, paper settings (ours)".to_string(),
                     "td3" => "TD3, paper settings (ours, beyond the paper)".to_string(),
+                    "sac" => "SAC, paper settings (ours, beyond the paper)".to_string(),
                     _ => format!("our best ({})", self.best().map_or("-".into(), |b| learner_name(&b.cfg))),
                 };
                 match self.agg(variant, scenario) {
@@ -783,6 +851,8 @@ impl ReportInputs<'_> {
         let ours_obs = format!("ours: `{best_obs}`");
         self.ablation_table(&mut o, &[("obs-paper", "eq. 10 as written"), ("obs-rich", ""), ("best", ours_obs.as_str())]);
         self.body_section(&mut o);
+        self.priority_section(&mut o);
+        self.moving_section(&mut o);
         o.push_str(LONGER_RUNS);
 
         o.push_str("## Time to success\n\n");
@@ -809,12 +879,17 @@ impl ReportInputs<'_> {
     }
 }
 
+/// The head of every method table (whole-body collision, prioritised replay, moving obstacles).
+const METHOD_HEADER: &str =
+    "| scenario | method | success | per seed | over solvable | collision | effectiveness | env steps |\n|---|---|---|---|---|---|---|---|\n";
+
 /// Where the runs too long for a report's budget are measured (each takes 25-45 minutes here).
 const LONGER_RUNS: &str = "## Beyond the paper, at full budgets\n\n\
 Some runs take 25-45 minutes each on this machine, too long for a report's budget, so the report does not train them. \
 Their measured results, each with the command that reproduces it, are in: \
 `policies/README.md` (the committed per-scenario policies), \
-`docs/one-policy.md` (one policy trained across easy, medium and hard, three seeds, against the per-scenario ones) and \
+`docs/one-policy.md` (one policy trained across easy, medium and hard, three seeds, against the per-scenario ones), \
+`docs/body-collision.md` (whole-body collision: policies for all three scenarios at 300k env steps, against the oracle's ceiling) and \
 `docs/moving-obstacles.md` (moving obstacles: the still policies on them, and policies trained on them).\n\n";
 
 /// The deviations from the paper (`environment.md`, last section), each with its reason.
@@ -881,8 +956,13 @@ mod tests {
         assert_eq!(j.iter().filter(|j| j.variant == "paper").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "best").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "td3").count(), 9);
+        assert_eq!(j.iter().filter(|j| j.variant == "sac").count(), 9);
         assert_eq!(j.iter().filter(|j| j.variant == "body").count(), 9);
-        assert_eq!(j.len(), 36 + (v.len() - 4));
+        assert_eq!(j.iter().filter(|j| j.variant == "per").count(), 9);
+        let moving: Vec<&str> = j.iter().filter(|j| j.variant == "moving").map(|j| j.scenario.as_str()).collect();
+        assert_eq!(moving.len(), 9);
+        assert!(moving.iter().all(|s| s.ends_with("-moving")), "{moving:?}");
+        assert_eq!(j.len(), 63 + (v.len() - 7));
         assert!(j.iter().filter(|j| !on_every_scenario(j.variant)).all(|j| j.scenario == ABLATION_SCENARIO && j.seed == 0));
         let names: std::collections::BTreeSet<&str> = v.iter().map(|v| v.name).collect();
         assert_eq!(names.len(), v.len(), "variant names are unique");

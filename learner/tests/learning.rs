@@ -4,6 +4,7 @@
 //! The task is kept small so the test is quick and stable: no obstacles (`free`), a 2 cm goal
 //! tolerance, 150-step episodes, the `kinematic` observation and the paper's A1 networks.
 
+use crl_learner::config::LearnerKind;
 use crl_learner::ddpg::DdpgConfig;
 use crl_learner::{TrainConfig, TrainObserver, Trainer};
 use crl_shared::network::Architecture;
@@ -12,11 +13,12 @@ use crl_shared::{ObservationPreset, ScenarioRegistry};
 struct Quiet;
 impl TrainObserver for Quiet {}
 
-#[test]
-fn a_small_budget_lifts_success_clearly_above_the_untrained_policy() {
+/// The DDPG learning test's task and budget, for `learner` with run seed `seed`.
+fn free_task(learner: LearnerKind, seed: u64) -> TrainConfig {
     let mut cfg = TrainConfig {
         scenario: "free".into(),
-        seed: 7,
+        seed,
+        learner,
         ddpg: DdpgConfig {
             actor_architecture: Architecture::A1,
             critic_architecture: Architecture::A1,
@@ -34,16 +36,37 @@ fn a_small_budget_lifts_success_clearly_above_the_untrained_policy() {
     cfg.schedule.total_env_steps = 15_000;
     cfg.schedule.eval_every_env_steps = 0;
     cfg.schedule.final_eval_episodes = 50;
+    cfg
+}
+
+/// Trains `cfg` on `free`; returns the untrained and trained evaluations' success.
+fn before_and_after(cfg: TrainConfig) -> (crl_shared::evaluation::Rate, crl_shared::evaluation::Rate) {
     let scenario = ScenarioRegistry::default().get("free").unwrap().clone();
     let mut trainer = Trainer::new(cfg, scenario).unwrap();
     let before = trainer.evaluate(50).unwrap();
     let after = trainer.run(&mut Quiet).unwrap();
     eprintln!("untrained success {:.2}, trained {:.2}", before.success.rate, after.success.rate);
+    (before.success, after.success)
+}
+
+#[test]
+fn a_small_budget_lifts_success_clearly_above_the_untrained_policy() {
+    let (before, after) = before_and_after(free_task(LearnerKind::Ddpg, 7));
     // Measured at this budget: 0.30, 0.32, 0.30 for seeds 7, 8, 9 (the untrained actor 0.00). The
     // margin leaves room for float-level changes of the acting path (summation order moves the
     // trajectories); the separated intervals are the learning signal.
-    assert!(after.success.rate >= before.success.rate + 0.2, "untrained {:.2}, trained {:.2}", before.success.rate, after.success.rate);
-    assert!(after.success.low > before.success.high, "the intervals must separate");
+    assert!(after.rate >= before.rate + 0.2, "untrained {:.2}, trained {:.2}", before.rate, after.rate);
+    assert!(after.low > before.high, "the intervals must separate");
+}
+
+/// SAC on the same task and budget.
+#[test]
+fn sac_also_lifts_success_clearly_above_the_untrained_policy() {
+    let (before, after) = before_and_after(free_task(LearnerKind::Sac, 7));
+    // Measured: 0.26, 0.26, 0.32 for seeds 7, 8, 9 (the untrained actor 0.00), about 60 s each in
+    // release. The margin is smaller than DDPG's for the same reason as there.
+    assert!(after.rate >= before.rate + 0.15, "untrained {:.2}, trained {:.2}", before.rate, after.rate);
+    assert!(after.low > before.high, "the intervals must separate");
 }
 
 /// One policy across scenarios with different obstacle counts (`env.obstacle_slots`), taught by

@@ -2,8 +2,8 @@
 //! run. candle's forward allocates a tensor per operation and goes through a general matrix
 //! product, which at batch 1 costs more than the arithmetic (13 us against a memory floor of a
 //! few: the paper's actor is 760 KB of weights streamed from L2 once per call). Here each dense
-//! layer is one register-blocked pass (4 outputs x up to 4 rows per block, AVX-512 when the
-//! processor has it) with the bias and activation applied in place.
+//! layer is one register-blocked pass (AVX-512 when the processor has it, else AVX2 with FMA,
+//! else plain Rust: [`DenseKernel`]) with the bias and activation applied in place.
 //!
 //! Same function as [`Mlp::forward`]; only the order of the additions differs, so outputs agree
 //! to float rounding (tested against it for every architecture and several batch sizes).
@@ -74,6 +74,15 @@ impl MlpInference {
 
     /// `rows` inputs of `in_dim` values each (flat, row-major) to `rows` outputs of `out_dim`.
     pub fn forward(&self, x: &[f32], rows: usize) -> Result<Vec<f32>, String> {
+        self.forward_with(DenseKernel::best(), x, rows)
+    }
+
+    /// [`Self::forward`] on a chosen kernel (the tests and the bench compare them); a kernel
+    /// the processor lacks is refused.
+    pub fn forward_with(&self, kernel: DenseKernel, x: &[f32], rows: usize) -> Result<Vec<f32>, String> {
+        if !kernel.is_available() {
+            return Err(format!("this processor cannot run the {kernel:?} kernel"));
+        }
         if x.len() != rows * self.spec.in_dim {
             return Err(format!("{} input values for {rows} rows of {}", x.len(), self.spec.in_dim));
         }
@@ -83,7 +92,7 @@ impl MlpInference {
         for (i, layer) in self.layers.iter().enumerate() {
             output.clear();
             output.resize(rows * layer.out, 0.0);
-            dense(layer, &input, rows, &mut output);
+            dense(kernel, layer, &input, rows, &mut output);
             if i < last {
                 activate(self.spec.activation, &mut output);
             } else if self.spec.output == OutputActivation::Tanh {
@@ -135,15 +144,56 @@ fn activate(act: Activation, v: &mut [f32]) {
     }
 }
 
-/// `y[r, o] = bias[o] + sum_k weight[o, k] x[r, k]` for every row `r` and output `o`.
-fn dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
-    assert!(x.len() == rows * l.inp && y.len() == rows * l.out && l.weight.len() == l.out * l.inp);
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the feature is present, and the lengths were checked above.
-        unsafe { avx512::dense(l, x, rows, y) };
-        return;
+/// The code that runs a dense layer. All compute the same sums in different orders.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DenseKernel {
+    /// 16-wide FMA, 4 outputs x up to 4 rows per block.
+    Avx512,
+    /// 8-wide FMA (AMD Zen 1-3 and Intel parts without AVX-512), 2 outputs x up to 4 rows per
+    /// block, so accumulators and inputs fit the 16 registers.
+    Avx2,
+    /// Plain Rust, one dot product at a time: any processor.
+    Scalar,
+}
+
+impl DenseKernel {
+    /// Every kernel, widest first.
+    pub const ALL: [DenseKernel; 3] = [DenseKernel::Avx512, DenseKernel::Avx2, DenseKernel::Scalar];
+
+    /// Whether this processor can run it.
+    pub fn is_available(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            DenseKernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            DenseKernel::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            DenseKernel::Scalar => true,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
     }
+
+    /// The widest this processor runs (detected once; the check is cached by `std`).
+    pub fn best() -> Self {
+        Self::ALL.into_iter().find(|k| k.is_available()).unwrap_or(DenseKernel::Scalar)
+    }
+}
+
+/// `y[r, o] = bias[o] + sum_k weight[o, k] x[r, k]` for every row `r` and output `o`.
+fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
+    assert!(x.len() == rows * l.inp && y.len() == rows * l.out && l.weight.len() == l.out * l.inp);
+    assert!(kernel.is_available(), "{kernel:?} kernel on a processor without it");
+    match kernel {
+        // SAFETY: the features are present (checked above), and so are the lengths.
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx2 => unsafe { avx2::dense(l, x, rows, y) },
+        _ => scalar_dense(l, x, rows, y),
+    }
+}
+
+fn scalar_dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
     for r in 0..rows {
         let xr = &x[r * l.inp..(r + 1) * l.inp];
         for o in 0..l.out {
@@ -221,6 +271,92 @@ mod avx512 {
     }
 }
 
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::Dense;
+    use std::arch::x86_64::*;
+
+    /// Rows per block, as in the AVX-512 kernel.
+    const RB: usize = 4;
+
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
+        let mut r = 0;
+        while r < rows {
+            // `O x R` accumulators plus `R` inputs and a weight stay within the 16 registers.
+            match rows - r {
+                1 => block_rows::<1, 8>(l, x, r, y),
+                2 => block_rows::<2, 4>(l, x, r, y),
+                3 => block_rows::<3, 2>(l, x, r, y),
+                _ => block_rows::<RB, 2>(l, x, r, y),
+            }
+            r += RB.min(rows - r);
+        }
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block_rows<const R: usize, const O: usize>(l: &Dense, x: &[f32], r0: usize, y: &mut [f32]) {
+        let mut o = 0;
+        while o + O <= l.out {
+            block::<R, O>(l, x, r0, o, y);
+            o += O;
+        }
+        while o < l.out {
+            block::<R, 1>(l, x, r0, o, y);
+            o += 1;
+        }
+    }
+
+    /// Eight values from `p`, or under `mask` (the tail chunk) when not `full`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn load(p: *const f32, full: bool, mask: __m256i) -> __m256 {
+        match full {
+            true => _mm256_loadu_ps(p),
+            false => _mm256_maskload_ps(p, mask),
+        }
+    }
+
+    /// The sum of the eight lanes.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn sum_lanes(v: __m256) -> f32 {
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        _mm_cvtss_f32(_mm_add_ss(s, _mm_shuffle_ps(s, s, 1)))
+    }
+
+    /// Outputs `o0 .. o0 + O` of rows `r0 .. r0 + R` over 8-wide chunks of the input, the last
+    /// chunk loaded under a mask (lanes past the end read as zero).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block<const R: usize, const O: usize>(l: &Dense, x: &[f32], r0: usize, o0: usize, y: &mut [f32]) {
+        let n = l.inp;
+        let (xp, wp) = (x.as_ptr().add(r0 * n), l.weight.as_ptr().add(o0 * n));
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        let mut acc = [[_mm256_setzero_ps(); R]; O];
+        let mut k = 0;
+        while k < n {
+            let full = n - k >= 8;
+            let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32((n - k).min(8) as i32), lanes);
+            let mut xs = [_mm256_setzero_ps(); R];
+            for (r, v) in xs.iter_mut().enumerate() {
+                *v = load(xp.add(r * n + k), full, mask);
+            }
+            for (oo, row) in acc.iter_mut().enumerate() {
+                let w = load(wp.add(oo * n + k), full, mask);
+                for (a, xv) in row.iter_mut().zip(&xs) {
+                    *a = _mm256_fmadd_ps(w, *xv, *a);
+                }
+            }
+            k += 8;
+        }
+        for (oo, row) in acc.iter().enumerate() {
+            for (r, a) in row.iter().enumerate() {
+                *y.get_unchecked_mut((r0 + r) * l.out + o0 + oo) = l.bias[o0 + oo] + sum_lanes(*a);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -237,24 +373,42 @@ mod tests {
         (0..n).map(|i| (i as f32 * 0.731).sin() * 3.0).collect()
     }
 
+    /// Every kernel this processor runs (on an AVX-512 machine all three, on AVX2 two), on
+    /// input sizes that leave every kind of tail chunk.
     #[test]
-    fn matches_the_candle_forward_for_every_architecture_and_batch_size() {
+    fn matches_the_candle_forward_for_every_kernel_architecture_and_batch_size() {
+        let kernels: Vec<DenseKernel> = DenseKernel::ALL.into_iter().filter(|k| k.is_available()).collect();
+        assert!(kernels.contains(&DenseKernel::Scalar) && kernels.contains(&DenseKernel::best()));
         for arch in [Architecture::A1, Architecture::A2, Architecture::A3, Architecture::A4] {
-            for (in_dim, output) in [(10, OutputActivation::Tanh), (29, OutputActivation::Linear), (16, OutputActivation::Tanh)] {
+            for (in_dim, output) in
+                [(10, OutputActivation::Tanh), (29, OutputActivation::Linear), (16, OutputActivation::Tanh), (7, OutputActivation::Tanh)]
+            {
                 let candle = net(arch, in_dim, output, 7);
                 let fast = MlpInference::from_mlp(&candle).unwrap();
                 for rows in [1, 2, 3, 4, 5, 17, 64] {
                     let x = inputs(rows * in_dim);
                     let want = act_batch(&candle, &x, rows).unwrap();
-                    let got = fast.forward(&x, rows).unwrap();
-                    assert_eq!(got.len(), want.len());
-                    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-                    for (g, w) in got.iter().zip(&want) {
-                        assert!((g - w).abs() <= 2e-5 * scale, "{arch:?} in {in_dim} rows {rows}: {g} vs {w}");
+                    for &kernel in &kernels {
+                        let got = fast.forward_with(kernel, &x, rows).unwrap();
+                        assert_eq!(got.len(), want.len());
+                        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                        for (g, w) in got.iter().zip(&want) {
+                            assert!((g - w).abs() <= 2e-5 * scale, "{kernel:?} {arch:?} in {in_dim} rows {rows}: {g} vs {w}");
+                        }
                     }
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_kernel_the_processor_lacks_is_refused() {
+        let fast = MlpInference::from_mlp(&net(Architecture::A2, 10, OutputActivation::Tanh, 3)).unwrap();
+        for kernel in DenseKernel::ALL.into_iter().filter(|k| !k.is_available()) {
+            let err = fast.forward_with(kernel, &[0.0; 10], 1).unwrap_err();
+            assert!(err.contains("cannot run"), "{err}");
+        }
+        assert!(fast.forward_with(DenseKernel::Scalar, &[0.0; 10], 1).is_ok());
     }
 
     #[test]

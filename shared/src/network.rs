@@ -185,18 +185,23 @@ impl Mlp {
 
     /// `(batch, in_dim) -> (batch, out_dim)`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.forward_pre_output(x)?;
+        match self.spec.output {
+            OutputActivation::Tanh => h.tanh(),
+            OutputActivation::Linear => Ok(h),
+        }
+    }
+
+    /// The last layer's output before the output activation (SAC samples around it before
+    /// squashing).
+    pub fn forward_pre_output(&self, x: &Tensor) -> Result<Tensor> {
         let last = self.layers.len() - 1;
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
             h = h.matmul(&l.weight.as_tensor().t()?)?.broadcast_add(l.bias.as_tensor())?;
-            h = if i < last {
-                self.spec.activation.apply(&h)?
-            } else {
-                match self.spec.output {
-                    OutputActivation::Tanh => h.tanh()?,
-                    OutputActivation::Linear => h,
-                }
-            };
+            if i < last {
+                h = self.spec.activation.apply(&h)?;
+            }
         }
         Ok(h)
     }

@@ -19,7 +19,7 @@ use crate::env::Env;
 use crate::episode::Episode;
 use crate::geometry::distance;
 use crate::kinematics::{backbone, damped_inverse, forward, jacobian, rate_limited_action, Curvatures, SECTIONS};
-use crate::oracle_grid::{node_q, node_tips, NodeTest};
+use crate::oracle_grid::{node_q, node_tips, BodyRows, NodeTest};
 
 /// Oracle parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -71,6 +71,54 @@ impl Default for OracleConfig {
 
 const UNREACHED: u16 = u16::MAX;
 
+/// A node the search may not enter (an obstacle too close, or the border), while it searches;
+/// [`backward_search`] leaves it [`UNREACHED`].
+const BLOCKED: u16 = u16::MAX - 1;
+
+/// The 26 neighbours of a node of a padded `p x p x p` grid, as index offsets.
+fn neighbour_offsets(p: usize) -> [isize; 26] {
+    let mut offsets = [0isize; 26];
+    let mut k = 0;
+    for da in -1..=1isize {
+        for db in -1..=1isize {
+            for dc in -1..=1isize {
+                if (da, db, dc) != (0, 0, 0) {
+                    offsets[k] = (da * p as isize + db) * p as isize + dc;
+                    k += 1;
+                }
+            }
+        }
+    }
+    offsets
+}
+
+/// Breadth-first search from `goals` over a padded `p x p x p` grid whose `cells` are
+/// [`BLOCKED`], [`UNREACHED`] (free) or 0 (the goals): afterwards each cell holds its moves to
+/// the nearest goal, or [`UNREACHED`]. One array and one comparison per neighbour, rather than a
+/// free mask beside the distances: the comparison is the search's unpredictable branch, and it
+/// was most of a solve (BFS distances do not depend on the visiting order, so the result is the
+/// two-array search's, tested).
+fn backward_search(mut cells: Vec<u16>, goals: Vec<u32>, p: usize) -> Vec<u16> {
+    let offsets = neighbour_offsets(p);
+    let mut queue = VecDeque::from(goals);
+    while let Some(i) = queue.pop_front() {
+        let i = i as usize;
+        // Capped below BLOCKED, which no real grid comes near (a 101-node axis needs ~300 moves).
+        let next = (cells[i] + 1).min(BLOCKED - 1);
+        for off in offsets {
+            let j = (i as isize + off) as usize;
+            if cells[j] == UNREACHED {
+                cells[j] = next;
+                queue.push_back(j as u32);
+            }
+        }
+    }
+    for c in cells.iter_mut().filter(|c| **c == BLOCKED) {
+        *c = UNREACHED;
+    }
+    cells
+}
+
 /// A candidate move: moves left from its end, the tip-goal distance there, its direction.
 type Move = (u16, f64, [f64; SECTIONS]);
 
@@ -118,48 +166,32 @@ impl GridOracle {
         let r = &env.robot;
         let n = ((r.k_max - r.k_min) / cfg.grid_step).round() as usize + 1;
         let p = n + 2;
-        let mut dist = vec![UNREACHED; p * p * p];
-        let mut free = vec![false; p * p * p];
-        let mut queue = VecDeque::new();
+        // Every cell starts blocked, the border included; clear nodes become free.
+        let mut cells = vec![BLOCKED; p * p * p];
+        let mut goals = Vec::new();
         let test = node_test(env, episode, &cfg);
         let tips = node_tips(r, cfg.grid_step, n);
+        let body = (env.collision == CollisionMode::Body).then(|| BodyRows::new(env, cfg.grid_step, n));
         for a in 0..n {
             for b in 0..n {
+                let row = body.as_ref().map(|rows| rows.row(&test, &node_q(r.k_min, cfg.grid_step, a, b, 0)));
                 for c in 0..n {
                     let q = node_q(r.k_min, cfg.grid_step, a, b, c);
                     let tip = tips.as_ref().map_or_else(|| forward(&q, &r.section_lengths).point(), |t| t[(a * n + b) * n + c]);
-                    let (clear, goal) = test.classify(&q, &tip);
+                    let node = body.as_ref().zip(row.as_ref()).map(|(rows, row)| rows.node(row, c));
+                    let (clear, goal) = test.classify(&q, &tip, node.as_ref());
                     let i = ((a + 1) * p + (b + 1)) * p + (c + 1);
-                    free[i] = clear;
+                    // A goal node is clear (`classify`).
                     if goal {
-                        dist[i] = 0;
-                        queue.push_back(i);
+                        cells[i] = 0;
+                        goals.push(i as u32);
+                    } else if clear {
+                        cells[i] = UNREACHED;
                     }
                 }
             }
         }
-        let mut offsets = [0isize; 26];
-        let mut k = 0;
-        for da in -1..=1isize {
-            for db in -1..=1isize {
-                for dc in -1..=1isize {
-                    if (da, db, dc) != (0, 0, 0) {
-                        offsets[k] = (da * p as isize + db) * p as isize + dc;
-                        k += 1;
-                    }
-                }
-            }
-        }
-        while let Some(i) = queue.pop_front() {
-            let next = dist[i].saturating_add(1);
-            for off in offsets {
-                let j = (i as isize + off) as usize;
-                if free[j] && dist[j] == UNREACHED {
-                    dist[j] = next;
-                    queue.push_back(j);
-                }
-            }
-        }
+        let dist = backward_search(cells, goals, p);
         Self { cfg, k_min: r.k_min, n, dist, env_steps_per_move: cfg.grid_step / (r.kdot_max * r.dt) }
     }
 
@@ -558,6 +590,54 @@ impl OracleController {
 mod tests {
     use super::*;
     use crate::scenario::ScenarioRegistry;
+    use rand::{Rng, SeedableRng};
+
+    /// The search as it was written first: a free mask beside the distances.
+    fn two_array_search(free: &[bool], goals: &[usize], p: usize) -> Vec<u16> {
+        let mut dist = vec![UNREACHED; p * p * p];
+        let mut queue: VecDeque<usize> = goals.iter().copied().collect();
+        for &g in goals {
+            dist[g] = 0;
+        }
+        while let Some(i) = queue.pop_front() {
+            for off in neighbour_offsets(p) {
+                let j = (i as isize + off) as usize;
+                if free[j] && dist[j] == UNREACHED {
+                    dist[j] = dist[i] + 1;
+                    queue.push_back(j);
+                }
+            }
+        }
+        dist
+    }
+
+    #[test]
+    fn the_one_array_search_gives_the_two_array_distances() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (n, density, goal_count) in [(6, 0.9, 1), (12, 0.7, 3), (20, 0.5, 5), (20, 0.35, 2), (30, 0.8, 0)] {
+            let p = n + 2;
+            let interior = |i: usize| {
+                let (a, b, c) = (i / (p * p), (i / p) % p, i % p);
+                [a, b, c].iter().all(|&x| x >= 1 && x <= n)
+            };
+            let free: Vec<bool> = (0..p * p * p).map(|i| interior(i) && rng.random_bool(density)).collect();
+            let open: Vec<usize> = (0..p * p * p).filter(|&i| free[i]).collect();
+            let goals: Vec<usize> = (0..goal_count)
+                .map(|_| open[rng.random_range(0..open.len())])
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            let mut cells: Vec<u16> = free.iter().map(|&f| if f { UNREACHED } else { BLOCKED }).collect();
+            for &g in &goals {
+                cells[g] = 0;
+            }
+            let want = two_array_search(&free, &goals, p);
+            let got = backward_search(cells, goals.iter().map(|&g| g as u32).collect(), p);
+            assert_eq!(got, want, "n {n} density {density}");
+            let reached = got.iter().filter(|&&d| d != UNREACHED).count();
+            assert!(goal_count == 0 || reached > goals.len(), "n {n}: the search went somewhere ({reached} reached)");
+        }
+    }
 
     /// Follows one solved grid to the end of the episode.
     fn follow(name: &str, seed: u64) -> (Option<u32>, crate::env::Status, u32) {

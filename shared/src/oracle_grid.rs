@@ -8,13 +8,17 @@
 //! - the tip of every node depends only on the robot and the grid, so it is computed once per
 //!   process ([`node_tips`]) with the same `forward` call, bit for bit;
 //! - a squared distance settles every comparison that is not within a relative `SCREEN` of its
-//!   threshold; the few that are fall back to the plain `hypot` expression.
+//!   threshold; the few that are fall back to the plain `hypot` expression;
+//! - with whole-body collision, the backbone of sections 1 and 2 depends only on `(a, b)` and
+//!   section 3's points in its own frame only on `c`, so a node costs one rotation per section-3
+//!   point instead of a backbone's thirty `sin_cos` ([`BodyRows`]); the screen above absorbs
+//!   the rounding of the other order of operations.
 
 use std::sync::{Arc, Mutex, OnceLock};
 
 use crate::config::{CollisionMode, EnvConfig, RobotConfig};
 use crate::geometry::{distance, distance_squared, Point};
-use crate::kinematics::{forward, Curvatures};
+use crate::kinematics::{backbone, forward, section_translation, Curvatures};
 use crate::oracle::clearance;
 
 /// Relative distance from a threshold inside which the exact `hypot` comparison decides. Squared
@@ -68,6 +72,64 @@ pub(crate) fn node_tips(robot: &RobotConfig, grid_step: f64, n: usize) -> Option
     Some(tips)
 }
 
+/// Section 3's backbone points in its own frame for every curvature of a grid, and what the
+/// first two sections of a grid row `(a, b)` give every node of it.
+pub(crate) struct BodyRows {
+    per_section: usize,
+    /// `section_translation(k_c, l_3 j / m)` at index `c m + j - 1`, j = 1..=m.
+    local: Vec<(f64, f64)>,
+}
+
+/// The part of the whole-body test that nodes `(a, b, *)` share.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BodyRow {
+    /// Where section 2 ends, and the sine and cosine of the heading there.
+    x: f64,
+    y: f64,
+    sin: f64,
+    cos: f64,
+    /// The smallest squared distance from the base or a section-1 or -2 point to an obstacle.
+    min_sq: f64,
+}
+
+/// One node's view of [`BodyRows`]: its row and its section-3 points.
+pub(crate) struct BodyNode<'a> {
+    row: &'a BodyRow,
+    section3: &'a [(f64, f64)],
+}
+
+impl BodyRows {
+    /// The section-3 tables of the `n`-per-axis grid of `grid_step` for `env`'s robot.
+    pub(crate) fn new(env: &EnvConfig, grid_step: f64, n: usize) -> Self {
+        let m = env.body_points_per_section;
+        let l = env.robot.section_lengths[2];
+        let mut local = Vec::with_capacity(n * m);
+        for c in 0..n {
+            let k = node_q(env.robot.k_min, grid_step, 0, 0, c)[2];
+            local.extend((1..=m).map(|j| section_translation(k, l * j as f64 / m as f64)));
+        }
+        Self { per_section: m, local }
+    }
+
+    /// The row of `q`'s first two curvatures (its third is not read).
+    pub(crate) fn row(&self, test: &NodeTest, q: &Curvatures) -> BodyRow {
+        let m = self.per_section;
+        let points = backbone(q, &test.env.robot.section_lengths, m);
+        let min_sq =
+            points[..=2 * m].iter().flat_map(|p| test.obstacles.iter().map(move |o| distance_squared(p, o))).fold(f64::INFINITY, f64::min);
+        let l = &test.env.robot.section_lengths;
+        let (sin, cos) = (q[0] * l[0] + q[1] * l[1]).sin_cos();
+        let [x, y] = points[2 * m];
+        BodyRow { x, y, sin, cos, min_sq }
+    }
+
+    /// Node `c` of `row`.
+    pub(crate) fn node<'a>(&'a self, row: &'a BodyRow, c: usize) -> BodyNode<'a> {
+        let m = self.per_section;
+        BodyNode { row, section3: &self.local[c * m..(c + 1) * m] }
+    }
+}
+
 /// The free / goal test of one solve: an episode's obstacles and goal, a node margin.
 pub(crate) struct NodeTest<'a> {
     pub(crate) env: &'a EnvConfig,
@@ -88,8 +150,9 @@ fn squared(x: f64) -> f64 {
 }
 
 impl NodeTest<'_> {
-    /// `(free, goal)` of the node at `q` whose tip is `tip`.
-    pub(crate) fn classify(&self, q: &Curvatures, tip: &Point) -> (bool, bool) {
+    /// `(free, goal)` of the node at `q` whose tip is `tip`; with whole-body collision `body`,
+    /// when given, is the node's part of [`BodyRows`] (without it the plain backbone is used).
+    pub(crate) fn classify(&self, q: &Curvatures, tip: &Point, body: Option<&BodyNode>) -> (bool, bool) {
         // Beyond the near-goal radius the node is neither near the goal nor a goal (the goal
         // radius is the smaller), so the exact distance is needed only inside it.
         let to_goal = if distance_squared(tip, &self.goal) > squared(self.near_goal_radius * (1.0 + SCREEN)) {
@@ -100,9 +163,35 @@ impl NodeTest<'_> {
         let margin = if to_goal <= self.near_goal_radius { self.near_goal_margin } else { self.margin };
         let free = match self.env.collision {
             CollisionMode::Tip => self.tip_clear(tip, margin),
-            CollisionMode::Body => clearance(self.env, self.obstacles, q) >= margin,
+            CollisionMode::Body => match body {
+                Some(node) => self.body_clear(node, q, margin),
+                None => clearance(self.env, self.obstacles, q) >= margin,
+            },
         };
         (free, free && to_goal <= self.goal_radius)
+    }
+
+    /// `clearance(q) >= margin` for the whole backbone, settled by the squared distances of
+    /// `node`'s points wherever the nearest is not within `SCREEN` of the limit.
+    fn body_clear(&self, node: &BodyNode, q: &Curvatures, margin: f64) -> bool {
+        let limit = self.env.d_col() + margin;
+        if limit > 0.0 {
+            let BodyRow { x, y, sin, cos, mut min_sq } = *node.row;
+            for &(tx, ty) in node.section3 {
+                // backbone_into's frame change of a section-3 point.
+                let p = [x + cos * tx + sin * ty, y - sin * tx + cos * ty];
+                for o in self.obstacles {
+                    min_sq = min_sq.min(distance_squared(&p, o));
+                }
+            }
+            if min_sq < squared(limit * (1.0 - SCREEN)) {
+                return false;
+            }
+            if min_sq > squared(limit * (1.0 + SCREEN)) {
+                return true;
+            }
+        }
+        clearance(self.env, self.obstacles, q) >= margin
     }
 
     /// `nearest - d_col >= margin` over the tip's `hypot` distances, settled by squared distances
@@ -151,6 +240,7 @@ mod tests {
             let env = EnvConfig { collision, ..EnvConfig::default() };
             let (step, n) = (0.4, 51);
             let tips = node_tips(&env.robot, step, n).unwrap();
+            let rows = BodyRows::new(&env, step, n);
             let (mut free, mut goals, mut blocked) = (0, 0, 0);
             for (k, name) in ["easy", "medium", "hard", "hard-fixed"].iter().enumerate() {
                 let seeds = if collision == CollisionMode::Tip { 3 } else { 1 };
@@ -169,12 +259,17 @@ mod tests {
                         };
                         for a in 0..n {
                             for b in 0..n {
+                                let row = rows.row(&t, &node_q(env.robot.k_min, step, a, b, 0));
                                 for c in 0..n {
                                     let q = node_q(env.robot.k_min, step, a, b, c);
                                     let tip = tips[(a * n + b) * n + c];
                                     assert_eq!(tip, forward(&q, &env.robot.section_lengths).point());
-                                    let fast = t.classify(&q, &tip);
-                                    assert_eq!(fast, plain(&t, &q), "{name} seed {seed} node {a} {b} {c}");
+                                    let plain = plain(&t, &q);
+                                    let node = rows.node(&row, c);
+                                    let body = (collision == CollisionMode::Body).then_some(&node);
+                                    assert_eq!(t.classify(&q, &tip, body), plain, "{name} seed {seed} node {a} {b} {c}");
+                                    let fast = t.classify(&q, &tip, None);
+                                    assert_eq!(fast, plain, "{name} seed {seed} node {a} {b} {c}, no rows");
                                     free += fast.0 as usize;
                                     goals += fast.1 as usize;
                                     blocked += !fast.0 as usize;

@@ -8,13 +8,15 @@ use std::path::Path;
 use crl_tests::crl;
 
 /// The sections `docs/results.md` promises (issue 8), in order.
-const SECTIONS: [&str; 10] = [
+const SECTIONS: [&str; 12] = [
     "## Table 5: the paper beside ours",
     "## The oracle: what is solvable, and in how few steps",
     "## Table 2 re-run: architectures",
     "## Table 3 re-run: learning rates",
     "## The choices the paper leaves open",
     "## Beyond the paper: whole-body collision",
+    "## Beyond the paper: prioritised replay",
+    "## Beyond the paper: moving obstacles",
     "## Beyond the paper, at full budgets",
     "## Time to success",
     "## Figures 4-7",
@@ -50,7 +52,12 @@ fn check_report(md_path: &Path) -> String {
             assert!(md.contains(&format!("| {scenario} | {method}")), "no {method} row for {scenario}");
         }
         assert!(md.contains(&format!("### {scenario}")), "no figures for {scenario}");
-        for row in ["our best, whole-body collision, `body` observation", "oracle ceiling, whole-body collision"] {
+        for row in [
+            "our best, whole-body collision, `body` observation",
+            "oracle ceiling, whole-body collision",
+            "DDPG, paper settings, prioritised replay",
+            "our best, moving obstacles, velocities observed",
+        ] {
             assert!(md.contains(&format!("| {scenario} | {row}")), "no {row} row for {scenario}");
         }
     }
@@ -95,14 +102,14 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     args.extend(common.map(String::from));
     args.extend(["--runs-dir".into(), s(&runs), "--out".into(), s(&first)]);
     let log = ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
-    assert!(log.contains("23 runs (0 already finished"), "the plan is said up front: {log}");
+    assert!(log.contains("32 runs (0 already finished"), "the plan is said up front: {log}");
     assert!(log.contains("Estimated"), "{log}");
     let a = check_report(&first);
     assert!(a.contains("--budget-minutes 2: each run up to"), "the budget is stated");
 
     let kept = first.parent().unwrap().join("results/runs");
     let kept_runs: Vec<_> = std::fs::read_dir(&kept).unwrap().map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
-    assert_eq!(kept_runs.len(), 23, "{kept_runs:?}");
+    assert_eq!(kept_runs.len(), 32, "{kept_runs:?}");
     for run in &kept_runs {
         assert!(run.join("report_eval.json").is_file() && run.join("config.toml").is_file(), "{}", run.display());
         assert!(
@@ -126,7 +133,7 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let out = crl(&["report", "--seeds", "1", "--from-runs", empty.to_str().unwrap(), "--out", second.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("no finished run for 23 of the report's 23 runs") && err.contains("easy-paper-s0-*"), "{err}");
+    assert!(err.contains("no finished run for 32 of the report's 32 runs") && err.contains("easy-paper-s0-*"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
