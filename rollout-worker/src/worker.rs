@@ -40,6 +40,11 @@ pub struct WorkerConfig {
     /// send it with the transition (`TransitionBlock::labels`): the expert labels of DAgger
     /// (Ross et al. 2011). The labels are teaching signal only; they never drive the env.
     pub label_actions: bool,
+    /// With the oracle demonstrating or labelling, solve each instance's next episode's grid on
+    /// another thread while the episode before it runs
+    /// ([`crl_shared::oracle::OracleController::solve_ahead`]). The labels are the same either
+    /// way; off, every solve runs in the step that needs it.
+    pub solve_ahead: bool,
 }
 
 /// The controller that demonstrates.
@@ -64,6 +69,7 @@ impl Default for WorkerConfig {
             demonstrator: Demonstrator::Baseline,
             oracle: Default::default(),
             label_actions: false,
+            solve_ahead: true,
         }
     }
 }
@@ -192,7 +198,7 @@ impl RolloutWorker {
         let envs = VecEnv::mixed(env, scenarios, n, run_seed, id << 32)?;
         let noise = (0..n).map(|_| ActionNoise::new(cfg.noise, SECTIONS)).collect();
         let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(run_seed ^ crl_shared::seeds::mix(id ^ 0x5eed)));
-        Ok(Self {
+        let mut worker = Self {
             id,
             cfg,
             envs,
@@ -209,7 +215,31 @@ impl RolloutWorker {
             step_out: VecStep::default(),
             baseline: JacobianBaseline::default(),
             oracle,
-        })
+        };
+        worker.solve_every_instance_ahead(true)?;
+        Ok(worker)
+    }
+
+    /// Whether the oracle will be asked again, and its grids are to be solved ahead.
+    fn solves_ahead(&self) -> bool {
+        self.cfg.solve_ahead
+            && self.cfg.demonstrator == Demonstrator::Oracle
+            && (self.cfg.label_actions || self.env_steps < self.cfg.random_steps + self.cfg.demo_steps)
+    }
+
+    /// Queues the oracle grid of every instance's next episode, and of the current one when it
+    /// is at its start (`current`).
+    fn solve_every_instance_ahead(&mut self, current: bool) -> std::result::Result<(), EnvError> {
+        if !self.solves_ahead() {
+            return Ok(());
+        }
+        for (i, env) in self.envs.envs().iter().enumerate() {
+            if current {
+                self.oracle.solve_ahead(i, env.config(), env.episode().clone());
+            }
+            self.oracle.solve_ahead(i, env.config(), self.envs.upcoming_episode(i)?);
+        }
+        Ok(())
     }
 
     /// Switches to a newer policy; an older or equal version is ignored.
@@ -270,7 +300,9 @@ impl RolloutWorker {
         self.lengths = s.lengths;
         self.version = s.version;
         self.actor = actor;
-        Ok(())
+        // The instances are mid-episode now: what was solving ahead was for other episodes.
+        self.oracle.forget_ahead();
+        self.solve_every_instance_ahead(false).map_err(|e| e.to_string())
     }
 
     /// True while the baseline controller acts (the demonstration phase).
@@ -281,6 +313,11 @@ impl RolloutWorker {
     /// The actor acting now.
     pub fn actor(&self) -> &MlpInference {
         &self.actor
+    }
+
+    /// Episodes whose oracle grid was solved ahead ([`WorkerConfig::solve_ahead`]).
+    pub fn oracle_grids_solved_ahead(&self) -> u64 {
+        self.oracle.served_ahead()
     }
 
     /// The policy version acting now.
@@ -374,8 +411,72 @@ impl RolloutWorker {
                 self.episode_ids[i] = self.next_episode_id;
                 self.next_episode_id += 1;
                 self.noise[i].reset();
+                if self.solves_ahead() {
+                    let (env, next) = (&self.envs.envs()[i], self.envs.upcoming_episode(i));
+                    let next = next.map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+                    self.oracle.solve_ahead(i, env.config(), next);
+                }
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use crl_shared::network::{Activation, Mlp, MlpSpec, OutputActivation};
+    use crl_shared::oracle::OracleConfig;
+    use crl_shared::scenario::ScenarioRegistry;
+
+    /// A worker whose oracle demonstrates for 24 env steps and then labels every step of a
+    /// small actor's, on short `medium` episodes (many resets) and a coarse grid (fast solves).
+    fn labelling_worker(solve_ahead: bool) -> RolloutWorker {
+        let env = EnvConfig { max_steps: 12, ..EnvConfig::default() };
+        let scenario = ScenarioRegistry::default().get("medium").unwrap().clone();
+        let in_dim = crl_shared::observation::ObservationLayout::new(&env, 2).dim();
+        let spec = MlpSpec { in_dim, hidden: vec![16], out_dim: SECTIONS, activation: Activation::Relu, output: OutputActivation::Tanh };
+        let actor = MlpInference::from_mlp(&Mlp::new(spec, 3e-3, 1, &Device::Cpu).unwrap()).unwrap();
+        let cfg = WorkerConfig {
+            num_envs: 3,
+            demonstrator: Demonstrator::Oracle,
+            demo_steps: 24,
+            label_actions: true,
+            oracle: OracleConfig { grid_step: 0.5, ..OracleConfig::default() },
+            solve_ahead,
+            ..WorkerConfig::default()
+        };
+        RolloutWorker::new(0, &env, &scenario, cfg, actor, 7).unwrap()
+    }
+
+    fn steps(w: &mut RolloutWorker, n: usize) -> Vec<(TransitionBlock, Vec<EpisodeSummary>)> {
+        (0..n)
+            .map(|_| {
+                let (mut block, mut episodes) = (TransitionBlock::default(), Vec::new());
+                w.step(&mut block, &mut episodes).unwrap();
+                (block, episodes)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn grids_solved_ahead_give_the_labels_and_steps_of_grids_solved_in_place() {
+        let (mut ahead, mut inline) = (labelling_worker(true), labelling_worker(false));
+        let (a, b) = (steps(&mut ahead, 40), steps(&mut inline, 40));
+        assert!(a.iter().all(|(block, _)| block.labels.len() == 3 * SECTIONS));
+        assert_eq!(a, b);
+        let restarted: usize = a[..a.len() - 1].iter().map(|(_, e)| e.len()).sum();
+        assert!(restarted >= 6, "{restarted} episodes ended");
+        // Every episode started on a grid solved ahead: the three first ones and each restart
+        // before the last step (the last step's restarts have not been labelled yet).
+        assert_eq!(ahead.oracle_grids_solved_ahead(), 3 + restarted as u64);
+        assert_eq!(inline.oracle_grids_solved_ahead(), 0);
+
+        // Restored mid-episode, a worker queues only the next episodes and goes on as before.
+        let mut restored = labelling_worker(true);
+        restored.restore(ahead.state(), ahead.actor().clone()).unwrap();
+        assert_eq!(steps(&mut restored, 20), steps(&mut ahead, 20));
+        assert!(restored.oracle_grids_solved_ahead() > 0);
     }
 }

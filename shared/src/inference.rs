@@ -203,43 +203,55 @@ fn scalar_dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
     }
 }
 
+/// The blocking both SIMD kernels share, written once: `dense` takes the rows up to four at a
+/// time (each weight load serves every row of the block) and `block_rows` takes the outputs `O`
+/// at a time, the remainder one by one; the module's own `block` does the sums. `$outputs` is
+/// `O` for blocks of 1, 2, 3 and 4 rows: enough accumulators to keep the FMA units busy (eight
+/// chains for a single row), few enough that they and the row inputs stay in registers. A
+/// macro, not a generic: a `#[target_feature]` function inlines only callees built with its
+/// features, so the scaffold has to be compiled inside each feature set.
+#[cfg(target_arch = "x86_64")]
+macro_rules! blocked_dense {
+    ($features:literal, [$o1:literal, $o2:literal, $o3:literal, $o4:literal]) => {
+        /// Rows per block.
+        const RB: usize = 4;
+
+        #[target_feature(enable = $features)]
+        pub(super) unsafe fn dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
+            let mut r = 0;
+            while r < rows {
+                match rows - r {
+                    1 => block_rows::<1, $o1>(l, x, r, y),
+                    2 => block_rows::<2, $o2>(l, x, r, y),
+                    3 => block_rows::<3, $o3>(l, x, r, y),
+                    _ => block_rows::<RB, $o4>(l, x, r, y),
+                }
+                r += RB.min(rows - r);
+            }
+        }
+
+        /// Rows `r0 .. r0 + R` through every output, `O` outputs at a time.
+        #[target_feature(enable = $features)]
+        unsafe fn block_rows<const R: usize, const O: usize>(l: &Dense, x: &[f32], r0: usize, y: &mut [f32]) {
+            let mut o = 0;
+            while o + O <= l.out {
+                block::<R, O>(l, x, r0, o, y);
+                o += O;
+            }
+            while o < l.out {
+                block::<R, 1>(l, x, r0, o, y);
+                o += 1;
+            }
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::Dense;
     use std::arch::x86_64::*;
 
-    /// Rows per block: each weight load serves up to four inputs.
-    const RB: usize = 4;
-
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
-        let mut r = 0;
-        while r < rows {
-            // Outputs per block: enough accumulators to keep the FMA units busy (eight chains
-            // for a single row), few enough to stay in registers.
-            match rows - r {
-                1 => block_rows::<1, 8>(l, x, r, y),
-                2 => block_rows::<2, 4>(l, x, r, y),
-                3 => block_rows::<3, 4>(l, x, r, y),
-                _ => block_rows::<RB, 4>(l, x, r, y),
-            }
-            r += RB.min(rows - r);
-        }
-    }
-
-    /// Rows `r0 .. r0 + R` through every output, `O` outputs at a time.
-    #[target_feature(enable = "avx512f")]
-    unsafe fn block_rows<const R: usize, const O: usize>(l: &Dense, x: &[f32], r0: usize, y: &mut [f32]) {
-        let mut o = 0;
-        while o + O <= l.out {
-            block::<R, O>(l, x, r0, o, y);
-            o += O;
-        }
-        while o < l.out {
-            block::<R, 1>(l, x, r0, o, y);
-            o += 1;
-        }
-    }
+    blocked_dense!("avx512f", [8, 4, 4, 4]);
 
     /// Outputs `o0 .. o0 + O` of rows `r0 .. r0 + R`: `O x R` accumulators over 16-wide chunks
     /// of the input, the last chunk masked.
@@ -276,36 +288,8 @@ mod avx2 {
     use super::Dense;
     use std::arch::x86_64::*;
 
-    /// Rows per block, as in the AVX-512 kernel.
-    const RB: usize = 4;
-
-    #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
-        let mut r = 0;
-        while r < rows {
-            // `O x R` accumulators plus `R` inputs and a weight stay within the 16 registers.
-            match rows - r {
-                1 => block_rows::<1, 8>(l, x, r, y),
-                2 => block_rows::<2, 4>(l, x, r, y),
-                3 => block_rows::<3, 2>(l, x, r, y),
-                _ => block_rows::<RB, 2>(l, x, r, y),
-            }
-            r += RB.min(rows - r);
-        }
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn block_rows<const R: usize, const O: usize>(l: &Dense, x: &[f32], r0: usize, y: &mut [f32]) {
-        let mut o = 0;
-        while o + O <= l.out {
-            block::<R, O>(l, x, r0, o, y);
-            o += O;
-        }
-        while o < l.out {
-            block::<R, 1>(l, x, r0, o, y);
-            o += 1;
-        }
-    }
+    // 16 registers: `O x R` accumulators plus `R` inputs and a weight must fit.
+    blocked_dense!("avx2,fma", [8, 4, 2, 2]);
 
     /// Eight values from `p`, or under `mask` (the tail chunk) when not `full`.
     #[target_feature(enable = "avx2,fma")]

@@ -530,6 +530,24 @@ pub struct OracleController {
     cfg: OracleConfig,
     /// One solved grid per environment slot of the batch, with the episode it belongs to.
     solved: Vec<Option<Solved>>,
+    /// Per slot, the grids of episodes it has not reached yet, solving on other threads
+    /// ([`Self::solve_ahead`]), oldest first.
+    ahead: Vec<VecDeque<Ahead>>,
+    /// Fresh solves that a grid solved ahead served.
+    served_ahead: u64,
+}
+
+/// A grid being solved on another thread for an episode a slot will run.
+struct Ahead {
+    episode: Episode,
+    solving: std::thread::JoinHandle<GridOracle>,
+}
+
+impl Ahead {
+    /// Whether `env` is at the start of this episode: the state its grid was solved from.
+    fn starts(&self, env: &Env) -> bool {
+        &self.episode == env.episode() && env.q() == &self.episode.q0 && env.obstacles() == self.episode.obstacles.as_slice()
+    }
 }
 
 /// A grid solved for one episode, with the obstacle centres it was solved for.
@@ -559,7 +577,45 @@ impl Solved {
 impl OracleController {
     /// A controller with these parameters.
     pub fn new(cfg: OracleConfig) -> Self {
-        Self { cfg, solved: Vec::new() }
+        Self { cfg, solved: Vec::new(), ahead: Vec::new(), served_ahead: 0 }
+    }
+
+    /// How many episodes started on a grid solved ahead.
+    pub fn served_ahead(&self) -> u64 {
+        self.served_ahead
+    }
+
+    /// Starts solving the grid of `episode`, which `slot` will run later, on another thread. The
+    /// label call that meets the episode at its start takes that grid instead of solving it
+    /// there: the same pure function of the episode and the config, so every label is the one
+    /// it would have been. A training worker knows its instances' next episodes in advance
+    /// (their seeds are a fixed sequence), so the solve, most of a labelling worker's time,
+    /// runs beside the episode before it.
+    pub fn solve_ahead(&mut self, slot: usize, env: &EnvConfig, episode: Episode) {
+        if self.ahead.len() <= slot {
+            self.ahead.resize_with(slot + 1, VecDeque::new);
+        }
+        let (cfg, env, of) = (self.cfg, env.clone(), episode.clone());
+        let solving = std::thread::spawn(move || GridOracle::solve(&env, &of, cfg));
+        self.ahead[slot].push_back(Ahead { episode, solving });
+    }
+
+    /// Drops every grid solving ahead (a worker restored from a checkpoint runs other episodes).
+    pub fn forget_ahead(&mut self) {
+        self.ahead.clear();
+    }
+
+    /// The grid for `slot`'s fresh solve at `env`: one solved ahead for this episode's start,
+    /// else solved here. Grids queued for episodes before this one are dropped.
+    fn fresh(&mut self, slot: usize, env: &Env) -> Solved {
+        let Some(k) = self.ahead.get(slot).and_then(|queue| queue.iter().position(|a| a.starts(env))) else {
+            return Solved::new(env, self.cfg);
+        };
+        let a = self.ahead[slot].drain(..=k).last().expect("the position was found above");
+        // A panic in the solve resurfaces here, as it would have solving in place.
+        let grid = a.solving.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
+        self.served_ahead += 1;
+        Solved { episode: a.episode, obstacles: env.obstacles().to_vec(), grid }
     }
 }
 
@@ -577,7 +633,7 @@ impl OracleController {
         for (slot, (env, out)) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)).enumerate() {
             let fresh = !matches!(&self.solved[slot], Some(s) if s.serves(env, self.cfg.replan_distance));
             if fresh {
-                self.solved[slot] = Some(Solved::new(env, self.cfg));
+                self.solved[slot] = Some(self.fresh(slot, env));
             }
             let grid = &self.solved[slot].as_ref().expect("solved above").grid;
             let own = learner.map(|a| std::array::from_fn(|s| a[slot * SECTIONS + s]));

@@ -6,6 +6,7 @@
 
 use crate::config::EnvConfig;
 use crate::env::{Env, Status};
+use crate::episode::{generate, Episode};
 use crate::error::EnvError;
 use crate::kinematics::SECTIONS;
 use crate::scenario::Scenario;
@@ -100,6 +101,13 @@ impl VecEnv {
     /// The instances (read-only: for metrics and plots).
     pub fn envs(&self) -> &[Env] {
         &self.envs
+    }
+
+    /// The episode instance `i` runs after the one it is in: its seeds are a fixed sequence, so
+    /// it is known now (the oracle solves its grid ahead).
+    pub fn upcoming_episode(&self, i: usize) -> Result<Episode, EnvError> {
+        let env = &self.envs[i];
+        generate(env.scenario(), env.config(), training_episode_seed(self.run_seed, self.streams[i], self.episodes[i]))
     }
 
     /// The state to checkpoint.
@@ -197,6 +205,7 @@ mod tests {
             (0..4).map(|i| Env::new(cfg.clone(), s.clone(), training_episode_seed(9, 100 + i, 0)).unwrap()).collect();
         let mut out = VecStep::default();
         let actions: Vec<f32> = (0..12).map(|i| (i as f32 / 6.0) - 1.0).collect();
+        let upcoming: Vec<Episode> = (0..4).map(|i| v.upcoming_episode(i).unwrap()).collect();
         for t in 0..7 {
             assert_eq!(v.obs()[..v.obs_dim()], singles[0].observation()[..]);
             v.step(&actions, &mut out).unwrap();
@@ -212,6 +221,9 @@ mod tests {
         for (i, e) in v.envs().iter().enumerate() {
             assert_eq!(e.steps(), 0);
             assert_eq!(e.episode().seed, training_episode_seed(9, 100 + i as u64, 1));
+            // What was announced as the next episode is the one that started.
+            assert_eq!(e.episode(), &upcoming[i]);
+            assert_ne!(v.upcoming_episode(i).unwrap(), upcoming[i]);
         }
     }
 
