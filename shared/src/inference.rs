@@ -205,8 +205,8 @@ fn scalar_dense(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
 
 /// The blocking both SIMD kernels share, written once: `dense` takes the rows up to four at a
 /// time (each weight load serves every row of the block) and `block_rows` takes the outputs `O`
-/// at a time, the remainder one by one; the module's own `block` does the sums. `$outputs` is
-/// `O` for blocks of 1, 2, 3 and 4 rows: enough accumulators to keep the FMA units busy (eight
+/// at a time, the remainder one by one; the module's own `block` does the sums. The bracket
+/// gives `O` for blocks of 1, 2, 3 and 4 rows: enough accumulators to keep the FMA units busy (eight
 /// chains for a single row), few enough that they and the row inputs stay in registers. A
 /// macro, not a generic: a `#[target_feature]` function inlines only callees built with its
 /// features, so the scaffold has to be compiled inside each feature set.
