@@ -611,7 +611,7 @@ impl OracleController {
         let Some(k) = self.ahead.get(slot).and_then(|queue| queue.iter().position(|a| a.starts(env))) else {
             return Solved::new(env, self.cfg);
         };
-        let a = self.ahead[slot].drain(..=k).last().expect("the position was found above");
+        let a = self.ahead[slot].drain(..=k).next_back().expect("the position was found above");
         // A panic in the solve resurfaces here, as it would have solving in place.
         let grid = a.solving.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
         self.served_ahead += 1;
