@@ -70,6 +70,26 @@ fn main() {
         medians[0] / medians[1],
         medians[0] / medians[2]
     );
+    // DAgger's update: the actor's regression step alone, at the default batch and at twice it
+    // (half the updates per env step at the same samples per env step).
+    for rows in [n, 2 * n] {
+        let labels = Batch {
+            len: rows,
+            obs: (0..rows * obs_dim).map(|i| (i as f32 * 0.37).sin()).collect(),
+            actions: (0..rows * act_dim).map(|i| (i as f32 * 0.11).cos()).collect(),
+            ..Batch::default()
+        };
+        let mut agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
+        let (med, p90) = percentiles(time_each(reps, || {
+            black_box(agent.behaviour_clone(&labels).unwrap());
+        }));
+        println!(
+            "DAgger regression step (paper actor, b={rows})  median {:.2} ms  p90 {:.2} ms  ({:.1} us per row)",
+            med * 1e3,
+            p90 * 1e3,
+            med * 1e6 / rows as f64
+        );
+    }
     let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
     let plain = MlpInference::from_mlp(agent.actor()).unwrap();
     for b in [1usize, 8, 64] {

@@ -54,6 +54,11 @@ pub struct ScheduleConfig {
     /// Both learning rates fall linearly with the env steps, from their configured values at
     /// the start to this fraction of them at `total_env_steps` (1: constant, the paper).
     pub final_lr_fraction: f64,
+    /// DAgger: after each update the target actor (otherwise unused) moves this fraction of the
+    /// way to the actor, a Polyak average over about `1 / tau` updates, and that average is the
+    /// policy: the workers act with it, and the evaluations, the exported actor and the policy
+    /// service use it. 0: off, the actor is the policy.
+    pub policy_average_tau: f64,
 }
 
 impl ScheduleConfig {
@@ -84,6 +89,7 @@ impl Default for ScheduleConfig {
             critic_warmup_updates: 0,
             label_capacity: 1_000_000,
             final_lr_fraction: 1.0,
+            policy_average_tau: 0.0,
         }
     }
 }
@@ -257,6 +263,15 @@ impl TrainConfig {
         }
         if !(s.final_lr_fraction > 0.0 && s.final_lr_fraction <= 1.0) {
             return bad("schedule.final_lr_fraction", format!("must be in (0, 1], got {}", s.final_lr_fraction));
+        }
+        if !(0.0..=1.0).contains(&s.policy_average_tau) {
+            return bad("schedule.policy_average_tau", format!("must lie in [0, 1], got {}", s.policy_average_tau));
+        }
+        if s.policy_average_tau > 0.0 && self.learner != LearnerKind::Dagger {
+            return bad(
+                "schedule.policy_average_tau",
+                format!("averages DAgger's actor; {:?} keeps its target actor for its own targets (set it to 0)", self.learner),
+            );
         }
         if self.worker.label_actions && s.label_capacity == 0 {
             return bad("schedule.label_capacity", "must be at least 1 when worker.label_actions is on, got 0".into());

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use crl_rollout_worker::TransitionBlock;
 use crl_shared::kinematics::SECTIONS;
+use crl_shared::network::Mlp;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -175,6 +176,16 @@ impl LearnerCore {
         Ok(true)
     }
 
+    /// The policy: what the workers act with and the evaluations, the exported file and the
+    /// policy service use. The actor, or its Polyak average with `schedule.policy_average_tau`.
+    pub fn policy(&self) -> &Mlp {
+        if self.cfg.schedule.policy_average_tau > 0.0 {
+            self.agent.targets().0
+        } else {
+            self.agent.actor()
+        }
+    }
+
     /// One gradient update of the configured learner, `env_steps` into the run (for the
     /// learning-rate schedule).
     pub fn update(&mut self, env_steps: u64) -> Result<UpdateStats> {
@@ -203,6 +214,9 @@ impl LearnerCore {
         labels.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
         let bc_loss = self.agent.behaviour_clone(&self.demo_batch)?;
         labels.update_priorities(&self.demo_batch, self.agent.label_errors());
+        if self.cfg.schedule.policy_average_tau > 0.0 {
+            self.agent.average_actor(self.cfg.schedule.policy_average_tau)?;
+        }
         Ok(UpdateStats { actor_loss: bc_loss, ..UpdateStats::default() })
     }
 
@@ -300,5 +314,59 @@ mod tests {
                 assert!(p != 1.0 && p > 0.0, "{learner:?}: slot {slot} re-priced to {p}");
             }
         }
+    }
+
+    /// With `schedule.policy_average_tau`, each DAgger update moves the policy (the target
+    /// actor) `tau` of the way to the updated actor and nothing else; without it the policy is
+    /// the actor. DDPG, which needs its target actor for its targets, refuses the option.
+    #[test]
+    fn the_policy_is_the_actor_or_its_polyak_average() {
+        let values = |m: &Mlp| -> Vec<f32> { m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect() };
+        let (d, n) = (5, 3);
+        let block = TransitionBlock {
+            obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
+            actions: vec![0.1; n * SECTIONS],
+            rewards: vec![-1.0; n],
+            next_obs: (0..n * d).map(|i| (i as f32 * 0.7).cos()).collect(),
+            terminal: vec![false; n],
+            truncated: vec![false; n],
+            labels: vec![0.5; n * SECTIONS],
+            episode_ids: vec![0; n],
+            ..TransitionBlock::default()
+        };
+        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
+        cfg.worker.label_actions = true;
+        cfg.ddpg.batch_size = 4;
+        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        let mut plain = LearnerCore::new(&cfg, d).unwrap();
+        cfg.schedule.policy_average_tau = 0.25;
+        cfg.validate().unwrap();
+        let mut averaged = LearnerCore::new(&cfg, d).unwrap();
+        for core in [&mut plain, &mut averaged] {
+            core.ingest(0, &block, false);
+        }
+        let before = values(averaged.policy());
+        assert_eq!(before, values(averaged.agent.actor()), "the average starts at the actor");
+        for _ in 0..3 {
+            let start = values(averaged.policy());
+            plain.update(0).unwrap();
+            averaged.update(0).unwrap();
+            // The same seed and batches: the actors take the same steps; only the policy differs.
+            assert_eq!(values(plain.agent.actor()), values(averaged.agent.actor()));
+            assert_eq!(values(plain.policy()), values(plain.agent.actor()));
+            let actor = values(averaged.agent.actor());
+            let policy = values(averaged.policy());
+            assert_ne!(policy, actor, "the average lags the actor");
+            for ((p, s), a) in policy.iter().zip(&start).zip(&actor) {
+                assert!((p - (0.75 * s + 0.25 * a)).abs() <= 1e-6 * (1.0 + a.abs()), "{p} from {s} towards {a}");
+            }
+        }
+
+        cfg.learner = LearnerKind::Ddpg;
+        let err = cfg.validate().unwrap_err();
+        assert!(err.contains("schedule.policy_average_tau") && err.contains("Ddpg"), "{err}");
+        cfg.learner = LearnerKind::Dagger;
+        cfg.schedule.policy_average_tau = 1.5;
+        assert!(cfg.validate().unwrap_err().contains("[0, 1]"));
     }
 }

@@ -347,6 +347,12 @@ impl Ddpg {
     }
 
     /// Eq. 22: targets trail the online networks (TD3's second target too).
+    /// Moves the target actor `tau` of the way to the actor (DAgger's policy average; DAgger has
+    /// no other use for it).
+    pub(crate) fn average_actor(&self, tau: f64) -> Result<()> {
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), tau)
+    }
+
     pub(crate) fn soft_update_targets(&self) -> Result<()> {
         soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
         soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;

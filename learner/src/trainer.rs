@@ -95,7 +95,7 @@ impl Trainer {
         let obs_dim = crl_shared::observation::ObservationLayout::new(&cfg.env, first.obstacle_count()).dim();
         let mut core = LearnerCore::new(&cfg, obs_dim)?;
         core.nstep_for(WORKER_ID, cfg.worker.num_envs);
-        let actor = MlpInference::from_mlp(core.agent.actor())?;
+        let actor = MlpInference::from_mlp(core.policy())?;
         let worker = RolloutWorker::mixed(WORKER_ID, &cfg.env, &scenarios, cfg.worker.clone(), actor, cfg.seed)?;
         Ok(Self {
             core,
@@ -128,7 +128,7 @@ impl Trainer {
             return Ok(());
         }
         if self.core.clone_once()? {
-            self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
+            self.worker.set_actor(MlpInference::from_mlp(self.core.policy())?, self.progress.updates + 1);
         }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         let due = self.take_due_updates();
@@ -142,7 +142,7 @@ impl Trainer {
     /// which the next step runs.
     fn step_overlapped(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
         if self.core.ready() && !self.worker.is_demonstrating() && self.core.clone_once()? {
-            self.worker.set_actor(MlpInference::from_mlp(self.core.agent.actor())?, self.progress.updates + 1);
+            self.worker.set_actor(MlpInference::from_mlp(self.core.policy())?, self.progress.updates + 1);
         }
         let demonstrating = self.worker.is_demonstrating();
         let due = self.take_due_updates();
@@ -195,7 +195,7 @@ impl Trainer {
     /// scenario of a mix).
     pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
         let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-        let mut policy = ActorPolicy::from_mlp(self.core.agent.actor())?;
+        let mut policy = ActorPolicy::from_mlp(self.core.policy())?;
         let (summary, _) = evaluate_mix(&self.cfg.env, &self.scenarios, &mut policy, seeds).context("evaluation")?;
         Ok(summary)
     }
@@ -250,7 +250,7 @@ fn run_updates(
         let stats = core.update(progress.env_steps)?;
         progress.updates += 1;
         if progress.updates == last_publish {
-            published = Some((MlpInference::from_mlp(core.agent.actor())?, progress.updates));
+            published = Some((MlpInference::from_mlp(core.policy())?, progress.updates));
         }
         if progress.updates.is_multiple_of(LOG_EVERY) {
             obs.update(progress, &stats);

@@ -566,6 +566,11 @@ impl Solved {
             let now = Episode { q0: *env.q(), obstacles: env.obstacles().to_vec(), ..env.episode().clone() };
             GridOracle::solve(env.config(), &now, cfg)
         };
+        Self::from_grid(env, grid)
+    }
+
+    /// `grid`, solved for `env`'s episode as it stands now (in place or ahead).
+    fn from_grid(env: &Env, grid: GridOracle) -> Self {
         Self { episode: env.episode().clone(), obstacles: env.obstacles().to_vec(), grid }
     }
 
@@ -615,7 +620,7 @@ impl OracleController {
         // A panic in the solve resurfaces here, as it would have solving in place.
         let grid = a.solving.join().unwrap_or_else(|e| std::panic::resume_unwind(e));
         self.served_ahead += 1;
-        Solved { episode: a.episode, obstacles: env.obstacles().to_vec(), grid }
+        Solved::from_grid(env, grid)
     }
 }
 

@@ -206,7 +206,7 @@ fn handle(
 }
 
 fn publish(core: &LearnerCore, shared: &Shared, version: u64) -> Result<()> {
-    let published = Published::new(core.agent.actor().to_weights()?, version, &shared.env, &shared.trained)?;
+    let published = Published::new(core.policy().to_weights()?, version, &shared.env, &shared.trained)?;
     shared.policy.send_replace(Arc::new(published));
     Ok(())
 }
@@ -220,7 +220,7 @@ fn evaluate(
     obs: &mut dyn TrainObserver,
 ) -> Result<()> {
     let seeds = evaluation_seeds(cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-    let mut policy = ActorPolicy::from_mlp(core.agent.actor())?;
+    let mut policy = ActorPolicy::from_mlp(core.policy())?;
     let (summary, _) = crl_shared::evaluation::evaluate_mix(&cfg.env, &shared.mix, &mut policy, seeds)?;
     obs.evaluation(p, &summary);
     shared.counters.lock().unwrap().last_evaluation = Some((p.env_steps, summary));

@@ -193,8 +193,7 @@ pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainOb
     snap.cfg.validate().map_err(anyhow::Error::msg)?;
     let version = snap.progress.updates;
     check_mix(&snap.cfg, &snap.scenarios)?;
-    let first =
-        Published::new(snap.core.agent.actor().to_weights()?, version, &snap.cfg.env, &crl_shared::scenario::mix_name(&snap.scenarios))?;
+    let first = Published::new(snap.core.policy().to_weights()?, version, &snap.cfg.env, &crl_shared::scenario::mix_name(&snap.scenarios))?;
     let (tx, rx) = mpsc::channel(64);
     let shared = shared_state(&snap.cfg, snap.scenarios.clone(), first, Some(tx.clone()));
     let thread_shared = shared.clone();

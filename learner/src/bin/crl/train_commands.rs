@@ -221,7 +221,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
     run.flush()?;
     let actor = ExportedActor {
-        weights: trainer.core.agent.actor().to_weights()?,
+        weights: trainer.core.policy().to_weights()?,
         env: cfg.env.clone(),
         scenario: cfg.scenario.clone(),
         version: trainer.progress.updates,
