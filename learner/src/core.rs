@@ -273,6 +273,21 @@ mod tests {
         std::fs::remove_file(&file).unwrap();
     }
 
+    /// `n` transitions of one episode with `d`-wide observations, each with an expert label.
+    fn labelled_block(d: usize, n: usize) -> TransitionBlock {
+        TransitionBlock {
+            obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
+            actions: vec![0.1; n * SECTIONS],
+            rewards: vec![-1.0; n],
+            next_obs: (0..n * d).map(|i| (i as f32 * 0.7).cos()).collect(),
+            terminal: vec![false; n],
+            truncated: vec![false; n],
+            labels: vec![0.5; n * SECTIONS],
+            episode_ids: vec![0; n],
+            ..TransitionBlock::default()
+        }
+    }
+
     /// With prioritised replay on, an update re-prices exactly the rows it sampled: DAgger's
     /// label buffer by label error, DDPG's replay by TD error; the other buffer stays uniform.
     #[test]
@@ -284,20 +299,9 @@ mod tests {
             cfg.ddpg.batch_size = 4;
             cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
             cfg.ddpg.critic_architecture = crl_shared::network::Architecture::A1;
-            let (d, n) = (5, 3);
+            let d = 5;
             let mut core = LearnerCore::new(&cfg, d).unwrap();
-            let block = TransitionBlock {
-                obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
-                actions: vec![0.1; n * SECTIONS],
-                rewards: vec![-1.0; n],
-                next_obs: (0..n * d).map(|i| (i as f32 * 0.7).cos()).collect(),
-                terminal: vec![false; n],
-                truncated: vec![false; n],
-                labels: vec![0.5; n * SECTIONS],
-                episode_ids: vec![0; n],
-                ..TransitionBlock::default()
-            };
-            core.ingest(0, &block, false);
+            core.ingest(0, &labelled_block(d, 3), false);
             let (main, other) = match learner {
                 LearnerKind::Dagger => (core.demos.as_ref().unwrap(), &core.replay),
                 LearnerKind::Ddpg | LearnerKind::Td3 | LearnerKind::Sac => (&core.replay, core.demos.as_ref().unwrap()),
@@ -322,18 +326,8 @@ mod tests {
     #[test]
     fn the_policy_is_the_actor_or_its_polyak_average() {
         let values = |m: &Mlp| -> Vec<f32> { m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect() };
-        let (d, n) = (5, 3);
-        let block = TransitionBlock {
-            obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
-            actions: vec![0.1; n * SECTIONS],
-            rewards: vec![-1.0; n],
-            next_obs: (0..n * d).map(|i| (i as f32 * 0.7).cos()).collect(),
-            terminal: vec![false; n],
-            truncated: vec![false; n],
-            labels: vec![0.5; n * SECTIONS],
-            episode_ids: vec![0; n],
-            ..TransitionBlock::default()
-        };
+        let d = 5;
+        let block = labelled_block(d, 3);
         let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
         cfg.worker.label_actions = true;
         cfg.ddpg.batch_size = 4;
