@@ -1,5 +1,5 @@
-//! `crl train`, `crl eval`, `crl train --resume` and `crl figures`, run as a user runs them, on a
-//! tiny budget.
+//! `crl train`, `crl eval`, `crl trace`, `crl train --resume` and `crl figures`, run as a user
+//! runs them, on a tiny budget.
 
 use std::path::{Path, PathBuf};
 
@@ -19,6 +19,8 @@ max_steps = 60
 [worker]
 num_envs = 2
 demo_steps = 60
+[worker.oracle]
+grid_step = 0.5
 [schedule]
 total_env_steps = 300
 min_replay = 100
@@ -86,6 +88,27 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
     } else {
         eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
     }
+
+    // The trace of one held-out episode is that episode as `crl eval` runs it: as many rows as
+    // steps, each with the teacher's label in the action range.
+    let one: Value =
+        serde_json::from_str(&ok(&crl(&["eval", "--policy", actor.to_str().unwrap(), "--episodes", "1", "--seed", "1000000", "--json"])))
+            .unwrap();
+    let traced = crl(&["trace", "--run", run.to_str().unwrap(), "--seed", "1000000"]);
+    let csv = ok(&traced);
+    let mut lines = csv.lines();
+    assert_eq!(lines.next(), Some("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3"));
+    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.len() as u64, one["episodes"][0]["steps"].as_u64().unwrap());
+    assert!(rows.iter().all(|r| r.len() == 12 && r[9..].iter().all(|l| l.abs() <= 1.0)), "{csv}");
+    let episode: Value = serde_json::from_str(&ok(&crl(&["episode", "--scenario", "easy", "--seed", "1000000"]))).unwrap();
+    for (k, q) in rows[0][3..6].iter().enumerate() {
+        assert!((q - episode["q0"][k].as_f64().unwrap()).abs() < 1e-4, "the trace starts at the episode's q0: {csv}");
+    }
+    let status = one["episodes"][0]["status"].as_str().unwrap();
+    assert!(String::from_utf8_lossy(&traced.stderr).to_lowercase().contains(status), "{traced:?} vs {status}");
+    let no_run = crl(&["trace", "--run", root.to_str().unwrap(), "--seed", "1000000"]);
+    assert!(!no_run.status.success() && String::from_utf8_lossy(&no_run.stderr).contains("actor.safetensors"), "{no_run:?}");
 
     // Resume to a larger budget: counters continue from the checkpoint.
     let before: Value = serde_json::from_str(&std::fs::read_to_string(run.join("final_eval.json")).unwrap()).unwrap();

@@ -22,6 +22,7 @@ macro_rules! outln {
 mod report_command;
 mod service_commands;
 mod sim_commands;
+mod trace_command;
 mod train_commands;
 
 use std::process::ExitCode;
@@ -60,6 +61,9 @@ enum Command {
     Figures(train_commands::FiguresArgs),
     /// Evaluation success against wall time for finished runs, one panel per scenario (PNG).
     Curves(train_commands::CurvesArgs),
+    /// One evaluation episode of a run's policy, step by step, beside its oracle teacher's label
+    /// at each state (CSV).
+    Trace(trace_command::TraceArgs),
     /// The paper-reproduction report: train (or load) every run, evaluate, write results.md.
     Report(report_command::ReportArgs),
     /// Train with remote rollout workers over gRPC, and serve policy queries.
@@ -97,6 +101,7 @@ fn main() -> ExitCode {
         Command::Eval(a) => train_commands::eval(a),
         Command::Figures(a) => train_commands::figures(a),
         Command::Curves(a) => train_commands::curves(a),
+        Command::Trace(a) => trace_command::trace(a),
         Command::Act(a) => train_commands::act(a),
         Command::Report(a) => report_command::report(a),
         Command::Learner(a) => service_commands::learner(a),

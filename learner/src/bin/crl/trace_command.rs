@@ -1,0 +1,98 @@
+//! `crl trace`: one evaluation episode of a run's policy, step by step, beside the label its
+//! oracle teacher gives at each state, as CSV. This is how a DAgger student's failures are read:
+//! where it stalls, the trace shows whether the teacher still knows its move there.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use crl_shared::controller::Controller;
+use crl_shared::evaluation::trace_episode;
+use crl_shared::inference::ActorPolicy;
+use crl_shared::oracle::OracleController;
+use crl_shared::seeds::evaluation_seeds;
+use crl_shared::Env;
+
+use crate::sim_commands::EnvSource;
+use crate::train_commands::{load_actor, read_config};
+
+#[derive(Debug, Args)]
+pub struct TraceArgs {
+    /// A run directory (with `actor.safetensors` and `config.toml`); the teacher is its
+    /// `worker.oracle`.
+    #[arg(long, value_name = "DIR")]
+    run: PathBuf,
+    /// Episode seed, as `crl eval --seed` numbers them (held-out seeds start at 1,000,000).
+    #[arg(long)]
+    seed: u64,
+    /// Scenario (default: the one the actor trained on; required for a mix).
+    #[arg(long)]
+    scenario: Option<String>,
+    /// Extra scenarios (TOML `[[scenario]]` tables).
+    #[arg(long, value_name = "FILE")]
+    scenarios: Option<PathBuf>,
+}
+
+/// The state before one step, what the actor did there and what the teacher would have done.
+struct Row {
+    error: f64,
+    clearance: f64,
+    q: [f64; 3],
+    action: [f32; 3],
+    label: [f32; 3],
+}
+
+/// The actor acting, and the teacher labelling every state it visits as a labelling worker
+/// does: following the actor's own action where `follow_learner` is set, clamped to the
+/// action range.
+struct Labelled {
+    actor: ActorPolicy,
+    teacher: OracleController,
+    rows: Vec<Row>,
+}
+
+impl Controller for Labelled {
+    fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]) {
+        self.actor.act_batch(envs, obs, actions);
+        let mut label = [0.0f32; 3];
+        self.teacher.label_batch(envs, Some(&*actions), &mut label);
+        let env = envs[0];
+        self.rows.push(Row {
+            error: env.error(),
+            clearance: env.clearance(),
+            q: *env.q(),
+            action: [actions[0], actions[1], actions[2]],
+            label: label.map(|v| v.clamp(-1.0, 1.0)),
+        });
+    }
+}
+
+pub fn trace(a: TraceArgs) -> Result<()> {
+    let actor = load_actor(&a.run.join("actor.safetensors"))?;
+    let cfg = read_config(&a.run.join("config.toml"))?;
+    let reg = EnvSource { env_config: None, scenarios: a.scenarios.clone() }.load()?.1;
+    let name = a.scenario.as_deref().unwrap_or(&actor.scenario);
+    let mix = reg.get_mix(name)?;
+    let [scenario] = mix.as_slice() else {
+        bail!("the policy trained on the mix `{name}`; name one scenario of it with --scenario");
+    };
+    actor.check_fits(scenario).map_err(anyhow::Error::msg)?;
+    evaluation_seeds(a.seed, 1).map_err(anyhow::Error::msg)?;
+    let mut env = Env::new(actor.env.clone(), scenario.clone(), a.seed).context("generating the episode")?;
+    let mut ctrl = Labelled {
+        actor: ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?,
+        teacher: OracleController::new(cfg.worker.oracle),
+        rows: Vec::new(),
+    };
+    let trace = trace_episode(&mut env, &mut ctrl)?;
+    outln!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3")?;
+    for (t, r) in ctrl.rows.iter().enumerate() {
+        let [q1, q2, q3] = r.q;
+        let [a1, a2, a3] = r.action;
+        let [l1, l2, l3] = r.label;
+        outln!("{t},{:.6},{:.6},{q1:.4},{q2:.4},{q3:.4},{a1:.5},{a2:.5},{a3:.5},{l1:.5},{l2:.5},{l3:.5}", r.error, r.clearance)?;
+    }
+    let rec = &trace.record;
+    eprintln!("episode {}: {:?} after {} steps, final error {:.4} m", rec.seed, rec.status, rec.steps, rec.final_error);
+    Ok(())
+}
