@@ -242,6 +242,9 @@ impl TrainConfig {
         if !(o.replan_distance.is_finite() && o.replan_distance > 0.0) {
             return bad("worker.oracle.replan_distance", format!("must be a positive number, got {}", o.replan_distance));
         }
+        if !(o.follow_min_norm.is_finite() && o.follow_min_norm >= 0.0) {
+            return bad("worker.oracle.follow_min_norm", format!("must be 0 or more, got {}", o.follow_min_norm));
+        }
         let s = &self.schedule;
         if s.replay_capacity == 0 {
             return bad("schedule.replay_capacity", "must be at least 1, got 0".into());
@@ -341,12 +344,19 @@ mod tests {
             edit(&mut cfg.prioritized_replay);
             assert!(cfg.validate().unwrap_err().contains(&format!("prioritized_replay.{field}")), "{field}");
         }
-        for (value, field) in [(0.0, "grid_step"), (f64::NAN, "replan_distance"), (-1.0, "replan_distance")] {
+        for (value, field) in [
+            (0.0, "grid_step"),
+            (f64::NAN, "replan_distance"),
+            (-1.0, "replan_distance"),
+            (-0.5, "follow_min_norm"),
+            (f64::INFINITY, "follow_min_norm"),
+        ] {
             let mut cfg = TrainConfig::default();
-            if field == "grid_step" {
-                cfg.worker.oracle.grid_step = value;
-            } else {
-                cfg.worker.oracle.replan_distance = value;
+            let o = &mut cfg.worker.oracle;
+            match field {
+                "grid_step" => o.grid_step = value,
+                "replan_distance" => o.replan_distance = value,
+                _ => o.follow_min_norm = value,
             }
             assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");
         }

@@ -49,6 +49,11 @@ pub struct OracleConfig {
     /// a boundary in state space, and a regression learns their mean, which heads into the
     /// obstacle; following the learner's side removes the flip. Unset: the fewest moves.
     pub follow_learner: Option<u16>,
+    /// `follow_learner` follows only a learner action at least this long (Euclidean norm of
+    /// the three components, each in [-1, 1]). Below it the action's direction is mostly
+    /// noise, and labels that follow it flip between near-best moves from one step to the
+    /// next; the fewest-moves label is the same at every visit.
+    pub follow_min_norm: f64,
     /// With moving obstacles, the controller solves the grid again, from where the robot is,
     /// once any obstacle has moved this many metres since the last solve. The grid itself treats
     /// the obstacles as still.
@@ -64,6 +69,7 @@ impl Default for OracleConfig {
             goal_radius: 0.0,
             horizon: 1,
             follow_learner: None,
+            follow_min_norm: 1e-3,
             replan_distance: 0.003,
         }
     }
@@ -227,7 +233,7 @@ impl GridOracle {
         let obstacles = env.obstacles();
         let here = self.dist[self.nearest(&q)];
         let follow = match (self.cfg.follow_learner, learner) {
-            (Some(slack), Some(a)) => unit(a).map(|a| (slack, a)),
+            (Some(slack), Some(a)) => unit(a, self.cfg.follow_min_norm).map(|a| (slack, a)),
             _ => None,
         };
         let mut best: Option<Move> = None;
@@ -385,10 +391,10 @@ impl GridOracle {
     }
 }
 
-/// `v` scaled to unit length, or `None` when it is (nearly) zero.
-fn unit(v: [f32; SECTIONS]) -> Option<[f64; SECTIONS]> {
+/// `v` scaled to unit length, or `None` when it is no longer than `min_norm`.
+fn unit(v: [f32; SECTIONS], min_norm: f64) -> Option<[f64; SECTIONS]> {
     let n = v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
-    (n > 1e-3).then(|| v.map(|x| x as f64 / n))
+    (n > min_norm.max(1e-9)).then(|| v.map(|x| x as f64 / n))
 }
 
 /// Cosine of the angle between `dir` and the unit vector `unit`.
@@ -632,7 +638,8 @@ impl Controller for OracleController {
 
 impl OracleController {
     /// Its actions for `envs`, as labels for a learner that took `learner` there (one row per
-    /// env; used when `follow_learner` is set, see [`OracleConfig::follow_learner`]).
+    /// env; used when `follow_learner` is set, see [`OracleConfig::follow_learner`]), each
+    /// within the action range [-1, 1].
     pub fn label_batch(&mut self, envs: &[&Env], learner: Option<&[f32]>, actions: &mut [f32]) {
         self.solved.resize_with(envs.len().max(self.solved.len()), || None);
         for (slot, (env, out)) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)).enumerate() {
@@ -642,7 +649,9 @@ impl OracleController {
             }
             let grid = &self.solved[slot].as_ref().expect("solved above").grid;
             let own = learner.map(|a| std::array::from_fn(|s| a[slot * SECTIONS + s]));
-            out.copy_from_slice(&grid.smoothed_action_following(env, own));
+            for (o, v) in out.iter_mut().zip(grid.smoothed_action_following(env, own)) {
+                *o = v.clamp(-1.0, 1.0);
+            }
         }
     }
 }
@@ -770,6 +779,37 @@ mod tests {
             successes += (status == crate::env::Status::Success) as usize;
         }
         assert!(successes >= 5, "{successes} of 6 episodes succeeded");
+        assert!(differing > 0, "following the learner never changed a label");
+    }
+
+    /// `follow_min_norm` is where following starts: a learner action shorter than it gets the
+    /// plain label, a longer one the label its direction gets at any length.
+    #[test]
+    fn a_learner_action_shorter_than_follow_min_norm_gets_the_plain_label() {
+        let oc = OracleConfig {
+            grid_step: 0.2,
+            goal_radius: 0.01,
+            node_margin: 0.01,
+            follow_learner: Some(1),
+            follow_min_norm: 0.5,
+            ..OracleConfig::default()
+        };
+        let cfg = EnvConfig::default();
+        let mut env = Env::new(cfg.clone(), ScenarioRegistry::default().get("hard").unwrap().clone(), 7_001).unwrap();
+        let grid = GridOracle::solve(&cfg, env.episode(), oc);
+        let mut differing = 0;
+        for _ in 0..200 {
+            let plain = grid.action(&env);
+            let norm = plain.iter().map(|v| v * v).sum::<f32>().sqrt();
+            let contrary = |len: f32| plain.map(|v| -v * len / norm);
+            assert_eq!(grid.action_following(&env, Some(contrary(0.45))), plain, "below the norm: the plain rule");
+            let followed = grid.action_following(&env, Some(contrary(0.55)));
+            assert_eq!(grid.action_following(&env, Some(contrary(1.7))), followed, "above it, only the direction counts");
+            differing += (followed != plain) as usize;
+            if env.step(&plain).unwrap().status.done() {
+                break;
+            }
+        }
         assert!(differing > 0, "following the learner never changed a label");
     }
 

@@ -33,18 +33,17 @@ pub struct TraceArgs {
     scenarios: Option<PathBuf>,
 }
 
-/// The state before one step, what the actor did there and what the teacher would have done.
+/// What the trace lacks at the state before one step: the actor's action before clipping and
+/// what the teacher would have done (the curvatures are the trace's own `q`).
 struct Row {
     error: f64,
     clearance: f64,
-    q: [f64; 3],
     action: [f32; 3],
     label: [f32; 3],
 }
 
 /// The actor acting, and the teacher labelling every state it visits as a labelling worker
-/// does: following the actor's own action where `follow_learner` is set, clamped to the
-/// action range.
+/// does: following the actor's own action where `follow_learner` is set.
 struct Labelled {
     actor: ActorPolicy,
     teacher: OracleController,
@@ -57,13 +56,7 @@ impl Controller for Labelled {
         let mut label = [0.0f32; 3];
         self.teacher.label_batch(envs, Some(&*actions), &mut label);
         let env = envs[0];
-        self.rows.push(Row {
-            error: env.error(),
-            clearance: env.clearance(),
-            q: *env.q(),
-            action: [actions[0], actions[1], actions[2]],
-            label: label.map(|v| v.clamp(-1.0, 1.0)),
-        });
+        self.rows.push(Row { error: env.error(), clearance: env.clearance(), action: [actions[0], actions[1], actions[2]], label });
     }
 }
 
@@ -86,8 +79,8 @@ pub fn trace(a: TraceArgs) -> Result<()> {
     };
     let trace = trace_episode(&mut env, &mut ctrl)?;
     outln!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3")?;
-    for (t, r) in ctrl.rows.iter().enumerate() {
-        let [q1, q2, q3] = r.q;
+    for (t, (r, q)) in ctrl.rows.iter().zip(&trace.q).enumerate() {
+        let [q1, q2, q3] = *q;
         let [a1, a2, a3] = r.action;
         let [l1, l2, l3] = r.label;
         outln!("{t},{:.6},{:.6},{q1:.4},{q2:.4},{q3:.4},{a1:.5},{a2:.5},{a3:.5},{l1:.5},{l2:.5},{l3:.5}", r.error, r.clearance)?;
