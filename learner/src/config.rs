@@ -1,5 +1,8 @@
 //! The training configuration: one tree whose `Default` is the project's default run, with the
-//! paper's DDPG hyperparameters inside. Files give any subset; `validate` names a bad field.
+//! paper's DDPG hyperparameters inside. Files give any subset, and a file may start from another
+//! (`base`); `validate` names a bad field.
+
+use std::path::Path;
 
 use crl_rollout_worker::WorkerConfig;
 use crl_shared::EnvConfig;
@@ -7,6 +10,43 @@ use serde::{Deserialize, Serialize};
 
 use crate::ddpg::{DdpgConfig, Td3Config};
 use crate::sac::SacConfig;
+
+/// Deepest chain of `base` files a configuration may name; a chain that loops ends here.
+pub const MAX_BASE_DEPTH: usize = 8;
+
+/// `table` (read from `path`) laid over its `base` file, which is laid over its own, and so on.
+fn layered(path: &Path, mut table: toml::Table, depth: usize) -> Result<toml::Table, String> {
+    let Some(base) = table.remove("base") else { return Ok(table) };
+    let toml::Value::String(base) = base else {
+        return Err(format!("{}: `base` must be a file name in quotes, got {base}", path.display()));
+    };
+    if depth == MAX_BASE_DEPTH {
+        return Err(format!(
+            "{}: more than {MAX_BASE_DEPTH} `base` files deep; do the `base` files name each other in a loop?",
+            path.display()
+        ));
+    }
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(&base);
+    let base_table: toml::Table = std::fs::read_to_string(&base_path)
+        .map_err(|e| format!("{}: cannot read its base {}: {e}", path.display(), base_path.display()))?
+        .parse()
+        .map_err(|e| format!("cannot parse {} (the base of {}): {e}", base_path.display(), path.display()))?;
+    let mut merged = layered(&base_path, base_table, depth + 1)?;
+    overlay(&mut merged, table);
+    Ok(merged)
+}
+
+/// Lays `over` onto `into`: tables merge key by key, any other value replaces the one below.
+fn overlay(into: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (into.get_mut(&key), value) {
+            (Some(toml::Value::Table(below)), toml::Value::Table(above)) => overlay(below, above),
+            (_, value) => {
+                into.insert(key, value);
+            }
+        }
+    }
+}
 
 /// How training interleaves acting and learning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -210,6 +250,27 @@ impl TrainConfig {
         Ok(cfg)
     }
 
+    /// Reads and validates a configuration file. A file may begin from another with
+    /// `base = "other.toml"` (a path relative to this file): it takes every setting of that
+    /// file, and its own settings replace them table by table, so a variant names only what it
+    /// changes (`[worker.oracle] follow_min_norm = 0.6` changes that one field and keeps the
+    /// base's other oracle settings). A base may have a base of its own, up to
+    /// [`MAX_BASE_DEPTH`] files deep.
+    pub fn from_toml_file(path: &Path) -> Result<Self, String> {
+        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+        let table: toml::Table = text.parse().map_err(|e| format!("cannot parse {}: {e}", path.display()))?;
+        if !table.contains_key("base") {
+            // The text itself, for messages that point at the line.
+            return Self::from_toml_str(&text).map_err(|e| format!("{}: {e}", path.display()));
+        }
+        let merged = layered(path, table, 0)?;
+        let cfg: Self = toml::Value::Table(merged)
+            .try_into()
+            .map_err(|e| format!("cannot parse training configuration {} (with its base files): {e}", path.display()))?;
+        cfg.validate().map_err(|e| format!("{}: {e}", path.display()))?;
+        Ok(cfg)
+    }
+
     /// Checks ranges; the message names the field.
     pub fn validate(&self) -> Result<(), String> {
         self.env.validate().map_err(|e| match e {
@@ -362,6 +423,65 @@ mod tests {
         }
     }
 
+    /// A file in a fresh temporary folder of its own, for the `base` tests.
+    fn write_configs(test: &str, files: &[(&str, &str)]) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("crl-config-{test}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("sub")).unwrap();
+        for (name, text) in files {
+            std::fs::write(dir.join(name), text).unwrap();
+        }
+        dir
+    }
+
+    /// A variant's settings replace its base's field by field, tables merging, through a chain
+    /// of bases named relative to each file; the result is the one full file would give.
+    #[test]
+    fn a_variant_lays_its_settings_over_its_base_chain() {
+        let dir = write_configs(
+            "chain",
+            &[
+                ("root.toml", "seed = 3\n[worker.oracle]\ngrid_step = 0.2\nhorizon = 8\n[schedule]\ntotal_env_steps = 1000\n"),
+                ("sub/mid.toml", "base = \"../root.toml\"\n[worker.oracle]\nhorizon = 4\n"),
+                ("sub/top.toml", "base = \"mid.toml\"\nseed = 5\n[worker.oracle]\nfollow_min_norm = 0.6\n"),
+            ],
+        );
+        let top = TrainConfig::from_toml_file(&dir.join("sub/top.toml")).unwrap();
+        let whole = TrainConfig::from_toml_str(
+            "seed = 5\n[worker.oracle]\ngrid_step = 0.2\nhorizon = 4\nfollow_min_norm = 0.6\n[schedule]\ntotal_env_steps = 1000\n",
+        )
+        .unwrap();
+        assert_eq!(top, whole);
+        assert_ne!(top, TrainConfig::default());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A loop of bases, a missing base, a base that is not a string, and a bad field that only
+    /// the merged file has are each refused with the file named.
+    #[test]
+    fn bad_base_chains_are_refused_with_the_file_named() {
+        let dir = write_configs(
+            "bad",
+            &[
+                ("a.toml", "base = \"b.toml\"\n"),
+                ("b.toml", "base = \"a.toml\"\n"),
+                ("missing.toml", "base = \"nowhere.toml\"\n"),
+                ("number.toml", "base = 7\n"),
+                ("root.toml", "[worker.oracle]\ngrid_step = 0.2\n"),
+                ("unknown.toml", "base = \"root.toml\"\n[worker.oracle]\ngrid_stepp = 0.1\n"),
+                ("invalid.toml", "base = \"root.toml\"\n[worker.oracle]\ngrid_step = -1.0\n"),
+            ],
+        );
+        let err = |name: &str| TrainConfig::from_toml_file(&dir.join(name)).unwrap_err();
+        assert!(err("a.toml").contains("in a loop"), "{}", err("a.toml"));
+        assert!(err("missing.toml").contains("nowhere.toml"), "{}", err("missing.toml"));
+        assert!(err("number.toml").contains("`base` must be a file name"), "{}", err("number.toml"));
+        assert!(err("unknown.toml").contains("grid_stepp"), "{}", err("unknown.toml"));
+        assert!(err("invalid.toml").contains("worker.oracle.grid_step"), "{}", err("invalid.toml"));
+        assert!(err("invalid.toml").contains("invalid.toml"), "{}", err("invalid.toml"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
     /// Every configuration under `configs/` (the ones the docs' commands use) and
     /// `deploy/configs/` (the compose and Kubernetes ones) parses and validates.
     #[test]
@@ -372,8 +492,7 @@ mod tests {
             for entry in std::fs::read_dir(&dir).unwrap() {
                 let path = entry.unwrap().path();
                 if path.extension().is_some_and(|e| e == "toml") {
-                    let text = std::fs::read_to_string(&path).unwrap();
-                    TrainConfig::from_toml_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    TrainConfig::from_toml_file(&path).unwrap_or_else(|e| panic!("{e}"));
                     seen += 1;
                 }
             }

@@ -142,8 +142,7 @@ impl TrainObserver for Observers<'_> {
 
 /// A training configuration file, parsed and validated; errors name the file.
 pub(crate) fn read_config(path: &Path) -> Result<TrainConfig> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    TrainConfig::from_toml_str(&text).map_err(anyhow::Error::msg).with_context(|| format!("in {}", path.display()))
+    TrainConfig::from_toml_file(path).map_err(anyhow::Error::msg)
 }
 
 fn load_config(a: &TrainArgs) -> Result<TrainConfig> {
