@@ -27,13 +27,17 @@ fn layered(path: &Path, mut table: toml::Table, depth: usize) -> Result<toml::Ta
         ));
     }
     let base_path = path.parent().unwrap_or(Path::new(".")).join(&base);
-    let base_table: toml::Table = std::fs::read_to_string(&base_path)
-        .map_err(|e| format!("{}: cannot read its base {}: {e}", path.display(), base_path.display()))?
-        .parse()
-        .map_err(|e| format!("cannot parse {} (the base of {}): {e}", base_path.display(), path.display()))?;
+    let (_, base_table) = read_table(&base_path).map_err(|e| format!("{e} (the base of {})", path.display()))?;
     let mut merged = layered(&base_path, base_table, depth + 1)?;
     overlay(&mut merged, table);
     Ok(merged)
+}
+
+/// The text of a configuration file and the table it parses to.
+fn read_table(path: &Path) -> Result<(String, toml::Table), String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let table = text.parse().map_err(|e| format!("cannot parse {}: {e}", path.display()))?;
+    Ok((text, table))
 }
 
 /// Lays `over` onto `into`: tables merge key by key, any other value replaces the one below.
@@ -257,8 +261,7 @@ impl TrainConfig {
     /// base's other oracle settings). A base may have a base of its own, up to
     /// [`MAX_BASE_DEPTH`] files deep.
     pub fn from_toml_file(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-        let table: toml::Table = text.parse().map_err(|e| format!("cannot parse {}: {e}", path.display()))?;
+        let (text, table) = read_table(path)?;
         if !table.contains_key("base") {
             // The text itself, for messages that point at the line.
             return Self::from_toml_str(&text).map_err(|e| format!("{}: {e}", path.display()));

@@ -357,14 +357,10 @@ impl RolloutWorker {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
             out.labels.resize(n * SECTIONS, 0.0);
             match self.cfg.demonstrator {
-                Demonstrator::Baseline => {
-                    self.baseline.act_batch(&envs, self.envs.obs(), &mut out.labels);
-                    for a in out.labels.iter_mut() {
-                        *a = a.clamp(-1.0, 1.0);
-                    }
-                }
-                // The learner's own (noise-free) action, for labels that follow its route choice;
-                // the oracle's labels come within the action range.
+                // Both demonstrators' labels come within the action range (the baseline's through
+                // `rate_limited_action`, the oracle's through its own clamp).
+                Demonstrator::Baseline => self.baseline.act_batch(&envs, self.envs.obs(), &mut out.labels),
+                // The learner's own (noise-free) action, for labels that follow its route choice.
                 Demonstrator::Oracle => self.oracle.label_batch(&envs, learner_acts.then_some(&self.actions[..]), &mut out.labels),
             }
         }

@@ -90,3 +90,32 @@ impl JacobianBaseline {
         rate_limited_action(damped_inverse(&j, dx, c.damping), r.kdot_max * r.dt).map(|v| v as f32)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::EnvConfig;
+    use crate::env::Status;
+    use crate::scenario::ScenarioRegistry;
+
+    /// The worker uses the baseline's actions as labels without a clamp of its own.
+    #[test]
+    fn baseline_actions_stay_within_the_action_range() {
+        let baseline = JacobianBaseline::default();
+        let mut peak = 0.0f32;
+        for name in ["easy", "medium", "hard"] {
+            let scenario = ScenarioRegistry::default().get(name).unwrap().clone();
+            for seed in 0..6 {
+                let mut env = Env::new(EnvConfig::default(), scenario.clone(), seed).unwrap();
+                while env.status() == Status::Running {
+                    let a = baseline.act(&env);
+                    assert!(a.iter().all(|v| (-1.0..=1.0).contains(v)), "{name} seed {seed} step {}: {a:?}", env.steps());
+                    peak = a.iter().fold(peak, |m, v| m.max(v.abs()));
+                    env.step(&a).unwrap();
+                }
+            }
+        }
+        // The rate limit binds somewhere, so the range is reached, not merely respected.
+        assert_eq!(peak, 1.0);
+    }
+}
