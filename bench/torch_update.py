@@ -6,7 +6,11 @@ concatenated state and action), batch 128, Adam lr 1e-3 without weight decay, ga
 tau 0.001, in the same order: target, critic step, actor step through the updated critic, soft
 update. Prints the median and p90 per update.
 
-    python3 bench/torch_update.py [--threads 1] [--reps 300]
+    python3 bench/torch_update.py [--threads 1] [--reps 300] [--adam plain|foreach|fused]
+
+`--adam` picks torch.optim.Adam's implementation: the per-parameter loop (`plain`, the CPU
+default), the multi-tensor one (`foreach`) or the single fused kernel (`fused`), so the ratio can
+be taken against PyTorch's fastest.
 """
 import argparse
 import time
@@ -30,6 +34,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--reps", type=int, default=300)
+    ap.add_argument("--adam", choices=("plain", "foreach", "fused"), default="plain")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
@@ -39,8 +44,9 @@ def main():
     actor_t, critic_t = mlp(obs_dim, act_dim, True), mlp(obs_dim + act_dim, 1, False)
     actor_t.load_state_dict(actor.state_dict())
     critic_t.load_state_dict(critic.state_dict())
-    a_opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
-    c_opt = torch.optim.Adam(critic.parameters(), lr=1e-3)
+    adam = {"plain": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}[args.adam]
+    a_opt = torch.optim.Adam(actor.parameters(), lr=1e-3, **adam)
+    c_opt = torch.optim.Adam(critic.parameters(), lr=1e-3, **adam)
     idx = torch.arange(n * obs_dim, dtype=torch.float32)
     obs = torch.sin(idx * 0.37).reshape(n, obs_dim)
     nxt = torch.sin(idx * 0.41).reshape(n, obs_dim)
@@ -74,7 +80,7 @@ def main():
         times.append(time.perf_counter() - t0)
     times.sort()
     med, p90 = times[len(times) // 2], times[len(times) * 9 // 10]
-    print(f"torch {torch.__version__}, {args.threads} thread(s): update median {med * 1e3:.2f} ms  p90 {p90 * 1e3:.2f} ms  ({1 / med:.0f} updates/s)")
+    print(f"torch {torch.__version__}, {args.threads} thread(s), {args.adam} Adam: update median {med * 1e3:.2f} ms  p90 {p90 * 1e3:.2f} ms  ({1 / med:.0f} updates/s)")
 
 
 if __name__ == "__main__":

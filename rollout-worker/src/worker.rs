@@ -45,6 +45,10 @@ pub struct WorkerConfig {
     /// ([`crl_shared::oracle::OracleController::solve_ahead`]). The labels are the same either
     /// way; off, every solve runs in the step that needs it.
     pub solve_ahead: bool,
+    /// Send each label as the action the robot would apply ([`crl_shared::Env::applied_action`]):
+    /// a component pushing a curvature past its limit is cut to what reaches the limit. The
+    /// robot moves the same either way; the student is not asked to push against a wall.
+    pub applied_labels: bool,
 }
 
 /// The controller that demonstrates.
@@ -70,6 +74,7 @@ impl Default for WorkerConfig {
             oracle: Default::default(),
             label_actions: false,
             solve_ahead: true,
+            applied_labels: false,
         }
     }
 }
@@ -362,6 +367,12 @@ impl RolloutWorker {
                 Demonstrator::Baseline => self.baseline.act_batch(&envs, self.envs.obs(), &mut out.labels),
                 // The learner's own (noise-free) action, for labels that follow its route choice.
                 Demonstrator::Oracle => self.oracle.label_batch(&envs, learner_acts.then_some(&self.actions[..]), &mut out.labels),
+            }
+            if self.cfg.applied_labels {
+                for (env, label) in envs.iter().zip(out.labels.chunks_exact_mut(SECTIONS)) {
+                    let applied = env.applied_action(label);
+                    label.copy_from_slice(&applied);
+                }
             }
         }
         if random {

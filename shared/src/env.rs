@@ -410,6 +410,18 @@ impl Env {
     pub fn last_action(&self) -> [f32; SECTIONS] {
         self.last_action
     }
+    /// The action the next step would apply for `action`: each component within [-1, 1] and,
+    /// where a curvature is near its limit, only as far as the limit. Stepping with it moves the
+    /// robot as stepping with `action` does; a teacher's label pushing past a limit says more than
+    /// the robot can do.
+    pub fn applied_action(&self, action: &[f32]) -> [f32; SECTIONS] {
+        let r = &self.cfg.robot;
+        let max_step = r.kdot_max * r.dt;
+        std::array::from_fn(|i| {
+            let (low, high) = ((r.k_min - self.q[i]) / max_step, (r.k_max - self.q[i]) / max_step);
+            (action[i].clamp(-1.0, 1.0) as f64).clamp(low.min(0.0), high.max(0.0)) as f32
+        })
+    }
     /// Least distance from a checked point to an obstacle surface (`d - r_obs`), metres;
     /// infinite without obstacles.
     pub fn clearance(&self) -> f64 {
@@ -615,6 +627,40 @@ mod tests {
             assert!(inside || (dq[i] - want).abs() < 1e-9, "section {i}: dq {}", dq[i]);
         }
         assert_eq!(e.last_action(), [1.0, -1.0, 0.5]);
+    }
+
+    #[test]
+    fn the_applied_action_moves_the_robot_as_the_action_does() {
+        let r = EnvConfig::default().robot;
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(3);
+        let mut limited = 0;
+        for seed in 0..40 {
+            let mut e = env("free", seed);
+            // Drive one curvature against a limit, then compare random actions both ways.
+            let push = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 1.0, -1.0]][seed as usize % 4];
+            for _ in 0..rand::Rng::random_range(&mut rng, 0..400) {
+                if e.status().done() {
+                    break;
+                }
+                e.step(&push).unwrap();
+            }
+            if e.status().done() {
+                continue;
+            }
+            let action: [f32; 3] = std::array::from_fn(|_| rand::Rng::random_range(&mut rng, -1.5f32..1.5));
+            let applied = e.applied_action(&action);
+            assert!(applied.iter().all(|a| (-1.0..=1.0).contains(a)), "{applied:?}");
+            limited += applied.iter().zip(&action).filter(|(a, b)| a.abs() < b.abs().min(1.0) - 1e-6).count();
+            let (mut direct, mut via) = (e.clone(), e.clone());
+            direct.step(&action).unwrap();
+            via.step(&applied).unwrap();
+            for i in 0..3 {
+                assert!((direct.q()[i] - via.q()[i]).abs() < 1e-6, "seed {seed} section {i}: {:?} vs {:?}", direct.q(), via.q());
+                assert!((r.k_min..=r.k_max).contains(&via.q()[i]));
+            }
+        }
+        // Some cases had a curvature at a limit, so the check saw the limit applied.
+        assert!(limited >= 5, "only {limited} components were limited");
     }
 
     #[test]
