@@ -1,5 +1,6 @@
 //! Learner speed: one full DDPG update (target, critic step, actor step, soft update) with the
-//! paper's networks at batch 128, actor inference at batch 1 and 64, and env steps/s.
+//! paper's networks at batch 128, actor inference at batch 1, 8 and 64 (beside a plain pass
+//! over the actor's weights, the load a batch-1 forward cannot avoid), and env steps/s.
 //! Prints medians and p90 over timed repetitions.
 //!
 //! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run).
@@ -32,6 +33,43 @@ fn time_each(reps: usize, mut f: impl FnMut()) -> Vec<f64> {
             t.elapsed().as_secs_f64()
         })
         .collect()
+}
+
+/// One pass of fused multiply-adds over `w` in eight independent chains: the same bytes a
+/// batch-1 forward must load, with none of its structure. It tells how far batch-1 inference
+/// is from the cost of streaming the weights (`None` without AVX2 and FMA).
+fn weight_stream(w: &[f32]) -> Option<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the features were just detected.
+        return Some(unsafe { weight_stream_avx2(w) });
+    }
+    let _ = w;
+    None
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weight_stream_avx2(w: &[f32]) -> f32 {
+    use std::arch::x86_64::*;
+    let x = _mm256_set1_ps(1.0);
+    let mut acc = [_mm256_setzero_ps(); 8];
+    let chunks = w.chunks_exact(64);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (i, a) in acc.iter_mut().enumerate() {
+            *a = _mm256_fmadd_ps(_mm256_loadu_ps(c.as_ptr().add(8 * i)), x, *a);
+        }
+    }
+    let mut out = [0.0f32; 8];
+    for a in acc {
+        let mut lanes = [0.0f32; 8];
+        _mm256_storeu_ps(lanes.as_mut_ptr(), a);
+        for (o, l) in out.iter_mut().zip(lanes) {
+            *o += l;
+        }
+    }
+    out.iter().sum::<f32>() + tail
 }
 
 fn main() {
@@ -92,6 +130,7 @@ fn main() {
     }
     let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
     let plain = MlpInference::from_mlp(agent.actor()).unwrap();
+    let all_weights: Vec<f32> = plain.to_weights().tensors.into_iter().flat_map(|(_, _, v)| v).collect();
     for b in [1usize, 8, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
         // Interleaved, so all see the same machine: candle's forward, then the inference path on
@@ -99,7 +138,13 @@ fn main() {
         let kernels: Vec<DenseKernel> = DenseKernel::ALL.into_iter().filter(|k| k.is_available()).collect();
         let mut candle_times = Vec::new();
         let mut kernel_times = vec![Vec::new(); kernels.len()];
+        let mut stream_times = Vec::new();
         for _ in 0..10 {
+            if b == 1 && weight_stream(&all_weights).is_some() {
+                stream_times.extend(time_each(reps, || {
+                    black_box(weight_stream(black_box(&all_weights)));
+                }));
+            }
             candle_times.extend(time_each(reps, || {
                 black_box(act_batch(agent.actor(), &obs, b).unwrap());
             }));
@@ -111,6 +156,15 @@ fn main() {
         }
         let (cm, cp) = percentiles(candle_times);
         println!("actor inference, batch {b:<3}  candle forward median {:.1} us  p90 {:.1} us", cm * 1e6, cp * 1e6);
+        if !stream_times.is_empty() {
+            let (sm, sp) = percentiles(stream_times);
+            println!(
+                "reference, batch 1        one FMA pass over the actor's {} KB of weights  median {:.1} us  p90 {:.1} us",
+                all_weights.len() * 4 / 1000,
+                sm * 1e6,
+                sp * 1e6
+            );
+        }
         for (k, times) in kernels.iter().zip(kernel_times) {
             let (pm, pp) = percentiles(times);
             let default = if *k == DenseKernel::best() { ", the default" } else { "" };
