@@ -370,7 +370,7 @@ impl RolloutWorker {
             }
             if self.cfg.applied_labels {
                 for (env, label) in envs.iter().zip(out.labels.chunks_exact_mut(SECTIONS)) {
-                    let applied = env.applied_action(label);
+                    let applied = env.applied_action(&std::array::from_fn(|i| label[i]));
                     label.copy_from_slice(&applied);
                 }
             }

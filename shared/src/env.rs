@@ -414,7 +414,7 @@ impl Env {
     /// where a curvature is near its limit, only as far as the limit. Stepping with it moves the
     /// robot as stepping with `action` does; a teacher's label pushing past a limit says more than
     /// the robot can do.
-    pub fn applied_action(&self, action: &[f32]) -> [f32; SECTIONS] {
+    pub fn applied_action(&self, action: &[f32; SECTIONS]) -> [f32; SECTIONS] {
         let r = &self.cfg.robot;
         let max_step = r.kdot_max * r.dt;
         std::array::from_fn(|i| {
