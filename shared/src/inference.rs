@@ -1,9 +1,9 @@
 //! The actor's forward pass on plain `f32` slices: what workers, evaluations and policy queries
 //! run. candle's forward allocates a tensor per operation and goes through a general matrix
-//! product, which at batch 1 costs more than the arithmetic (13 us against a memory floor of a
-//! few: the paper's actor is 760 KB of weights streamed from L2 once per call). Here each dense
-//! layer is one register-blocked pass (AVX-512 when the processor has it, else AVX2 with FMA,
-//! else plain Rust: [`DenseKernel`]) with the bias and activation applied in place.
+//! product, which at batch 1 costs more than the arithmetic (the paper's actor is 742 KB of
+//! weights, streamed from L2 once per call). Here each dense layer is one register-blocked pass
+//! (AVX-512 when the processor has it, else AVX2 with FMA, else plain Rust: [`DenseKernel`]) with
+//! the bias and activation applied in place.
 //!
 //! Same function as [`Mlp::forward`]; only the order of the additions differs, so outputs agree
 //! to float rounding (tested against it for every architecture and several batch sizes).
@@ -17,6 +17,21 @@ struct Dense {
     out: usize,
     weight: Vec<f32>,
     bias: Vec<f32>,
+    /// The same weights with the outputs along the vector lanes, for one row on AVX2: group `g`
+    /// (outputs `8g .. 8g + 8`, zero past `out`) is `inp` runs of 8, one per input.
+    groups: Vec<f32>,
+}
+
+impl Dense {
+    fn new(inp: usize, out: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
+        let mut groups = vec![0.0; out.div_ceil(8) * 8 * inp];
+        for (o, row) in weight.chunks_exact(inp).enumerate() {
+            for (k, &w) in row.iter().enumerate() {
+                groups[(o / 8) * inp * 8 + k * 8 + o % 8] = w;
+            }
+        }
+        Self { inp, out, weight, bias, groups }
+    }
 }
 
 /// An MLP ready for inference: its weights as plain vectors, no autograd.
@@ -39,12 +54,7 @@ impl MlpInference {
                 }
                 Ok(values.clone())
             };
-            layers.push(Dense {
-                inp,
-                out,
-                weight: fetch(format!("l{i}.weight"), &[out, inp])?,
-                bias: fetch(format!("l{i}.bias"), &[out])?,
-            });
+            layers.push(Dense::new(inp, out, fetch(format!("l{i}.weight"), &[out, inp])?, fetch(format!("l{i}.bias"), &[out])?));
         }
         Ok(Self { spec: w.spec.clone(), layers })
     }
@@ -187,6 +197,11 @@ fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) 
         // SAFETY: the features are present (checked above), and so are the lengths.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
+        // One row: the outputs along the lanes, so each weight is loaded once and no lanes are
+        // summed (about twice as fast as the row blocks at batch 1; several rows share each
+        // weight load in the row blocks instead).
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx2 if rows == 1 => unsafe { avx2::dense_one(l, x, y) },
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx2 => unsafe { avx2::dense(l, x, rows, y) },
         _ => scalar_dense(l, x, rows, y),
@@ -301,6 +316,67 @@ mod avx2 {
         }
     }
 
+    /// One row through the layer from its output groups ([`Dense::groups`]), 12 groups (96
+    /// outputs) at a time: 12 accumulators, one broadcast input per step. The last groups run
+    /// with the inputs split over several accumulator sets, so that the FMA chains stay many.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dense_one(l: &Dense, x: &[f32], y: &mut [f32]) {
+        let groups = l.out.div_ceil(8);
+        let mut g = 0;
+        while groups - g >= 12 {
+            group_block::<12, 1>(l, x, g, y);
+            g += 12;
+        }
+        let mut left = groups - g;
+        while left > 0 {
+            let v = match left {
+                1 => group_block::<1, 12>(l, x, g, y),
+                2 => group_block::<2, 6>(l, x, g, y),
+                3 => group_block::<3, 4>(l, x, g, y),
+                4 => group_block::<4, 3>(l, x, g, y),
+                5 => group_block::<5, 2>(l, x, g, y),
+                _ => group_block::<6, 2>(l, x, g, y),
+            };
+            g += v;
+            left -= v;
+        }
+    }
+
+    /// Output groups `g0 .. g0 + V` of one row, the inputs taken `S` at a time into `S` sets of
+    /// `V` accumulators; returns `V`.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn group_block<const V: usize, const S: usize>(l: &Dense, x: &[f32], g0: usize, y: &mut [f32]) -> usize {
+        let n = l.inp;
+        let base = l.groups.as_ptr().add(g0 * n * 8);
+        let mut acc = [[_mm256_setzero_ps(); V]; S];
+        let mut k = 0;
+        while k + S <= n {
+            for (s, set) in acc.iter_mut().enumerate() {
+                let xv = _mm256_set1_ps(*x.get_unchecked(k + s));
+                for (v, a) in set.iter_mut().enumerate() {
+                    *a = _mm256_fmadd_ps(_mm256_loadu_ps(base.add(v * n * 8 + (k + s) * 8)), xv, *a);
+                }
+            }
+            k += S;
+        }
+        for k in k..n {
+            let xv = _mm256_set1_ps(*x.get_unchecked(k));
+            for (v, a) in acc[0].iter_mut().enumerate() {
+                *a = _mm256_fmadd_ps(_mm256_loadu_ps(base.add(v * n * 8 + k * 8)), xv, *a);
+            }
+        }
+        for v in 0..V {
+            let sum = acc[1..].iter().fold(acc[0][v], |t, set| _mm256_add_ps(t, set[v]));
+            let mut lanes = [0.0f32; 8];
+            _mm256_storeu_ps(lanes.as_mut_ptr(), sum);
+            let o0 = (g0 + v) * 8;
+            for (j, lane) in lanes.iter().enumerate().take(l.out.saturating_sub(o0)) {
+                *y.get_unchecked_mut(o0 + j) = l.bias[o0 + j] + lane;
+            }
+        }
+        V
+    }
+
     /// The sum of the eight lanes.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn sum_lanes(v: __m256) -> f32 {
@@ -378,6 +454,33 @@ mod tests {
                         let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
                         for (g, w) in got.iter().zip(&want) {
                             assert!((g - w).abs() <= 2e-5 * scale, "{kernel:?} {arch:?} in {in_dim} rows {rows}: {g} vs {w}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every width of layer, so the one-row AVX2 path meets each way its output groups end
+    /// (1 to 11 groups after the blocks of 12, partial last groups) and short inputs.
+    #[test]
+    fn every_layer_width_gives_the_plain_sums_on_every_kernel() {
+        for inp in [1, 2, 5, 13, 29] {
+            for out in 1..=130 {
+                let weight = inputs(out * inp).iter().map(|v| v * 0.1).collect();
+                let l = Dense::new(inp, out, weight, inputs(out + 3)[3..].to_vec());
+                for rows in [1, 2] {
+                    let x = inputs(rows * inp + 1)[1..].to_vec();
+                    let mut want = vec![0.0; rows * out];
+                    scalar_dense(&l, &x, rows, &mut want);
+                    for kernel in DenseKernel::ALL.into_iter().filter(|k| k.is_available()) {
+                        let mut got = vec![f32::NAN; rows * out];
+                        dense(kernel, &l, &x, rows, &mut got);
+                        for (o, (g, w)) in got.iter().zip(&want).enumerate() {
+                            assert!(
+                                (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                "{kernel:?} inp {inp} out {out} rows {rows} [{o}]: {g} vs {w}"
+                            );
                         }
                     }
                 }
