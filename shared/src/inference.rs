@@ -11,26 +11,41 @@
 use crate::network::{Activation, Mlp, MlpSpec, MlpWeights, OutputActivation};
 
 /// One dense layer, `weight` `(out, inp)` row-major as in the export.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 struct Dense {
     inp: usize,
     out: usize,
     weight: Vec<f32>,
     bias: Vec<f32>,
-    /// The same weights with the outputs along the vector lanes, for one row on AVX2: group `g`
-    /// (outputs `8g .. 8g + 8`, zero past `out`) is `inp` runs of 8, one per input.
-    groups: Vec<f32>,
+    /// The same weights with the outputs along the vector lanes, for one row on AVX2 (see
+    /// [`Dense::groups`]). Built at the first one-row call, not per layer made: training makes
+    /// an actor per published policy, and its workers step several rows.
+    groups: std::sync::OnceLock<Vec<f32>>,
+}
+
+/// The weights and bias are the layer; `groups` is derived from them.
+impl PartialEq for Dense {
+    fn eq(&self, other: &Self) -> bool {
+        (self.inp, self.out, &self.weight, &self.bias) == (other.inp, other.out, &other.weight, &other.bias)
+    }
 }
 
 impl Dense {
     fn new(inp: usize, out: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        let mut groups = vec![0.0; out.div_ceil(8) * 8 * inp];
-        for (o, row) in weight.chunks_exact(inp).enumerate() {
-            for (k, &w) in row.iter().enumerate() {
-                groups[(o / 8) * inp * 8 + k * 8 + o % 8] = w;
+        Self { inp, out, weight, bias, groups: std::sync::OnceLock::new() }
+    }
+
+    /// Group `g` (outputs `8g .. 8g + 8`, zero past `out`) is `inp` runs of 8, one per input.
+    fn groups(&self) -> &[f32] {
+        self.groups.get_or_init(|| {
+            let mut groups = vec![0.0; self.out.div_ceil(8) * 8 * self.inp];
+            for (o, row) in self.weight.chunks_exact(self.inp).enumerate() {
+                for (k, &w) in row.iter().enumerate() {
+                    groups[(o / 8) * self.inp * 8 + k * 8 + o % 8] = w;
+                }
             }
-        }
-        Self { inp, out, weight, bias, groups }
+            groups
+        })
     }
 }
 
@@ -321,33 +336,34 @@ mod avx2 {
     /// with the inputs split over several accumulator sets, so that the FMA chains stay many.
     #[target_feature(enable = "avx2,fma")]
     pub(super) unsafe fn dense_one(l: &Dense, x: &[f32], y: &mut [f32]) {
+        let w = l.groups();
         let groups = l.out.div_ceil(8);
         let mut g = 0;
         while groups - g >= 12 {
-            group_block::<12, 1>(l, x, g, y);
+            group_block::<12, 1>(l, w, x, g, y);
             g += 12;
         }
         let mut left = groups - g;
         while left > 0 {
             let v = match left {
-                1 => group_block::<1, 12>(l, x, g, y),
-                2 => group_block::<2, 6>(l, x, g, y),
-                3 => group_block::<3, 4>(l, x, g, y),
-                4 => group_block::<4, 3>(l, x, g, y),
-                5 => group_block::<5, 2>(l, x, g, y),
-                _ => group_block::<6, 2>(l, x, g, y),
+                1 => group_block::<1, 12>(l, w, x, g, y),
+                2 => group_block::<2, 6>(l, w, x, g, y),
+                3 => group_block::<3, 4>(l, w, x, g, y),
+                4 => group_block::<4, 3>(l, w, x, g, y),
+                5 => group_block::<5, 2>(l, w, x, g, y),
+                _ => group_block::<6, 2>(l, w, x, g, y),
             };
             g += v;
             left -= v;
         }
     }
 
-    /// Output groups `g0 .. g0 + V` of one row, the inputs taken `S` at a time into `S` sets of
-    /// `V` accumulators; returns `V`.
+    /// Output groups `g0 .. g0 + V` of one row from the layer's `groups`, the inputs taken `S`
+    /// at a time into `S` sets of `V` accumulators; returns `V`.
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn group_block<const V: usize, const S: usize>(l: &Dense, x: &[f32], g0: usize, y: &mut [f32]) -> usize {
+    unsafe fn group_block<const V: usize, const S: usize>(l: &Dense, groups: &[f32], x: &[f32], g0: usize, y: &mut [f32]) -> usize {
         let n = l.inp;
-        let base = l.groups.as_ptr().add(g0 * n * 8);
+        let base = groups.as_ptr().add(g0 * n * 8);
         let mut acc = [[_mm256_setzero_ps(); V]; S];
         let mut k = 0;
         while k + S <= n {
