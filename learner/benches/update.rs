@@ -1,6 +1,8 @@
 //! Learner speed: one full DDPG update (target, critic step, actor step, soft update) with the
 //! paper's networks at batch 128, actor inference at batch 1, 8 and 64 (beside a plain pass
-//! over the actor's weights, the load a batch-1 forward cannot avoid), and env steps/s.
+//! over the actor's weights, the load a batch-1 forward cannot avoid, and the same FMAs from
+//! registers, the arithmetic it cannot avoid), and what publishing an actor to a worker costs.
+//! Env steps/s: `cargo bench -p crl-shared --bench sim`.
 //! Prints medians and p90 over timed repetitions.
 //!
 //! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run).
@@ -72,6 +74,38 @@ unsafe fn weight_stream_avx2(w: &[f32]) -> f32 {
     out.iter().sum::<f32>() + tail
 }
 
+/// `fmas` fused multiply-adds on eight-lane registers in twelve independent chains, with no
+/// memory access: the arithmetic a batch-1 forward of that many weights cannot avoid (one FMA
+/// per weight, eight weights per instruction), at the processor's peak FMA rate. Where this is
+/// near the weight pass, batch-1 inference is bound by the FMA units, not by the loads.
+fn fma_peak(fmas: usize) -> Option<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the features were just detected.
+        return Some(unsafe { fma_peak_avx2(fmas) });
+    }
+    let _ = fmas;
+    None
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_peak_avx2(fmas: usize) -> f32 {
+    use std::arch::x86_64::*;
+    let x = _mm256_set1_ps(black_box(0.999));
+    let y = _mm256_set1_ps(black_box(1e-3));
+    let mut acc = [_mm256_setzero_ps(); 12];
+    for _ in 0..fmas.div_ceil(12) {
+        for a in acc.iter_mut() {
+            *a = _mm256_fmadd_ps(*a, x, y);
+        }
+    }
+    let mut lanes = [0.0f32; 8];
+    let total = acc.iter().fold(_mm256_setzero_ps(), |s, a| _mm256_add_ps(s, *a));
+    _mm256_storeu_ps(lanes.as_mut_ptr(), total);
+    lanes.iter().sum()
+}
+
 fn main() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
@@ -139,10 +173,14 @@ fn main() {
         let mut candle_times = Vec::new();
         let mut kernel_times = vec![Vec::new(); kernels.len()];
         let mut stream_times = Vec::new();
+        let mut peak_times = Vec::new();
         for _ in 0..10 {
             if b == 1 && weight_stream(&all_weights).is_some() {
                 stream_times.extend(time_each(reps, || {
                     black_box(weight_stream(black_box(&all_weights)));
+                }));
+                peak_times.extend(time_each(reps, || {
+                    black_box(fma_peak(black_box(all_weights.len() / 8)));
                 }));
             }
             candle_times.extend(time_each(reps, || {
@@ -164,6 +202,13 @@ fn main() {
                 sm * 1e6,
                 sp * 1e6
             );
+            let (fm, fp) = percentiles(peak_times);
+            println!(
+                "reference, batch 1        the same {} eight-lane FMAs from registers, no loads  median {:.1} us  p90 {:.1} us",
+                all_weights.len() / 8,
+                fm * 1e6,
+                fp * 1e6
+            );
         }
         for (k, times) in kernels.iter().zip(kernel_times) {
             let (pm, pp) = percentiles(times);
@@ -176,4 +221,25 @@ fn main() {
             );
         }
     }
+    // What a published actor costs before its first step: the copy out of candle, then the
+    // first forward at 8 rows (what a training worker runs: no grouped copy) and at 1 row (which
+    // builds the grouped copy of the weights, `crl_shared::inference`).
+    let (copy, _) = percentiles(time_each(reps, || {
+        black_box(MlpInference::from_mlp(agent.actor()).unwrap());
+    }));
+    let mut first = Vec::new();
+    for rows in [8, 1] {
+        let obs: Vec<f32> = (0..rows * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
+        let (t, _) = percentiles(time_each(reps, || {
+            let fresh = MlpInference::from_mlp(agent.actor()).unwrap();
+            black_box(fresh.forward(&obs, rows).unwrap());
+        }));
+        first.push(t);
+    }
+    println!(
+        "publishing an actor        copy out of candle median {:.1} us; with its first forward: batch 8 {:.1} us, batch 1 {:.1} us",
+        copy * 1e6,
+        first[0] * 1e6,
+        first[1] * 1e6
+    );
 }

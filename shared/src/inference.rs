@@ -17,9 +17,9 @@ struct Dense {
     out: usize,
     weight: Vec<f32>,
     bias: Vec<f32>,
-    /// The same weights with the outputs along the vector lanes, for one row on AVX2 (see
-    /// [`Dense::groups`]). Built at the first one-row call, not per layer made: training makes
-    /// an actor per published policy, and its workers step several rows.
+    /// The same weights with the outputs along the vector lanes, for AVX2 at one row and from
+    /// [`GROUPED_ROWS`] rows (see [`Dense::groups`]). Built at the first such call, not per
+    /// layer made: training makes an actor per published policy, and its workers step 8 rows.
     groups: std::sync::OnceLock<Vec<f32>>,
 }
 
@@ -39,9 +39,12 @@ impl Dense {
     fn groups(&self) -> &[f32] {
         self.groups.get_or_init(|| {
             let mut groups = vec![0.0; self.out.div_ceil(8) * 8 * self.inp];
-            for (o, row) in self.weight.chunks_exact(self.inp).enumerate() {
-                for (k, &w) in row.iter().enumerate() {
-                    groups[(o / 8) * self.inp * 8 + k * 8 + o % 8] = w;
+            // Group by group, so its writes stay within one cache-sized block.
+            for (dst, rows) in groups.chunks_exact_mut(8 * self.inp).zip(self.weight.chunks(8 * self.inp)) {
+                for (lane, row) in rows.chunks_exact(self.inp).enumerate() {
+                    for (d, &w) in dst[lane..].iter_mut().step_by(8).zip(row) {
+                        *d = w;
+                    }
                 }
             }
             groups
@@ -204,6 +207,11 @@ impl DenseKernel {
     }
 }
 
+/// From this many rows the AVX2 kernel builds and uses the grouped copy of the weights. For the
+/// paper's actor the copy costs about 150 us once, and each row after it saves about 6 us
+/// (`cargo bench -p crl-learner --bench update`, docs/learner.md).
+const GROUPED_ROWS: usize = 16;
+
 /// `y[r, o] = bias[o] + sum_k weight[o, k] x[r, k]` for every row `r` and output `o`.
 fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
     assert!(x.len() == rows * l.inp && y.len() == rows * l.out && l.weight.len() == l.out * l.inp);
@@ -212,11 +220,14 @@ fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) 
         // SAFETY: the features are present (checked above), and so are the lengths.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
-        // One row: the outputs along the lanes, so each weight is loaded once and no lanes are
-        // summed (about twice as fast as the row blocks at batch 1; several rows share each
-        // weight load in the row blocks instead).
+        // The outputs along the lanes (no lanes summed) from the layer's grouped copy: one row
+        // streams each weight once; many rows share each weight load four at a time. Between
+        // them the row blocks read the weights as they are, so a training worker (8 rows, a new
+        // actor every step) does not rebuild the copy every step.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx2 if rows == 1 => unsafe { avx2::dense_one(l, x, y) },
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx2 if rows >= GROUPED_ROWS => unsafe { avx2::dense_rows(l, x, rows, y) },
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx2 => unsafe { avx2::dense(l, x, rows, y) },
         _ => scalar_dense(l, x, rows, y),
@@ -381,16 +392,83 @@ mod avx2 {
                 *a = _mm256_fmadd_ps(_mm256_loadu_ps(base.add(v * n * 8 + k * 8)), xv, *a);
             }
         }
-        for v in 0..V {
-            let sum = acc[1..].iter().fold(acc[0][v], |t, set| _mm256_add_ps(t, set[v]));
+        let mut sums = [_mm256_setzero_ps(); V];
+        for (v, sum) in sums.iter_mut().enumerate() {
+            *sum = acc[1..].iter().fold(acc[0][v], |t, set| _mm256_add_ps(t, set[v]));
+        }
+        store_groups(l, &sums, g0, y);
+        V
+    }
+
+    /// Several rows through the layer from its output groups. The groups go `V` at a
+    /// time in the outer loop, so a block's weights stay in cache while every row passes
+    /// through them; inside, the rows go four at a time: `4 x V` accumulators, each weight load
+    /// serving four rows, one broadcast input per row and step, and no lanes summed.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn dense_rows(l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) {
+        let w = l.groups();
+        let groups = l.out.div_ceil(8);
+        let mut g = 0;
+        while g < groups {
+            g += match groups - g {
+                1 => row_blocks::<1>(l, w, x, rows, g, y),
+                _ => row_blocks::<2>(l, w, x, rows, g, y),
+            };
+        }
+    }
+
+    /// Output groups `g0 .. g0 + V` of every row, four rows at a time; returns `V`.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_blocks<const V: usize>(l: &Dense, groups: &[f32], x: &[f32], rows: usize, g0: usize, y: &mut [f32]) -> usize {
+        let mut r = 0;
+        while rows - r >= 4 {
+            rows_block::<4, V>(l, groups, x, r, g0, y);
+            r += 4;
+        }
+        match rows - r {
+            3 => rows_block::<3, V>(l, groups, x, r, g0, y),
+            2 => rows_block::<2, V>(l, groups, x, r, g0, y),
+            1 => rows_block::<1, V>(l, groups, x, r, g0, y),
+            _ => {}
+        }
+        V
+    }
+
+    /// Output groups `g0 .. g0 + V` of rows `r0 .. r0 + R`.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn rows_block<const R: usize, const V: usize>(l: &Dense, groups: &[f32], x: &[f32], r0: usize, g0: usize, y: &mut [f32]) {
+        let n = l.inp;
+        let (base, xp) = (groups.as_ptr().add(g0 * n * 8), x.as_ptr().add(r0 * n));
+        let mut acc = [[_mm256_setzero_ps(); V]; R];
+        for k in 0..n {
+            let mut ws = [_mm256_setzero_ps(); V];
+            for (v, wv) in ws.iter_mut().enumerate() {
+                *wv = _mm256_loadu_ps(base.add(v * n * 8 + k * 8));
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let xv = _mm256_set1_ps(*xp.add(r * n + k));
+                for (a, wv) in row.iter_mut().zip(&ws) {
+                    *a = _mm256_fmadd_ps(*wv, xv, *a);
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            store_groups(l, row, g0, &mut y[(r0 + r) * l.out..(r0 + r + 1) * l.out]);
+        }
+    }
+
+    /// Output groups `g0 ..` of one row, `sums` plus the bias, into `y` (that row's outputs):
+    /// the lanes past the layer's last output are zero weights and are dropped.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn store_groups(l: &Dense, sums: &[__m256], g0: usize, y: &mut [f32]) {
+        for (v, sum) in sums.iter().enumerate() {
             let mut lanes = [0.0f32; 8];
-            _mm256_storeu_ps(lanes.as_mut_ptr(), sum);
+            _mm256_storeu_ps(lanes.as_mut_ptr(), *sum);
             let o0 = (g0 + v) * 8;
             for (j, lane) in lanes.iter().enumerate().take(l.out.saturating_sub(o0)) {
                 *y.get_unchecked_mut(o0 + j) = l.bias[o0 + j] + lane;
             }
         }
-        V
     }
 
     /// The sum of the eight lanes.
@@ -477,15 +555,17 @@ mod tests {
         }
     }
 
-    /// Every width of layer, so the one-row AVX2 path meets each way its output groups end
-    /// (1 to 11 groups after the blocks of 12, partial last groups) and short inputs.
+    /// Every width of layer, so the grouped AVX2 paths meet each way their output groups end
+    /// (the one-row path: 1 to 11 groups after the blocks of 12; the many-row path: 1 or 2
+    /// after the blocks of 2, and 1 to 3 rows after the blocks of 4; partial last groups) and
+    /// short inputs.
     #[test]
     fn every_layer_width_gives_the_plain_sums_on_every_kernel() {
         for inp in [1, 2, 5, 13, 29] {
             for out in 1..=130 {
                 let weight = inputs(out * inp).iter().map(|v| v * 0.1).collect();
                 let l = Dense::new(inp, out, weight, inputs(out + 3)[3..].to_vec());
-                for rows in [1, 2] {
+                for rows in [1, 2, 5, GROUPED_ROWS, GROUPED_ROWS + 1, GROUPED_ROWS + 3] {
                     let x = inputs(rows * inp + 1)[1..].to_vec();
                     let mut want = vec![0.0; rows * out];
                     scalar_dense(&l, &x, rows, &mut want);
