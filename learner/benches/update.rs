@@ -1,7 +1,8 @@
 //! Learner speed: one full DDPG update (target, critic step, actor step, soft update) with the
-//! paper's networks at batch 128, actor inference at batch 1, 8 and 64 (beside a plain pass
-//! over the actor's weights, the load a batch-1 forward cannot avoid, and the same FMAs from
-//! registers, the arithmetic it cannot avoid), and what publishing an actor to a worker costs.
+//! paper's networks at batch 128, beside its arithmetic at this processor's peak FMA rate; actor
+//! inference at batch 1, 8 and 64, beside a plain pass over the actor's weights (the load a
+//! batch-1 forward cannot avoid) and the same FMAs from registers (the arithmetic it cannot
+//! avoid); and what publishing an actor to a worker costs.
 //! Env steps/s: `cargo bench -p crl-shared --bench sim`.
 //! Prints medians and p90 over timed repetitions.
 //!
@@ -13,7 +14,7 @@ use std::time::Instant;
 use crl_learner::ddpg::{Ddpg, DdpgConfig, UpdateKernel};
 use crl_learner::replay::Batch;
 use crl_shared::inference::{DenseKernel, MlpInference};
-use crl_shared::network::act_batch;
+use crl_shared::network::{act_batch, MlpSpec};
 
 // The allocator `crl` runs on (candle allocates a tensor per operation, so it matters).
 #[global_allocator]
@@ -37,16 +38,31 @@ fn time_each(reps: usize, mut f: impl FnMut()) -> Vec<f64> {
         .collect()
 }
 
-/// One pass of fused multiply-adds over `w` in eight independent chains: the same bytes a
-/// batch-1 forward must load, with none of its structure. It tells how far batch-1 inference
-/// is from the cost of streaming the weights (`None` without AVX2 and FMA).
-fn weight_stream(w: &[f32]) -> Option<f32> {
+/// What a batch-1 forward of the actor's weights cannot avoid, timed beside it.
+#[derive(Clone, Copy)]
+enum Floor {
+    /// One pass of fused multiply-adds over the weights in eight independent chains: the same
+    /// bytes the forward must load, with none of its structure.
+    WeightLoads,
+    /// The same number of eight-lane FMAs in twelve independent chains from registers, with no
+    /// memory access: the arithmetic alone, at the processor's peak FMA rate. Where the weight
+    /// pass takes longer than this, batch 1 is bound by the loads, not the FMA units.
+    Arithmetic,
+}
+
+/// `floor` for the weights `w` (`None` without AVX2 and FMA).
+fn floor(floor: Floor, w: &[f32]) -> Option<f32> {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the features were just detected.
-        return Some(unsafe { weight_stream_avx2(w) });
+        return Some(unsafe {
+            match floor {
+                Floor::WeightLoads => weight_stream_avx2(w),
+                Floor::Arithmetic => fma_peak_avx2(w.len() / 8),
+            }
+        });
     }
-    let _ = w;
+    let _ = (floor, w);
     None
 }
 
@@ -74,20 +90,6 @@ unsafe fn weight_stream_avx2(w: &[f32]) -> f32 {
     out.iter().sum::<f32>() + tail
 }
 
-/// `fmas` fused multiply-adds on eight-lane registers in twelve independent chains, with no
-/// memory access: the arithmetic a batch-1 forward of that many weights cannot avoid (one FMA
-/// per weight, eight weights per instruction), at the processor's peak FMA rate. Where this is
-/// near the weight pass, batch-1 inference is bound by the FMA units, not by the loads.
-fn fma_peak(fmas: usize) -> Option<f32> {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the features were just detected.
-        return Some(unsafe { fma_peak_avx2(fmas) });
-    }
-    let _ = fmas;
-    None
-}
-
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn fma_peak_avx2(fmas: usize) -> f32 {
@@ -104,6 +106,22 @@ unsafe fn fma_peak_avx2(fmas: usize) -> f32 {
     let total = acc.iter().fold(_mm256_setzero_ps(), |s, a| _mm256_add_ps(s, *a));
     _mm256_storeu_ps(lanes.as_mut_ptr(), total);
     lanes.iter().sum()
+}
+
+/// Multiply-adds per batch row of one DDPG update, counted from the two networks' layers:
+/// forwards of the target actor and critic, the critic's forward and backward (weight
+/// gradients, and input gradients below its first layer), the actor's forward, the critic's
+/// forward and input gradients at the actor's action (only the action's columns of its first
+/// layer), and the actor's weight and input gradients (below its first layer). Adam and the
+/// soft update are elementwise and left out. Each multiply-add is one lane of an FMA.
+fn update_macs_per_row(actor: &MlpSpec, critic: &MlpSpec, act_dim: usize) -> usize {
+    let macs = |s: &MlpSpec| s.layer_dims().iter().map(|(i, o)| i * o).sum::<usize>();
+    let first = |s: &MlpSpec| s.layer_dims()[0].0 * s.layer_dims()[0].1;
+    let (a, c) = (macs(actor), macs(critic));
+    let action_columns = act_dim * critic.layer_dims()[0].1;
+    // target: a + c; critic step: c + c + (c - first); actor step: a + c + (c - first +
+    // action columns) + a + (a - first).
+    4 * a - first(actor) + 6 * c - 2 * first(critic) + action_columns
 }
 
 fn main() {
@@ -142,6 +160,25 @@ fn main() {
         medians[0] / medians[1],
         medians[0] / medians[2]
     );
+    let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
+    let plain = MlpInference::from_mlp(agent.actor()).unwrap();
+    let all_weights: Vec<f32> = plain.to_weights().tensors.into_iter().flat_map(|(_, _, v)| v).collect();
+    // The update's arithmetic at this processor's peak FMA rate, measured here from registers.
+    if floor(Floor::Arithmetic, &all_weights).is_some() {
+        let macs = n * update_macs_per_row(agent.actor().spec(), agent.critic().spec(), act_dim);
+        let (t, _) = percentiles(time_each(reps, || {
+            black_box(floor(Floor::Arithmetic, black_box(&all_weights)));
+        }));
+        let fma_rate = (all_weights.len() / 8) as f64 / t;
+        let floor_s = macs as f64 / 8.0 / fma_rate;
+        println!(
+            "arithmetic floor of one update: {:.1} M multiply-adds at {:.2} G eight-lane FMAs/s (one core, from registers) = {:.2} ms; fused 1 thread at {:.0}% of it",
+            macs as f64 / 1e6,
+            fma_rate / 1e9,
+            floor_s * 1e3,
+            100.0 * floor_s / medians[1]
+        );
+    }
     // DAgger's update: the actor's regression step alone, at the default batch and at twice it
     // (half the updates per env step at the same samples per env step).
     for rows in [n, 2 * n] {
@@ -162,9 +199,6 @@ fn main() {
             med * 1e6 / rows as f64
         );
     }
-    let agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
-    let plain = MlpInference::from_mlp(agent.actor()).unwrap();
-    let all_weights: Vec<f32> = plain.to_weights().tensors.into_iter().flat_map(|(_, _, v)| v).collect();
     for b in [1usize, 8, 64] {
         let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
         // Interleaved, so all see the same machine: candle's forward, then the inference path on
@@ -175,12 +209,12 @@ fn main() {
         let mut stream_times = Vec::new();
         let mut peak_times = Vec::new();
         for _ in 0..10 {
-            if b == 1 && weight_stream(&all_weights).is_some() {
+            if b == 1 && floor(Floor::WeightLoads, &all_weights).is_some() {
                 stream_times.extend(time_each(reps, || {
-                    black_box(weight_stream(black_box(&all_weights)));
+                    black_box(floor(Floor::WeightLoads, black_box(&all_weights)));
                 }));
                 peak_times.extend(time_each(reps, || {
-                    black_box(fma_peak(black_box(all_weights.len() / 8)));
+                    black_box(floor(Floor::Arithmetic, black_box(&all_weights)));
                 }));
             }
             candle_times.extend(time_each(reps, || {
