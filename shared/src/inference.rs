@@ -565,7 +565,7 @@ mod tests {
             for out in 1..=130 {
                 let weight = inputs(out * inp).iter().map(|v| v * 0.1).collect();
                 let l = Dense::new(inp, out, weight, inputs(out + 3)[3..].to_vec());
-                for rows in [1, 2, 5, GROUPED_ROWS, GROUPED_ROWS + 1, GROUPED_ROWS + 3] {
+                for rows in [1, 2, 5, GROUPED_ROWS, GROUPED_ROWS + 1, GROUPED_ROWS + 2, GROUPED_ROWS + 3] {
                     let x = inputs(rows * inp + 1)[1..].to_vec();
                     let mut want = vec![0.0; rows * out];
                     scalar_dense(&l, &x, rows, &mut want);
