@@ -38,29 +38,47 @@ fn time_each(reps: usize, mut f: impl FnMut()) -> Vec<f64> {
         .collect()
 }
 
-/// What a batch-1 forward of the actor's weights cannot avoid, timed beside it.
+/// Reference costs timed beside the real work: what a batch-1 forward cannot avoid, and the
+/// arithmetic of one update at the processor's peak rate.
 #[derive(Clone, Copy)]
 enum Floor {
     /// One pass of fused multiply-adds over the weights in eight independent chains: the same
     /// bytes the forward must load, with none of its structure.
     WeightLoads,
-    /// The same number of eight-lane FMAs in twelve independent chains from registers, with no
-    /// memory access: the arithmetic alone, at the processor's peak FMA rate. Where the weight
-    /// pass takes longer than this, batch 1 is bound by the loads, not the FMA units.
+    /// One FMA of the widest vector this processor has (`fma_lanes`) per `fma_lanes` weights, in
+    /// twelve independent chains from registers with no memory access: the arithmetic alone,
+    /// at the peak FMA rate. Where the weight pass takes longer than this, batch 1 is bound by
+    /// the loads, not the FMA units.
     Arithmetic,
+}
+
+/// Lanes of the widest FMA this processor has: 16 with AVX-512, 8 with AVX2 and FMA, 0 without
+/// (then there is no floor to time).
+fn fma_lanes() -> usize {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return 16;
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            return 8;
+        }
+    }
+    0
 }
 
 /// `floor` for the weights `w` (`None` without AVX2 and FMA).
 fn floor(floor: Floor, w: &[f32]) -> Option<f32> {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the features were just detected.
-        return Some(unsafe {
-            match floor {
-                Floor::WeightLoads => weight_stream_avx2(w),
-                Floor::Arithmetic => fma_peak_avx2(w.len() / 8),
-            }
-        });
+    {
+        let lanes = fma_lanes();
+        // SAFETY: each function runs only where `fma_lanes` detected its features.
+        match floor {
+            Floor::WeightLoads if lanes >= 8 => return Some(unsafe { weight_stream_avx2(w) }),
+            Floor::Arithmetic if lanes == 16 => return Some(unsafe { fma_peak_avx512(w.len() / 16) }),
+            Floor::Arithmetic if lanes == 8 => return Some(unsafe { fma_peak_avx2(w.len() / 8) }),
+            _ => {}
+        }
     }
     let _ = (floor, w);
     None
@@ -108,6 +126,26 @@ unsafe fn fma_peak_avx2(fmas: usize) -> f32 {
     lanes.iter().sum()
 }
 
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_peak_avx512(fmas: usize) -> f32 {
+    use std::arch::x86_64::*;
+    let x = _mm512_set1_ps(black_box(0.999));
+    let y = _mm512_set1_ps(black_box(1e-3));
+    let mut acc = [_mm512_setzero_ps(); 12];
+    for _ in 0..fmas.div_ceil(12) {
+        for a in acc.iter_mut() {
+            *a = _mm512_fmadd_ps(*a, x, y);
+        }
+    }
+    _mm512_reduce_add_ps(acc.iter().fold(_mm512_setzero_ps(), |s, a| _mm512_add_ps(s, *a)))
+}
+
+/// `rows` observations of the bench's fixed inputs.
+fn observations(rows: usize, obs_dim: usize) -> Vec<f32> {
+    (0..rows * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect()
+}
+
 /// Multiply-adds per batch row of one DDPG update, counted from the two networks' layers:
 /// forwards of the target actor and critic, the critic's forward and backward (weight
 /// gradients, and input gradients below its first layer), the actor's forward, the critic's
@@ -140,13 +178,24 @@ fn main() {
         discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
         ..Batch::default()
     };
+    // The three updates take turns, a tenth of the repetitions at a time, so a noisy neighbour
+    // on a shared machine slows all three alike and the ratios stay fair.
+    let setups = [(UpdateKernel::Candle, 1), (UpdateKernel::Fused, 1), (UpdateKernel::Fused, 2)];
+    let mut agents: Vec<Ddpg> = setups
+        .iter()
+        .map(|&(kernel, threads)| Ddpg::new(DdpgConfig { kernel, threads, ..DdpgConfig::default() }, obs_dim, act_dim, 0).unwrap())
+        .collect();
+    let mut times = vec![Vec::new(); setups.len()];
+    for _ in 0..10 {
+        for (agent, t) in agents.iter_mut().zip(&mut times) {
+            t.extend(time_each(reps / 10, || {
+                black_box(agent.step(&batch).unwrap());
+            }));
+        }
+    }
     let mut medians = Vec::new();
-    for (kernel, threads) in [(UpdateKernel::Candle, 1), (UpdateKernel::Fused, 1), (UpdateKernel::Fused, 2)] {
-        let cfg = DdpgConfig { kernel, threads, ..DdpgConfig::default() };
-        let mut agent = Ddpg::new(cfg, obs_dim, act_dim, 0).unwrap();
-        let (med, p90) = percentiles(time_each(reps, || {
-            black_box(agent.step(&batch).unwrap());
-        }));
+    for ((kernel, threads), t) in setups.into_iter().zip(times) {
+        let (med, p90) = percentiles(t);
         medians.push(med);
         println!(
             "update {kernel:?}, {threads} thread(s) (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms  ({:.0} updates/s)",
@@ -169,10 +218,11 @@ fn main() {
         let (t, _) = percentiles(time_each(reps, || {
             black_box(floor(Floor::Arithmetic, black_box(&all_weights)));
         }));
-        let fma_rate = (all_weights.len() / 8) as f64 / t;
-        let floor_s = macs as f64 / 8.0 / fma_rate;
+        let lanes = fma_lanes();
+        let fma_rate = (all_weights.len() / lanes) as f64 / t;
+        let floor_s = macs as f64 / lanes as f64 / fma_rate;
         println!(
-            "arithmetic floor of one update: {:.1} M multiply-adds at {:.2} G eight-lane FMAs/s (one core, from registers) = {:.2} ms; fused 1 thread at {:.0}% of it",
+            "arithmetic floor of one update: {:.1} M multiply-adds at {:.2} G {lanes}-lane FMAs/s (one core, from registers) = {:.2} ms; fused 1 thread at {:.0}% of it",
             macs as f64 / 1e6,
             fma_rate / 1e9,
             floor_s * 1e3,
@@ -200,7 +250,7 @@ fn main() {
         );
     }
     for b in [1usize, 8, 64] {
-        let obs: Vec<f32> = (0..b * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
+        let obs = observations(b, obs_dim);
         // Interleaved, so all see the same machine: candle's forward, then the inference path on
         // every kernel this processor has (the default is the first).
         let kernels: Vec<DenseKernel> = DenseKernel::ALL.into_iter().filter(|k| k.is_available()).collect();
@@ -238,8 +288,9 @@ fn main() {
             );
             let (fm, fp) = percentiles(peak_times);
             println!(
-                "reference, batch 1        the same {} eight-lane FMAs from registers, no loads  median {:.1} us  p90 {:.1} us",
-                all_weights.len() / 8,
+                "reference, batch 1        the same multiply-adds as {} {}-lane FMAs from registers, no loads  median {:.1} us  p90 {:.1} us",
+                all_weights.len() / fma_lanes(),
+                fma_lanes(),
                 fm * 1e6,
                 fp * 1e6
             );
@@ -263,7 +314,7 @@ fn main() {
     }));
     let mut first = Vec::new();
     for rows in [8, 1] {
-        let obs: Vec<f32> = (0..rows * obs_dim).map(|i| (i as f32 * 0.3).cos()).collect();
+        let obs = observations(rows, obs_dim);
         let (t, _) = percentiles(time_each(reps, || {
             let fresh = MlpInference::from_mlp(agent.actor()).unwrap();
             black_box(fresh.forward(&obs, rows).unwrap());

@@ -78,12 +78,14 @@ pub struct PackBuffer {
 /// A matrix-product engine: kernel, packing buffer and, optionally, a second thread.
 ///
 /// With a pool, a product big enough to pay for the hand-off is split by rows of the result
-/// into two halves computed on two threads. Each element is computed by the same code either
-/// way, so the split does not change a single bit of the result.
+/// into two halves computed on two threads, with either kernel. Each element is computed by the
+/// same code either way, so the split does not change a single bit of the result.
 pub struct Matmul {
     /// The kernel.
     pub kernel: Kernel,
     pack: PackBuffer,
+    /// The second thread's packing buffer.
+    pack_second: PackBuffer,
     pool: Option<rayon::ThreadPool>,
 }
 
@@ -94,36 +96,42 @@ impl Matmul {
     /// An engine with `threads` threads (1: no pool).
     pub fn new(kernel: Kernel, threads: usize) -> Self {
         let pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().ok()).flatten();
-        Self { kernel, pack: PackBuffer::default(), pool }
+        Self { kernel, pack: PackBuffer::default(), pack_second: PackBuffer::default(), pool }
+    }
+
+    /// Whether an `m x k` by `k x n` product runs on two threads.
+    pub fn splits(&self, m: usize, n: usize, k: usize) -> bool {
+        m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.pool.is_some()
     }
 
     /// `dst = [dst +] a b`.
     pub fn run(&mut self, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
         let (m, n, k) = (a.rows, b.cols, a.cols);
-        let split = m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.pool.is_some();
-        #[cfg(target_arch = "x86_64")]
-        if split && self.kernel == Kernel::Avx512 && std::arch::is_x86_feature_detected!("avx512f") {
-            assert_eq!(a.cols, b.rows, "inner dimensions differ");
+        let split = self.splits(m, n, k);
+        if split && n > 0 && k > 0 {
             assert!(dst.len() >= m * n, "destination too short");
-            assert!(a.last_index() < a.data.len() && b.last_index() < b.data.len(), "operand out of bounds");
-            pack_panels(b, &mut self.pack);
-            let half = (m / 2).div_ceil(MR) * MR;
-            let (top, bottom) = dst[..m * n].split_at_mut(half * n);
-            let a_top = Operand { rows: half, ..a };
-            let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
-            let packed = &self.pack.packed;
+            let (top, bottom, a_top, a_bottom) = split_rows(dst, a, m, n);
             let pool = self.pool.as_ref().expect("split implies a pool");
-            // SAFETY: avx512f was detected; each half reads its own rows of `a` (in bounds, as
-            // asserted) and the shared read-only panels, and writes its own part of `dst`.
-            pool.join(
-                || unsafe { avx512::matmul_packed(top, a_top, packed, n, accumulate) },
-                || unsafe { avx512::matmul_packed(bottom, a_bottom, packed, n, accumulate) },
-            );
+            let (kernel, pack, pack_second) = (self.kernel, &mut self.pack, &mut self.pack_second);
+            // Each thread packs its own copy of `b`'s panels. With one packing shared, two
+            // threads took 10% less time than one on the update's products; with a packing per
+            // thread, 26-31% less (AVX-512 kernel, `examples/gemm_shapes.rs`). Likely each core
+            // then reads panels from its own cache.
+            pool.join(|| matmul(kernel, top, a_top, b, accumulate, pack), || matmul(kernel, bottom, a_bottom, b, accumulate, pack_second));
             return;
         }
-        let _ = split;
         matmul(self.kernel, dst, a, b, accumulate, &mut self.pack);
     }
+}
+
+/// The result's rows in two halves (the first a multiple of `MR` rows), with the rows of `a`
+/// that make each.
+fn split_rows<'d, 'a>(dst: &'d mut [f32], a: Operand<'a>, m: usize, n: usize) -> (&'d mut [f32], &'d mut [f32], Operand<'a>, Operand<'a>) {
+    let half = (m / 2).div_ceil(MR) * MR;
+    let (top, bottom) = dst[..m * n].split_at_mut(half * n);
+    let a_top = Operand { rows: half, ..a };
+    let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
+    (top, bottom, a_top, a_bottom)
 }
 
 /// `dst (a.rows x b.cols, row-major) = [dst +] a b` with the given kernel.
@@ -329,6 +337,31 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn a_product_split_over_two_threads_has_the_bits_of_one_thread() {
+        let mut pack = PackBuffer::default();
+        for kernel in [Kernel::Gemm, best_kernel()] {
+            let mut two = Matmul::new(kernel, 2);
+            // The update's shapes, and row counts that are not a multiple of MR.
+            for &(m, n, k) in &[(128, 400, 13), (128, 300, 403), (400, 128, 300), (137, 300, 41), (17, 400, 300)] {
+                assert!(two.splits(m, n, k), "{m}x{n}x{k} should split");
+                let av: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin()).collect();
+                let bv: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
+                for (ta, tb) in [(false, false), (true, false), (false, true)] {
+                    let a = if ta { Operand::row_major(&av, k, m).t() } else { Operand::row_major(&av, m, k) };
+                    let b = if tb { Operand::row_major(&bv, n, k).t() } else { Operand::row_major(&bv, k, n) };
+                    for accumulate in [false, true] {
+                        let start: Vec<f32> = (0..m * n).map(|i| (i % 7) as f32).collect();
+                        let (mut one_dst, mut two_dst) = (start.clone(), start);
+                        matmul(kernel, &mut one_dst, a, b, accumulate, &mut pack);
+                        two.run(&mut two_dst, a, b, accumulate);
+                        assert!(one_dst == two_dst, "{kernel:?} {m}x{n}x{k} t=({ta},{tb}) acc={accumulate}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
