@@ -44,7 +44,7 @@ pub struct DdpgConfig {
     /// Loss of the regression onto labels: DAgger's update and the behaviour-cloning term.
     pub bc_loss: BcLoss,
     /// Threads of the fused update's matrix products (the result is bit-identical for any count).
-    /// 1 by default: two threads took 0.67-1.02x the one-thread time in the bench on the machines
+    /// 1 by default: two threads took 0.67-1.25x the one-thread time in the bench on the machines
     /// measured, and a training run's second core is already busy with the rollout worker
     /// (`docs/learner.md`).
     pub threads: usize,
