@@ -107,10 +107,14 @@ impl Matmul {
     /// `dst = [dst +] a b`.
     pub fn run(&mut self, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
         let (m, n, k) = (a.rows, b.cols, a.cols);
-        let split = self.splits(m, n, k);
-        if split && n > 0 && k > 0 {
+        if self.splits(m, n, k) {
             assert!(dst.len() >= m * n, "destination too short");
-            let (top, bottom, a_top, a_bottom) = split_rows(dst, a, m, n);
+            // The top half is a whole number of `MR`-row tiles, so both halves tile exactly as
+            // the undivided product does.
+            let half = (m / 2).div_ceil(MR) * MR;
+            let (top, bottom) = dst[..m * n].split_at_mut(half * n);
+            let a_top = Operand { rows: half, ..a };
+            let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
             let pool = self.pool.as_ref().expect("split implies a pool");
             let (kernel, pack, pack_second) = (self.kernel, &mut self.pack, &mut self.pack_second);
             // Each thread packs its own copy of `b`'s panels. With one packing shared, two
@@ -122,16 +126,6 @@ impl Matmul {
         }
         matmul(self.kernel, dst, a, b, accumulate, &mut self.pack);
     }
-}
-
-/// The result's rows in two halves (the first a multiple of `MR` rows), with the rows of `a`
-/// that make each.
-fn split_rows<'d, 'a>(dst: &'d mut [f32], a: Operand<'a>, m: usize, n: usize) -> (&'d mut [f32], &'d mut [f32], Operand<'a>, Operand<'a>) {
-    let half = (m / 2).div_ceil(MR) * MR;
-    let (top, bottom) = dst[..m * n].split_at_mut(half * n);
-    let a_top = Operand { rows: half, ..a };
-    let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
-    (top, bottom, a_top, a_bottom)
 }
 
 /// `dst (a.rows x b.cols, row-major) = [dst +] a b` with the given kernel.
@@ -192,6 +186,8 @@ fn gemm_crate(dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
 }
 
 /// Packs `b` (k x n) into panels of `NR` columns, `[panel][k][NR]`, zero-padding the last.
+///
+/// Only the AVX-512 path packs, so the transposed case may use AVX-512's transposes.
 fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
     let (k, n) = (b.rows, b.cols);
     let panels = n.div_ceil(NR);
@@ -212,11 +208,23 @@ fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
                 panel[kk * NR..kk * NR + width].copy_from_slice(src);
             }
         } else {
-            for kk in 0..k {
-                for j in 0..width {
-                    panel[kk * NR + j] = b.at(kk, j0 + j);
-                }
+            #[cfg(target_arch = "x86_64")]
+            if b.row_stride == 1 && std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: avx512f was detected just above; `matmul` asserted that b's last
+                // element is in bounds, and the panel holds k rows of NR values.
+                unsafe { avx512::pack_transposed(b, j0, width, panel) };
+                continue;
             }
+            pack_strided(b, 0, k, 0, width, j0, panel);
+        }
+    }
+}
+
+/// Rows `k0..k1` and panel columns `c0..width` of a panel, one value at a time.
+fn pack_strided(b: Operand<'_>, k0: usize, k1: usize, c0: usize, width: usize, j0: usize, panel: &mut [f32]) {
+    for kk in k0..k1 {
+        for j in c0..width {
+            panel[kk * NR + j] = b.at(kk, j0 + j);
         }
     }
 }
@@ -225,7 +233,77 @@ fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
 mod avx512 {
     use std::arch::x86_64::*;
 
-    use super::{Operand, MR, NR};
+    use super::{pack_strided, Operand, MR, NR};
+
+    /// Packs columns `j0..j0 + width` of a `b` whose columns are contiguous (`row_stride == 1`,
+    /// the forward's `W^T`) into `panel`, in 8 x 8 blocks transposed in registers.
+    ///
+    /// Why: read one value at a time with a row-length stride, this packing was 26% of the fused
+    /// update on an AVX-512 machine (docs/results/session20/perf-fused.txt).
+    ///
+    /// # Safety
+    /// The processor must support avx512f; b's last element must be in bounds, and `panel` must
+    /// hold `b.rows * NR` values.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn pack_transposed(b: Operand<'_>, j0: usize, width: usize, panel: &mut [f32]) {
+        debug_assert!(b.row_stride == 1 && width <= NR && panel.len() >= b.rows * NR);
+        let (k, cs) = (b.rows, b.col_stride);
+        let (k8, w8) = (k / 8 * 8, width / 8 * 8);
+        let src = b.data.as_ptr();
+        let out = panel.as_mut_ptr();
+        for kb in (0..k8).step_by(8) {
+            for jb in (0..w8).step_by(8) {
+                // SAFETY: column j0 + jb + c < b.cols and rows kb..kb + 8 <= k, so each load
+                // stays inside b; each store writes 8 of the panel's k * NR values.
+                unsafe {
+                    let col = |c: usize| _mm256_loadu_ps(src.add((j0 + jb + c) * cs + kb));
+                    let rows = transpose8([col(0), col(1), col(2), col(3), col(4), col(5), col(6), col(7)]);
+                    for (r, v) in rows.iter().enumerate() {
+                        _mm256_storeu_ps(out.add((kb + r) * NR + jb), *v);
+                    }
+                }
+            }
+        }
+        // The columns and rows left over from whole 8 x 8 blocks.
+        pack_strided(b, 0, k8, w8, width, j0, panel);
+        pack_strided(b, k8, k, 0, width, j0, panel);
+    }
+
+    /// The transpose of an 8 x 8 block held as 8 rows.
+    #[target_feature(enable = "avx512f")]
+    fn transpose8(r: [__m256; 8]) -> [__m256; 8] {
+        // Interleave pairs of rows, then pairs of pairs, then swap 128-bit halves.
+        let t = [
+            _mm256_unpacklo_ps(r[0], r[1]),
+            _mm256_unpackhi_ps(r[0], r[1]),
+            _mm256_unpacklo_ps(r[2], r[3]),
+            _mm256_unpackhi_ps(r[2], r[3]),
+            _mm256_unpacklo_ps(r[4], r[5]),
+            _mm256_unpackhi_ps(r[4], r[5]),
+            _mm256_unpacklo_ps(r[6], r[7]),
+            _mm256_unpackhi_ps(r[6], r[7]),
+        ];
+        let u = [
+            _mm256_shuffle_ps::<0x44>(t[0], t[2]),
+            _mm256_shuffle_ps::<0xEE>(t[0], t[2]),
+            _mm256_shuffle_ps::<0x44>(t[1], t[3]),
+            _mm256_shuffle_ps::<0xEE>(t[1], t[3]),
+            _mm256_shuffle_ps::<0x44>(t[4], t[6]),
+            _mm256_shuffle_ps::<0xEE>(t[4], t[6]),
+            _mm256_shuffle_ps::<0x44>(t[5], t[7]),
+            _mm256_shuffle_ps::<0xEE>(t[5], t[7]),
+        ];
+        [
+            _mm256_permute2f128_ps::<0x20>(u[0], u[4]),
+            _mm256_permute2f128_ps::<0x20>(u[1], u[5]),
+            _mm256_permute2f128_ps::<0x20>(u[2], u[6]),
+            _mm256_permute2f128_ps::<0x20>(u[3], u[7]),
+            _mm256_permute2f128_ps::<0x31>(u[0], u[4]),
+            _mm256_permute2f128_ps::<0x31>(u[1], u[5]),
+            _mm256_permute2f128_ps::<0x31>(u[2], u[6]),
+            _mm256_permute2f128_ps::<0x31>(u[3], u[7]),
+        ]
+    }
 
     /// `dst = [dst +] a * B` with B pre-packed into `NR`-column panels.
     ///
@@ -342,7 +420,8 @@ mod tests {
     #[test]
     fn a_product_split_over_two_threads_has_the_bits_of_one_thread() {
         let mut pack = PackBuffer::default();
-        for kernel in [Kernel::Gemm, best_kernel()] {
+        let kernels = if best_kernel() == Kernel::Gemm { vec![Kernel::Gemm] } else { vec![Kernel::Gemm, best_kernel()] };
+        for kernel in kernels {
             let mut two = Matmul::new(kernel, 2);
             // The update's shapes, and row counts that are not a multiple of MR.
             for &(m, n, k) in &[(128, 400, 13), (128, 300, 403), (400, 128, 300), (137, 300, 41), (17, 400, 300)] {
@@ -392,6 +471,26 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn packing_a_transposed_operand_in_blocks_gives_the_values_one_at_a_time() {
+        // Sizes on both sides of the 8 x 8 blocks and of the 48-column panels.
+        for &(k, n) in &[(1, 1), (7, 9), (8, 8), (13, 50), (16, 48), (300, 400), (403, 300), (17, 3)] {
+            let data: Vec<f32> = (0..k * n).map(|i| i as f32).collect();
+            let b = Operand::row_major(&data, n, k).t();
+            // A used buffer: whatever the packing does not overwrite stays NaN and fails below.
+            let mut pack = PackBuffer { packed: vec![f32::NAN; 2 * k * NR] };
+            pack_panels(b, &mut pack);
+            // Panel p, row kk, column j holds b(kk, p * NR + j), or zero past the last column.
+            let panels = n.div_ceil(NR);
+            assert_eq!(pack.packed.len(), panels * k * NR);
+            for (idx, v) in pack.packed.iter().enumerate() {
+                let (p, kk, j) = (idx / (k * NR), idx / NR % k, idx % NR);
+                let want = if p * NR + j < n { b.at(kk, p * NR + j) } else { 0.0 };
+                assert!(*v == want, "{k}x{n} panel {p} row {kk} col {j}: {v} vs {want}");
             }
         }
     }
