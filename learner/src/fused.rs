@@ -114,17 +114,11 @@ fn forward(net: &Mlp, p: &Params<'_>, x: &[f32], n: usize, acts: &mut Activation
 
 /// Multiplies `d` by the activation's derivative, expressed through its output `h`.
 fn activation_backward(act: Option<Activation>, h: &[f32], d: &mut [f32]) {
+    // Selects written as unconditional stores: as `if h <= 0 { d = 0 }` the compiler kept a
+    // branch and a scalar store per value, 15% of the fused update (perf, session 21).
     match act {
-        Some(Activation::Relu) => d.iter_mut().zip(h).for_each(|(d, h)| {
-            if *h <= 0.0 {
-                *d = 0.0
-            }
-        }),
-        Some(Activation::LeakyRelu) => d.iter_mut().zip(h).for_each(|(d, h)| {
-            if *h <= 0.0 {
-                *d *= 0.01
-            }
-        }),
+        Some(Activation::Relu) => d.iter_mut().zip(h).for_each(|(d, h)| *d = if *h <= 0.0 { 0.0 } else { *d }),
+        Some(Activation::LeakyRelu) => d.iter_mut().zip(h).for_each(|(d, h)| *d = if *h <= 0.0 { *d * 0.01 } else { *d }),
         Some(Activation::Tanh) => d.iter_mut().zip(h).for_each(|(d, h)| *d *= 1.0 - h * h),
         None => {}
     }
