@@ -6,7 +6,8 @@
 //! Env steps/s: `cargo bench -p crl-shared --bench sim`.
 //! Prints medians and p90 over timed repetitions.
 //!
-//! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run).
+//! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run, or
+//! `-- --fused-only` for the default update's line alone).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -178,6 +179,16 @@ fn main() {
         discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
         ..Batch::default()
     };
+    // `--fused-only`: the default update alone, one line in a few seconds, for timing two builds
+    // run alternately many times (docs/learner.md, session 22).
+    if std::env::args().any(|a| a == "--fused-only") {
+        let mut agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
+        let (med, p90) = percentiles(time_each(200, || {
+            black_box(agent.step(&batch).unwrap());
+        }));
+        println!("update Fused, 1 thread(s) (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms", med * 1e3, p90 * 1e3);
+        return;
+    }
     // The three updates take turns, a tenth of the repetitions at a time, so a noisy neighbour
     // on a shared machine slows all three alike and the ratios stay fair.
     let setups = [(UpdateKernel::Candle, 1), (UpdateKernel::Fused, 1), (UpdateKernel::Fused, 2)];

@@ -69,10 +69,56 @@ pub fn best_kernel() -> Kernel {
     Kernel::Gemm
 }
 
-/// Reused packing buffer.
+/// Proof that this processor has AVX-512F: only [`Avx512::detect`] makes one, so code that
+/// holds one may run AVX-512 instructions without detecting again.
+#[derive(Clone, Copy, Debug)]
+struct Avx512(());
+
+impl Avx512 {
+    fn detect() -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return Some(Self(()));
+        }
+        None
+    }
+}
+
+/// Reused packing buffer whose panels start on a 64-byte boundary.
+///
+/// Why: a panel row is 48 floats, three 64-byte cache lines. In a plain `Vec<f32>` the rows sit
+/// wherever the allocator puts them, and a row that does not start on a line boundary costs the
+/// kernel a split load per vector (docs/results/session21/align-probe.log).
 #[derive(Default, Debug)]
 pub struct PackBuffer {
-    packed: Vec<f32>,
+    storage: Vec<f32>,
+    /// Where the panels start in `storage`: its first 64-byte boundary.
+    offset: usize,
+    /// Values of the last packing.
+    len: usize,
+}
+
+/// Floats in one 64-byte cache line.
+const LINE_FLOATS: usize = 16;
+
+impl PackBuffer {
+    /// The packed panels, `len` values from the first 64-byte boundary; values beyond what the
+    /// last packing wrote are left as they were.
+    fn resize(&mut self, len: usize) -> &mut [f32] {
+        self.storage.resize(len + LINE_FLOATS - 1, 0.0);
+        // Computed after the resize, which may have moved the storage. An f32 pointer is 4-byte
+        // aligned, so the boundary is at most 15 floats in; should `align_offset` give up, the
+        // panels start at 0, unaligned but still correct.
+        let offset = self.storage.as_ptr().align_offset(64);
+        self.offset = if offset < LINE_FLOATS { offset } else { 0 };
+        self.len = len;
+        &mut self.storage[self.offset..self.offset + len]
+    }
+
+    /// The panels of the last packing.
+    fn panels(&self) -> &[f32] {
+        &self.storage[self.offset..self.offset + self.len]
+    }
 }
 
 /// A matrix-product engine: kernel, packing buffer and, optionally, a second thread.
@@ -144,14 +190,15 @@ pub fn matmul(kernel: Kernel, dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, a
         }
         return;
     }
-    match kernel {
+    let avx512 = if kernel == Kernel::Avx512 { Avx512::detect() } else { None };
+    match avx512 {
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 if std::arch::is_x86_feature_detected!("avx512f") => {
-            pack_panels(b, pack);
-            // SAFETY: avx512f was detected just above; bounds are asserted at the top and the
-            // kernel reads only a's first m rows and k columns, the packed panels it was given
-            // and dst's first m*n entries.
-            unsafe { avx512::matmul_packed(dst, a, &pack.packed, n, accumulate) }
+        Some(cpu) => {
+            pack_panels(b, pack, Some(cpu));
+            // SAFETY: `cpu` proves avx512f; bounds are asserted at the top and the kernel reads
+            // only a's first m rows and k columns, the packed panels it was given and dst's
+            // first m*n entries.
+            unsafe { avx512::matmul_packed(dst, a, pack.panels(), n, accumulate) }
         }
         _ => gemm_crate(dst, a, b, accumulate),
     }
@@ -187,16 +234,17 @@ fn gemm_crate(dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
 
 /// Packs `b` (k x n) into panels of `NR` columns, `[panel][k][NR]`, zero-padding the last.
 ///
-/// Only the AVX-512 path packs, so the transposed case may use AVX-512's transposes.
-fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
+/// With `avx512`, a transposed `b` is copied in AVX-512 register transposes; without, one value
+/// at a time (the tests compare the two).
+fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer, avx512: Option<Avx512>) {
     let (k, n) = (b.rows, b.cols);
     let panels = n.div_ceil(NR);
     // Every value is overwritten below except the last panel's padding columns, zeroed there.
-    pack.packed.resize(panels * k * NR, 0.0);
+    let packed = pack.resize(panels * k * NR);
     for p in 0..panels {
         let j0 = p * NR;
         let width = NR.min(n - j0);
-        let panel = &mut pack.packed[p * k * NR..(p + 1) * k * NR];
+        let panel = &mut packed[p * k * NR..(p + 1) * k * NR];
         if width < NR {
             for kk in 0..k {
                 panel[kk * NR + width..(kk + 1) * NR].iter_mut().for_each(|v| *v = 0.0);
@@ -209,12 +257,13 @@ fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer) {
             }
         } else {
             #[cfg(target_arch = "x86_64")]
-            if b.row_stride == 1 && std::arch::is_x86_feature_detected!("avx512f") {
-                // SAFETY: avx512f was detected just above; `matmul` asserted that b's last
-                // element is in bounds, and the panel holds k rows of NR values.
+            if let (1, Some(_)) = (b.row_stride, avx512) {
+                // SAFETY: the `Avx512` proves avx512f; `matmul` asserted that b's last element
+                // is in bounds, and the panel holds k rows of NR values.
                 unsafe { avx512::pack_transposed(b, j0, width, panel) };
                 continue;
             }
+            let _ = avx512;
             pack_strided(b, 0, k, 0, width, j0, panel);
         }
     }
@@ -478,19 +527,24 @@ mod tests {
     #[test]
     fn packing_a_transposed_operand_in_blocks_gives_the_values_one_at_a_time() {
         // Sizes on both sides of the 8 x 8 blocks and of the 48-column panels.
-        for &(k, n) in &[(1, 1), (7, 9), (8, 8), (13, 50), (16, 48), (300, 400), (403, 300), (17, 3)] {
+        // On a processor without AVX-512 only the one-at-a-time copy runs.
+        for (&(k, n), avx512) in [(1, 1), (7, 9), (8, 8), (13, 50), (16, 48), (300, 400), (403, 300), (17, 3)]
+            .iter()
+            .flat_map(|shape| [(shape, None), (shape, Avx512::detect())])
+        {
             let data: Vec<f32> = (0..k * n).map(|i| i as f32).collect();
             let b = Operand::row_major(&data, n, k).t();
             // A used buffer: whatever the packing does not overwrite stays NaN and fails below.
-            let mut pack = PackBuffer { packed: vec![f32::NAN; 2 * k * NR] };
-            pack_panels(b, &mut pack);
+            let mut pack = PackBuffer { storage: vec![f32::NAN; 2 * k * NR + LINE_FLOATS], ..Default::default() };
+            pack_panels(b, &mut pack, avx512);
             // Panel p, row kk, column j holds b(kk, p * NR + j), or zero past the last column.
             let panels = n.div_ceil(NR);
-            assert_eq!(pack.packed.len(), panels * k * NR);
-            for (idx, v) in pack.packed.iter().enumerate() {
+            assert_eq!(pack.panels().len(), panels * k * NR);
+            assert_eq!(pack.panels().as_ptr() as usize % 64, 0, "{k}x{n}: panels not on a cache line");
+            for (idx, v) in pack.panels().iter().enumerate() {
                 let (p, kk, j) = (idx / (k * NR), idx / NR % k, idx % NR);
                 let want = if p * NR + j < n { b.at(kk, p * NR + j) } else { 0.0 };
-                assert!(*v == want, "{k}x{n} panel {p} row {kk} col {j}: {v} vs {want}");
+                assert!(*v == want, "{k}x{n} {avx512:?} panel {p} row {kk} col {j}: {v} vs {want}");
             }
         }
     }
