@@ -264,7 +264,9 @@ fn main() {
         let obs = observations(b, obs_dim);
         // Interleaved, so all see the same machine: candle's forward, then the inference path on
         // every kernel this processor has (the default is the first).
-        let kernels: Vec<DenseKernel> = DenseKernel::ALL.into_iter().filter(|k| k.is_available()).collect();
+        // Then the f16-weight kernel the workers may choose (`worker.half_weights`).
+        let kernels: Vec<DenseKernel> =
+            DenseKernel::ALL.into_iter().chain([DenseKernel::Avx512Half]).filter(|k| k.is_available()).collect();
         let mut candle_times = Vec::new();
         let mut kernel_times = vec![Vec::new(); kernels.len()];
         let mut stream_times = Vec::new();

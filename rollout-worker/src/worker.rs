@@ -5,7 +5,7 @@
 use candle_core::Result as CandleResult;
 use crl_shared::controller::{Controller, JacobianBaseline};
 use crl_shared::env::Status;
-use crl_shared::inference::MlpInference;
+use crl_shared::inference::{DenseKernel, MlpInference};
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::MlpWeights;
 use crl_shared::oracle::OracleController;
@@ -49,6 +49,12 @@ pub struct WorkerConfig {
     /// a component pushing a curvature past its limit is cut to what reaches the limit. The
     /// robot moves the same either way; the student is not asked to push against a wall.
     pub applied_labels: bool,
+    /// Act with the actor's weights rounded to f16 where the processor has AVX-512 and F16C
+    /// ([`DenseKernel::Avx512Half`]), with actions that differ from the f32 ones by about 1e-3.
+    /// It pays with one instance per worker only: 1.2x as fast as f32 at batch 1, 0.75x at
+    /// batch 8 (docs/learner.md, session 22). Elsewhere, and always in evaluation and the policy
+    /// server, f32.
+    pub half_weights: bool,
 }
 
 /// The controller that demonstrates.
@@ -75,6 +81,18 @@ impl Default for WorkerConfig {
             label_actions: false,
             solve_ahead: true,
             applied_labels: false,
+            half_weights: false,
+        }
+    }
+}
+
+impl WorkerConfig {
+    /// The kernel the actor runs on: f16 weights where asked for and available, else the
+    /// fastest f32 one.
+    pub fn inference_kernel(&self) -> DenseKernel {
+        match self.half_weights && DenseKernel::Avx512Half.is_available() {
+            true => DenseKernel::Avx512Half,
+            false => DenseKernel::best(),
         }
     }
 }
@@ -356,7 +374,7 @@ impl RolloutWorker {
         let demonstrating = self.is_demonstrating();
         let learner_acts = !random && !demonstrating;
         if learner_acts {
-            self.actions = self.actor.forward(self.envs.obs(), n).map_err(candle_core::Error::msg)?;
+            self.actions = self.actor.forward_with(self.cfg.inference_kernel(), self.envs.obs(), n).map_err(candle_core::Error::msg)?;
         }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
@@ -468,6 +486,14 @@ mod tests {
                 (block, episodes)
             })
             .collect()
+    }
+
+    #[test]
+    fn half_weights_pick_the_f16_kernel_only_where_the_processor_runs_it() {
+        assert_eq!(WorkerConfig::default().inference_kernel(), DenseKernel::best());
+        let half = WorkerConfig { half_weights: true, ..WorkerConfig::default() };
+        let want = if DenseKernel::Avx512Half.is_available() { DenseKernel::Avx512Half } else { DenseKernel::best() };
+        assert_eq!(half.inference_kernel(), want);
     }
 
     #[test]

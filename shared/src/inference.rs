@@ -21,6 +21,9 @@ struct Dense {
     /// [`GROUPED_ROWS`] rows (see [`Dense::groups`]). Built at the first such call, not per
     /// layer made: training makes an actor per published policy, and its workers step 8 rows.
     groups: std::sync::OnceLock<Vec<f32>>,
+    /// The weights rounded to f16 for [`DenseKernel::Avx512Half`], in output blocks (see
+    /// [`Dense::half`]). Built at the first such call.
+    half: std::sync::OnceLock<Vec<u16>>,
 }
 
 /// The weights and bias are the layer; `groups` is derived from them.
@@ -32,7 +35,50 @@ impl PartialEq for Dense {
 
 impl Dense {
     fn new(inp: usize, out: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        Self { inp, out, weight, bias, groups: std::sync::OnceLock::new() }
+        Self { inp, out, weight, bias, groups: std::sync::OnceLock::new(), half: std::sync::OnceLock::new() }
+    }
+
+    /// The f16 copy: the outputs, padded to a multiple of 16, in blocks of up to
+    /// [`HALF_BLOCK_VECTORS`] vectors of 16; each block is `inp` runs of its width, one per input,
+    /// so the kernel streams it front to back.
+    ///
+    /// # Safety
+    /// The processor must support avx512f and f16c.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn half(&self) -> &[u16] {
+        // SAFETY: forwarded from the caller's contract.
+        self.half.get_or_init(|| unsafe { self.round_to_half() })
+    }
+
+    /// [`Dense::half`]'s copy, made.
+    ///
+    /// # Safety
+    /// The processor must support avx512f and f16c.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f,f16c")]
+    unsafe fn round_to_half(&self) -> Vec<u16> {
+        use std::arch::x86_64::*;
+        let padded = self.out.div_ceil(16) * 16;
+        let mut half = vec![0u16; padded * self.inp];
+        let mut staged = [0.0f32; 16];
+        let mut at = 0;
+        for b0 in (0..padded).step_by(16 * HALF_BLOCK_VECTORS) {
+            let width = (padded - b0).min(16 * HALF_BLOCK_VECTORS);
+            for k in 0..self.inp {
+                for v0 in (b0..b0 + width).step_by(16) {
+                    for (i, s) in staged.iter_mut().enumerate() {
+                        let o = v0 + i;
+                        *s = if o < self.out { self.weight[o * self.inp + k] } else { 0.0 };
+                    }
+                    // 16 values read from `staged`, 16 written inside `half` (each block row is
+                    // a whole number of vectors).
+                    let h = _mm512_cvtps_ph::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_loadu_ps(staged.as_ptr()));
+                    _mm256_storeu_si256(half[at..at + 16].as_mut_ptr() as *mut __m256i, h);
+                    at += 16;
+                }
+            }
+        }
+        half
     }
 
     /// Group `g` (outputs `8g .. 8g + 8`, zero past `out`) is `inp` runs of 8, one per input.
@@ -182,10 +228,16 @@ pub enum DenseKernel {
     Avx2,
     /// Plain Rust, one dot product at a time: any processor.
     Scalar,
+    /// 16-wide FMA over the weights rounded to f16 and widened in registers (F16C), one row at
+    /// a time: half the bytes of f32 to read, which is what bounds a batch-1 forward. The
+    /// rounding moves the outputs by about 1e-3 of their size (a committed actor's actions by at
+    /// most 6.5e-3, docs/learner.md), so it is not in [`DenseKernel::ALL`] and never the
+    /// default; workers use it when `worker.half_weights` asks.
+    Avx512Half,
 }
 
 impl DenseKernel {
-    /// Every kernel, widest first.
+    /// Every kernel over f32 weights, widest first.
     pub const ALL: [DenseKernel; 3] = [DenseKernel::Avx512, DenseKernel::Avx2, DenseKernel::Scalar];
 
     /// Whether this processor can run it.
@@ -195,6 +247,8 @@ impl DenseKernel {
             DenseKernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
             #[cfg(target_arch = "x86_64")]
             DenseKernel::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+            #[cfg(target_arch = "x86_64")]
+            DenseKernel::Avx512Half => std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("f16c"),
             DenseKernel::Scalar => true,
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
@@ -206,6 +260,10 @@ impl DenseKernel {
         Self::ALL.into_iter().find(|k| k.is_available()).unwrap_or(DenseKernel::Scalar)
     }
 }
+
+/// Vectors of 16 outputs that [`DenseKernel::Avx512Half`] accumulates at once: enough chains to
+/// keep two FMA units busy through their latency.
+const HALF_BLOCK_VECTORS: usize = 8;
 
 /// From this many rows the AVX2 kernel builds and uses the grouped copy of the weights. For the
 /// paper's actor the copy costs about 150 us once, and each row after it saves about 6 us
@@ -220,6 +278,8 @@ fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) 
         // SAFETY: the features are present (checked above), and so are the lengths.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx512Half => unsafe { avx512::dense_half(l, l.half(), x, rows, y) },
         // The outputs along the lanes (no lanes summed) from the layer's grouped copy: one row
         // streams each weight once; many rows share each weight load four at a time. Between
         // them the row blocks read the weights as they are, so a training worker (8 rows, a new
@@ -293,6 +353,51 @@ mod avx512 {
     use std::arch::x86_64::*;
 
     blocked_dense!("avx512f", [8, 4, 4, 4]);
+
+    /// `y = x W^T + b` from the f16 copy ([`Dense::half`]), row by row, block by block.
+    #[target_feature(enable = "avx512f,f16c")]
+    pub(super) unsafe fn dense_half(l: &Dense, half: &[u16], x: &[f32], rows: usize, y: &mut [f32]) {
+        let vectors = l.out.div_ceil(16);
+        for r in 0..rows {
+            let (xr, yr) = (x.as_ptr().add(r * l.inp), y.as_mut_ptr().add(r * l.out));
+            let mut v0 = 0;
+            while v0 < vectors {
+                let block = half.as_ptr().add(v0 * 16 * l.inp);
+                match (vectors - v0).min(super::HALF_BLOCK_VECTORS) {
+                    8 => half_block::<8>(l, block, xr, v0, yr),
+                    7 => half_block::<7>(l, block, xr, v0, yr),
+                    6 => half_block::<6>(l, block, xr, v0, yr),
+                    5 => half_block::<5>(l, block, xr, v0, yr),
+                    4 => half_block::<4>(l, block, xr, v0, yr),
+                    3 => half_block::<3>(l, block, xr, v0, yr),
+                    2 => half_block::<2>(l, block, xr, v0, yr),
+                    _ => half_block::<1>(l, block, xr, v0, yr),
+                }
+                v0 += super::HALF_BLOCK_VECTORS;
+            }
+        }
+    }
+
+    /// Outputs `16 v0 .. 16 (v0 + V)` of one row: `V` accumulators over the block's `inp` runs.
+    #[target_feature(enable = "avx512f,f16c")]
+    unsafe fn half_block<const V: usize>(l: &Dense, block: *const u16, x: *const f32, v0: usize, y: *mut f32) {
+        let mut acc = [_mm512_setzero_ps(); V];
+        for k in 0..l.inp {
+            let xv = _mm512_set1_ps(*x.add(k));
+            let run = block.add(k * V * 16);
+            for (i, a) in acc.iter_mut().enumerate() {
+                let w = _mm512_cvtph_ps(_mm256_loadu_si256(run.add(16 * i) as *const __m256i));
+                *a = _mm512_fmadd_ps(w, xv, *a);
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let o = 16 * (v0 + i);
+            let len = (l.out - o).min(16);
+            let mask: __mmask16 = if len == 16 { 0xffff } else { (1u16 << len) - 1 };
+            let b = _mm512_maskz_loadu_ps(mask, l.bias.as_ptr().add(o));
+            _mm512_mask_storeu_ps(y.add(o), mask, _mm512_add_ps(*a, b));
+        }
+    }
 
     /// Outputs `o0 .. o0 + O` of rows `r0 .. r0 + R`: `O x R` accumulators over 16-wide chunks
     /// of the input, the last chunk masked.
@@ -584,10 +689,40 @@ mod tests {
         }
     }
 
+    /// The f16 copy's layout on widths each side of its 16-output vectors and 128-output
+    /// blocks: each output is the f32 sum within the bound the weights' rounding allows (half an
+    /// f16 unit, 2^-11 relative, per weight), so a misplaced weight fails by far more.
+    #[test]
+    fn half_weights_give_the_f32_sums_within_their_rounding() {
+        if !DenseKernel::Avx512Half.is_available() {
+            eprintln!("skipped: this processor lacks avx512f or f16c");
+            return;
+        }
+        for inp in [1, 7, 16, 29, 300] {
+            for out in [1, 3, 15, 16, 17, 100, 127, 128, 129, 200, 300, 400, 401] {
+                let weight: Vec<f32> = inputs(out * inp).iter().map(|v| v * 0.1).collect();
+                let l = Dense::new(inp, out, weight.clone(), inputs(out + 3)[3..].to_vec());
+                for rows in [1, 2, 5] {
+                    let x = inputs(rows * inp + 1)[1..].to_vec();
+                    let mut want = vec![0.0; rows * out];
+                    scalar_dense(&l, &x, rows, &mut want);
+                    let mut got = vec![f32::NAN; rows * out];
+                    dense(DenseKernel::Avx512Half, &l, &x, rows, &mut got);
+                    for (idx, (g, w)) in got.iter().zip(&want).enumerate() {
+                        let (r, o) = (idx / out, idx % out);
+                        let mass: f32 = (0..inp).map(|k| (weight[o * inp + k] * x[r * inp + k]).abs()).sum();
+                        let bound = mass * 2f32.powi(-11) + 1e-5 * (1.0 + w.abs());
+                        assert!((g - w).abs() <= bound, "inp {inp} out {out} rows {rows} [{idx}]: {g} vs {w} (bound {bound})");
+                    }
+                }
+            }
+        }
+    }
+
     #[test]
     fn a_kernel_the_processor_lacks_is_refused() {
         let fast = MlpInference::from_mlp(&net(Architecture::A2, 10, OutputActivation::Tanh, 3)).unwrap();
-        for kernel in DenseKernel::ALL.into_iter().filter(|k| !k.is_available()) {
+        for kernel in DenseKernel::ALL.into_iter().chain([DenseKernel::Avx512Half]).filter(|k| !k.is_available()) {
             let err = fast.forward_with(kernel, &[0.0; 10], 1).unwrap_err();
             assert!(err.contains("cannot run"), "{err}");
         }
