@@ -264,9 +264,8 @@ fn main() {
         let obs = observations(b, obs_dim);
         // Interleaved, so all see the same machine: candle's forward, then the inference path on
         // every kernel this processor has (the default is the first).
-        // Then the f16-weight kernel the workers may choose (`worker.half_weights`).
-        let kernels: Vec<DenseKernel> =
-            DenseKernel::ALL.into_iter().chain([DenseKernel::Avx512Half]).filter(|k| k.is_available()).collect();
+        // Then the f16-weight kernels the workers may choose (`worker.half_weights`).
+        let kernels: Vec<DenseKernel> = DenseKernel::EVERY.into_iter().filter(|k| k.is_available()).collect();
         let mut candle_times = Vec::new();
         let mut kernel_times = vec![Vec::new(); kernels.len()];
         let mut stream_times = Vec::new();
@@ -321,23 +320,25 @@ fn main() {
     }
     // What a published actor costs before its first step: the copy out of candle, then the
     // first forward at 8 rows (what a training worker runs: no grouped copy) and at 1 row (which
-    // builds the grouped copy of the weights, `crl_shared::inference`).
+    // builds the grouped copy of the weights, `crl_shared::inference`). On the f16 kernel
+    // (`worker.half_weights`) both first forwards build the f16 copy.
     let (copy, _) = percentiles(time_each(reps, || {
         black_box(MlpInference::from_mlp(agent.actor()).unwrap());
     }));
-    let mut first = Vec::new();
-    for rows in [8, 1] {
-        let obs = observations(rows, obs_dim);
-        let (t, _) = percentiles(time_each(reps, || {
-            let fresh = MlpInference::from_mlp(agent.actor()).unwrap();
-            black_box(fresh.forward(&obs, rows).unwrap());
-        }));
-        first.push(t);
+    for kernel in [Some(DenseKernel::best()), DenseKernel::best_half()].into_iter().flatten() {
+        let first = [8, 1].map(|rows| {
+            let obs = observations(rows, obs_dim);
+            percentiles(time_each(reps, || {
+                let fresh = MlpInference::from_mlp(agent.actor()).unwrap();
+                black_box(fresh.forward_with(kernel, &obs, rows).unwrap());
+            }))
+            .0
+        });
+        println!(
+            "publishing an actor        copy out of candle median {:.1} us; with its first {kernel:?} forward: batch 8 {:.1} us, batch 1 {:.1} us",
+            copy * 1e6,
+            first[0] * 1e6,
+            first[1] * 1e6
+        );
     }
-    println!(
-        "publishing an actor        copy out of candle median {:.1} us; with its first forward: batch 8 {:.1} us, batch 1 {:.1} us",
-        copy * 1e6,
-        first[0] * 1e6,
-        first[1] * 1e6
-    );
 }

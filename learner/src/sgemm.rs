@@ -235,7 +235,8 @@ fn gemm_crate(dst: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
 /// Packs `b` (k x n) into panels of `NR` columns, `[panel][k][NR]`, zero-padding the last.
 ///
 /// With `avx512`, a transposed `b` is copied in AVX-512 register transposes; without, one value
-/// at a time (the tests compare the two).
+/// at a time (the tests compare the two). Only x86-64 has that copy, hence the allow.
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
 fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer, avx512: Option<Avx512>) {
     let (k, n) = (b.rows, b.cols);
     let panels = n.div_ceil(NR);
@@ -263,7 +264,6 @@ fn pack_panels(b: Operand<'_>, pack: &mut PackBuffer, avx512: Option<Avx512>) {
                 unsafe { avx512::pack_transposed(b, j0, width, panel) };
                 continue;
             }
-            let _ = avx512;
             pack_strided(b, 0, k, 0, width, j0, panel);
         }
     }

@@ -49,11 +49,12 @@ pub struct WorkerConfig {
     /// a component pushing a curvature past its limit is cut to what reaches the limit. The
     /// robot moves the same either way; the student is not asked to push against a wall.
     pub applied_labels: bool,
-    /// Act with the actor's weights rounded to f16 where the processor has AVX-512 and F16C
-    /// ([`DenseKernel::Avx512Half`]), with actions that differ from the f32 ones by about 1e-3.
-    /// It pays with one instance per worker only: 1.2x as fast as f32 at batch 1, 0.75x at
-    /// batch 8 (docs/learner.md, session 22). Elsewhere, and always in evaluation and the policy
-    /// server, f32.
+    /// Act with the actor's weights rounded to f16 where the processor has F16C and AVX-512 or
+    /// AVX2 ([`DenseKernel::HALF`]), with actions that differ from the f32 ones by about 1e-3.
+    /// It pays with one instance per worker and many steps per published actor: 1.2-1.6x as fast
+    /// as f32 at batch 1, no faster from batch 8, and each new actor's f16 copy costs about
+    /// 250 us (docs/learner.md, sessions 22-23). Elsewhere, and always in evaluation and the
+    /// policy server, f32.
     pub half_weights: bool,
 }
 
@@ -90,9 +91,9 @@ impl WorkerConfig {
     /// The kernel the actor runs on: f16 weights where asked for and available, else the
     /// fastest f32 one.
     pub fn inference_kernel(&self) -> DenseKernel {
-        match self.half_weights && DenseKernel::Avx512Half.is_available() {
-            true => DenseKernel::Avx512Half,
-            false => DenseKernel::best(),
+        match (self.half_weights, DenseKernel::best_half()) {
+            (true, Some(half)) => half,
+            _ => DenseKernel::best(),
         }
     }
 }
@@ -176,6 +177,8 @@ pub struct WorkerState {
 pub struct RolloutWorker {
     id: u64,
     cfg: WorkerConfig,
+    /// `cfg.inference_kernel()`, chosen once.
+    kernel: DenseKernel,
     envs: VecEnv,
     actor: MlpInference,
     version: u64,
@@ -223,6 +226,7 @@ impl RolloutWorker {
         let rng = ChaCha8Rng::seed_from_u64(crl_shared::seeds::mix(run_seed ^ crl_shared::seeds::mix(id ^ 0x5eed)));
         let mut worker = Self {
             id,
+            kernel: cfg.inference_kernel(),
             cfg,
             envs,
             actor,
@@ -374,7 +378,7 @@ impl RolloutWorker {
         let demonstrating = self.is_demonstrating();
         let learner_acts = !random && !demonstrating;
         if learner_acts {
-            self.actions = self.actor.forward_with(self.cfg.inference_kernel(), self.envs.obs(), n).map_err(candle_core::Error::msg)?;
+            self.actions = self.actor.forward_with(self.kernel, self.envs.obs(), n).map_err(candle_core::Error::msg)?;
         }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
@@ -492,8 +496,8 @@ mod tests {
     fn half_weights_pick_the_f16_kernel_only_where_the_processor_runs_it() {
         assert_eq!(WorkerConfig::default().inference_kernel(), DenseKernel::best());
         let half = WorkerConfig { half_weights: true, ..WorkerConfig::default() };
-        let want = if DenseKernel::Avx512Half.is_available() { DenseKernel::Avx512Half } else { DenseKernel::best() };
-        assert_eq!(half.inference_kernel(), want);
+        let want = [DenseKernel::Avx512Half, DenseKernel::Avx2Half, DenseKernel::best()].into_iter().find(|k| k.is_available());
+        assert_eq!(Some(half.inference_kernel()), want);
     }
 
     #[test]

@@ -21,9 +21,11 @@ struct Dense {
     /// [`GROUPED_ROWS`] rows (see [`Dense::groups`]). Built at the first such call, not per
     /// layer made: training makes an actor per published policy, and its workers step 8 rows.
     groups: std::sync::OnceLock<Vec<f32>>,
-    /// The weights rounded to f16 for [`DenseKernel::Avx512Half`], in output blocks (see
-    /// [`Dense::half`]). Built at the first such call.
-    half: std::sync::OnceLock<Vec<u16>>,
+    /// The weights rounded to f16 in blocks of 16-wide vectors for [`DenseKernel::Avx512Half`]
+    /// and of 8-wide ones for [`DenseKernel::Avx2Half`] (see [`Dense::half`]), or `None` where
+    /// one is beyond f16's range. Each built at its kernel's first call.
+    half_x16: std::sync::OnceLock<Option<Vec<u16>>>,
+    half_x8: std::sync::OnceLock<Option<Vec<u16>>>,
 }
 
 /// The weights and bias are the layer; `groups` is derived from them.
@@ -35,46 +37,65 @@ impl PartialEq for Dense {
 
 impl Dense {
     fn new(inp: usize, out: usize, weight: Vec<f32>, bias: Vec<f32>) -> Self {
-        Self { inp, out, weight, bias, groups: std::sync::OnceLock::new(), half: std::sync::OnceLock::new() }
+        use std::sync::OnceLock;
+        Self { inp, out, weight, bias, groups: OnceLock::new(), half_x16: OnceLock::new(), half_x8: OnceLock::new() }
     }
 
-    /// The f16 copy: the outputs, padded to a multiple of 16, in blocks of up to
-    /// [`HALF_BLOCK_VECTORS`] vectors of 16; each block is `inp` runs of its width, one per input,
-    /// so the kernel streams it front to back.
+    /// The f16 copy for vectors of `lanes` (16 or 8) outputs: the outputs, padded to a multiple
+    /// of `lanes`, in blocks of up to [`HALF_BLOCK_VECTORS`] vectors; each block is `inp` runs of
+    /// its width, one per input, so the kernel streams it front to back. `None` where a weight
+    /// does not [fit](Dense::fits_half): rounded, it would be inf and make every action NaN.
     ///
     /// # Safety
-    /// The processor must support avx512f and f16c.
+    /// The processor must support f16c.
     #[cfg(target_arch = "x86_64")]
-    unsafe fn half(&self) -> &[u16] {
+    unsafe fn half(&self, lanes: usize) -> Option<&[u16]> {
+        let cell = if lanes == 16 { &self.half_x16 } else { &self.half_x8 };
         // SAFETY: forwarded from the caller's contract.
-        self.half.get_or_init(|| unsafe { self.round_to_half() })
+        cell.get_or_init(|| self.fits_half().then(|| unsafe { self.round_to_half(lanes) })).as_deref()
+    }
+
+    /// Whether f16 holds every weight: none beyond its largest finite value, and none NaN.
+    fn fits_half(&self) -> bool {
+        self.weight.iter().all(|w| w.abs() <= HALF_MAX)
     }
 
     /// [`Dense::half`]'s copy, made.
     ///
     /// # Safety
-    /// The processor must support avx512f and f16c.
+    /// The processor must support f16c.
     #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f,f16c")]
-    unsafe fn round_to_half(&self) -> Vec<u16> {
+    #[target_feature(enable = "f16c")]
+    unsafe fn round_to_half(&self, lanes: usize) -> Vec<u16> {
         use std::arch::x86_64::*;
-        let padded = self.out.div_ceil(16) * 16;
+        let padded = self.out.div_ceil(lanes) * lanes;
+        let block = lanes * HALF_BLOCK_VECTORS;
+        // Zeros, which stay in the padding outputs.
         let mut half = vec![0u16; padded * self.inp];
-        let mut staged = [0.0f32; 16];
-        let mut at = 0;
-        for b0 in (0..padded).step_by(16 * HALF_BLOCK_VECTORS) {
-            let width = (padded - b0).min(16 * HALF_BLOCK_VECTORS);
-            for k in 0..self.inp {
-                for v0 in (b0..b0 + width).step_by(16) {
-                    for (i, s) in staged.iter_mut().enumerate() {
-                        let o = v0 + i;
-                        *s = if o < self.out { self.weight[o * self.inp + k] } else { 0.0 };
+        for b0 in (0..padded).step_by(block) {
+            let width = (padded - b0).min(block);
+            // Every block before this one is full, so this one starts at `b0 * inp`, and output
+            // `o`'s weight for input `k` is at `k * width + o - b0` in it.
+            let runs = &mut half[b0 * self.inp..(b0 + width) * self.inp];
+            // Four inputs of each of the block's outputs at a time: the reads (four values of
+            // each of up to 128 rows) and the four runs written stay within L1.
+            for k0 in (0..self.inp).step_by(4) {
+                let n = (self.inp - k0).min(4);
+                for o in b0..(b0 + width).min(self.out) {
+                    let src = &self.weight[o * self.inp + k0..o * self.inp + k0 + n];
+                    let four = match n {
+                        4 => _mm_loadu_ps(src.as_ptr()),
+                        _ => {
+                            let mut staged = [0.0f32; 4];
+                            staged[..n].copy_from_slice(src);
+                            _mm_loadu_ps(staged.as_ptr())
+                        }
+                    };
+                    // Round to nearest, ties to even; the four land in the low 64 bits.
+                    let rounded = _mm_cvtsi128_si64(_mm_cvtps_ph::<_MM_FROUND_TO_NEAREST_INT>(four)) as u64;
+                    for j in 0..n {
+                        runs[(k0 + j) * width + o - b0] = (rounded >> (16 * j)) as u16;
                     }
-                    // 16 values read from `staged`, 16 written inside `half` (each block row is
-                    // a whole number of vectors).
-                    let h = _mm512_cvtps_ph::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_loadu_ps(staged.as_ptr()));
-                    _mm256_storeu_si256(half[at..at + 16].as_mut_ptr() as *mut __m256i, h);
-                    at += 16;
                 }
             }
         }
@@ -234,11 +255,21 @@ pub enum DenseKernel {
     /// most 6.5e-3, docs/learner.md), so it is not in [`DenseKernel::ALL`] and never the
     /// default; workers use it when `worker.half_weights` asks.
     Avx512Half,
+    /// [`DenseKernel::Avx512Half`] in 8-wide vectors (AVX2, FMA and F16C: AMD Zen). On Zen 3 the
+    /// paper's actor in f16 (371 KB) fits a core's 512 KB L2, where the f32 one does not.
+    Avx2Half,
 }
 
 impl DenseKernel {
-    /// Every kernel over f32 weights, widest first.
+    /// Every kernel over f32 weights, widest first: what [`DenseKernel::best`] chooses from.
     pub const ALL: [DenseKernel; 3] = [DenseKernel::Avx512, DenseKernel::Avx2, DenseKernel::Scalar];
+
+    /// The kernels over f16 copies of the weights, widest first.
+    pub const HALF: [DenseKernel; 2] = [DenseKernel::Avx512Half, DenseKernel::Avx2Half];
+
+    /// [`DenseKernel::ALL`] then [`DenseKernel::HALF`]: every kernel there is.
+    pub const EVERY: [DenseKernel; 5] =
+        [DenseKernel::Avx512, DenseKernel::Avx2, DenseKernel::Scalar, DenseKernel::Avx512Half, DenseKernel::Avx2Half];
 
     /// Whether this processor can run it.
     pub fn is_available(self) -> bool {
@@ -249,6 +280,8 @@ impl DenseKernel {
             DenseKernel::Avx2 => std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
             #[cfg(target_arch = "x86_64")]
             DenseKernel::Avx512Half => std::arch::is_x86_feature_detected!("avx512f") && std::arch::is_x86_feature_detected!("f16c"),
+            #[cfg(target_arch = "x86_64")]
+            DenseKernel::Avx2Half => DenseKernel::Avx2.is_available() && std::arch::is_x86_feature_detected!("f16c"),
             DenseKernel::Scalar => true,
             #[cfg(not(target_arch = "x86_64"))]
             _ => false,
@@ -259,11 +292,21 @@ impl DenseKernel {
     pub fn best() -> Self {
         Self::ALL.into_iter().find(|k| k.is_available()).unwrap_or(DenseKernel::Scalar)
     }
+
+    /// The widest f16-weight kernel this processor runs, if any.
+    pub fn best_half() -> Option<Self> {
+        Self::HALF.into_iter().find(|k| k.is_available())
+    }
 }
 
-/// Vectors of 16 outputs that [`DenseKernel::Avx512Half`] accumulates at once: enough chains to
-/// keep two FMA units busy through their latency.
+/// Vectors of outputs that the f16-weight kernels accumulate at once: enough chains to keep two
+/// FMA units busy through their latency, few enough for AVX2's 16 registers.
 const HALF_BLOCK_VECTORS: usize = 8;
+
+/// f16's largest finite value. A layer with a weight beyond it runs in f32 under the
+/// [`DenseKernel::HALF`] kernels; trained actors' weights stay far inside (the largest committed
+/// one is about 8).
+const HALF_MAX: f32 = 65504.0;
 
 /// From this many rows the AVX2 kernel builds and uses the grouped copy of the weights. For the
 /// paper's actor the copy costs about 150 us once, and each row after it saves about 6 us
@@ -279,7 +322,17 @@ fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) 
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
         #[cfg(target_arch = "x86_64")]
-        DenseKernel::Avx512Half => unsafe { avx512::dense_half(l, l.half(), x, rows, y) },
+        // A weight f16 cannot hold: this layer's sums in f32 rather than inf.
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx512Half => match unsafe { l.half(16) } {
+            Some(half) => unsafe { avx512::dense_half(l, half, x, rows, y) },
+            None => unsafe { avx512::dense(l, x, rows, y) },
+        },
+        #[cfg(target_arch = "x86_64")]
+        DenseKernel::Avx2Half => match unsafe { l.half(8) } {
+            Some(half) => unsafe { avx2::dense_half(l, half, x, rows, y) },
+            None => dense(DenseKernel::Avx2, l, x, rows, y),
+        },
         // The outputs along the lanes (no lanes summed) from the layer's grouped copy: one row
         // streams each weight once; many rows share each weight load four at a time. Between
         // them the row blocks read the weights as they are, so a training worker (8 rows, a new
@@ -347,6 +400,38 @@ macro_rules! blocked_dense {
     };
 }
 
+/// The f16-weight kernels' walk, written once: row by row, block by block of
+/// [`HALF_BLOCK_VECTORS`] vectors of `$lanes` outputs; the module's own `half_block` does the
+/// sums. A macro for the reason [`blocked_dense`] is one.
+#[cfg(target_arch = "x86_64")]
+macro_rules! half_dense {
+    ($features:literal, $lanes:literal) => {
+        /// `y = x W^T + b` from the f16 copy ([`Dense::half`]).
+        #[target_feature(enable = $features)]
+        pub(super) unsafe fn dense_half(l: &Dense, half: &[u16], x: &[f32], rows: usize, y: &mut [f32]) {
+            let vectors = l.out.div_ceil($lanes);
+            for r in 0..rows {
+                let (xr, yr) = (x.as_ptr().add(r * l.inp), y.as_mut_ptr().add(r * l.out));
+                let mut v0 = 0;
+                while v0 < vectors {
+                    let block = half.as_ptr().add(v0 * $lanes * l.inp);
+                    match (vectors - v0).min(super::HALF_BLOCK_VECTORS) {
+                        8 => half_block::<8>(l, block, xr, v0, yr),
+                        7 => half_block::<7>(l, block, xr, v0, yr),
+                        6 => half_block::<6>(l, block, xr, v0, yr),
+                        5 => half_block::<5>(l, block, xr, v0, yr),
+                        4 => half_block::<4>(l, block, xr, v0, yr),
+                        3 => half_block::<3>(l, block, xr, v0, yr),
+                        2 => half_block::<2>(l, block, xr, v0, yr),
+                        _ => half_block::<1>(l, block, xr, v0, yr),
+                    }
+                    v0 += super::HALF_BLOCK_VECTORS;
+                }
+            }
+        }
+    };
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
     use super::Dense;
@@ -354,29 +439,7 @@ mod avx512 {
 
     blocked_dense!("avx512f", [8, 4, 4, 4]);
 
-    /// `y = x W^T + b` from the f16 copy ([`Dense::half`]), row by row, block by block.
-    #[target_feature(enable = "avx512f,f16c")]
-    pub(super) unsafe fn dense_half(l: &Dense, half: &[u16], x: &[f32], rows: usize, y: &mut [f32]) {
-        let vectors = l.out.div_ceil(16);
-        for r in 0..rows {
-            let (xr, yr) = (x.as_ptr().add(r * l.inp), y.as_mut_ptr().add(r * l.out));
-            let mut v0 = 0;
-            while v0 < vectors {
-                let block = half.as_ptr().add(v0 * 16 * l.inp);
-                match (vectors - v0).min(super::HALF_BLOCK_VECTORS) {
-                    8 => half_block::<8>(l, block, xr, v0, yr),
-                    7 => half_block::<7>(l, block, xr, v0, yr),
-                    6 => half_block::<6>(l, block, xr, v0, yr),
-                    5 => half_block::<5>(l, block, xr, v0, yr),
-                    4 => half_block::<4>(l, block, xr, v0, yr),
-                    3 => half_block::<3>(l, block, xr, v0, yr),
-                    2 => half_block::<2>(l, block, xr, v0, yr),
-                    _ => half_block::<1>(l, block, xr, v0, yr),
-                }
-                v0 += super::HALF_BLOCK_VECTORS;
-            }
-        }
-    }
+    half_dense!("avx512f,f16c", 16);
 
     /// Outputs `16 v0 .. 16 (v0 + V)` of one row: `V` accumulators over the block's `inp` runs.
     #[target_feature(enable = "avx512f,f16c")]
@@ -436,6 +499,30 @@ mod avx2 {
 
     // 16 registers: `O x R` accumulators plus `R` inputs and a weight must fit.
     blocked_dense!("avx2,fma", [8, 4, 2, 2]);
+    half_dense!("avx2,fma,f16c", 8);
+
+    /// Outputs `8 v0 .. 8 (v0 + V)` of one row: `V` accumulators over the block's `inp` runs.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn half_block<const V: usize>(l: &Dense, block: *const u16, x: *const f32, v0: usize, y: *mut f32) {
+        let mut acc = [_mm256_setzero_ps(); V];
+        for k in 0..l.inp {
+            let xv = _mm256_set1_ps(*x.add(k));
+            let run = block.add(k * V * 8);
+            for (i, a) in acc.iter_mut().enumerate() {
+                let w = _mm256_cvtph_ps(_mm_loadu_si128(run.add(8 * i) as *const __m128i));
+                *a = _mm256_fmadd_ps(w, xv, *a);
+            }
+        }
+        for (i, a) in acc.iter().enumerate() {
+            let o = 8 * (v0 + i);
+            let mut sums = [0.0f32; 8];
+            _mm256_storeu_ps(sums.as_mut_ptr(), *a);
+            // The padding lanes past `out` are dropped.
+            for (j, s) in sums.iter().enumerate().take(l.out - o) {
+                *y.add(o + j) = s + l.bias[o + j];
+            }
+        }
+    }
 
     /// Eight values from `p`, or under `mask` (the tail chunk) when not `full`.
     #[target_feature(enable = "avx2,fma")]
@@ -689,40 +776,79 @@ mod tests {
         }
     }
 
-    /// The f16 copy's layout on widths each side of its 16-output vectors and 128-output
-    /// blocks: each output is the f32 sum within the bound the weights' rounding allows (half an
-    /// f16 unit, 2^-11 relative, per weight), so a misplaced weight fails by far more.
+    /// The f16 kernels available here, each with the f32 kernel on the same vectors.
+    fn half_kernels() -> Vec<(DenseKernel, DenseKernel)> {
+        let twins = [(DenseKernel::Avx512Half, DenseKernel::Avx512), (DenseKernel::Avx2Half, DenseKernel::Avx2)];
+        let here: Vec<_> = twins.into_iter().filter(|(half, _)| half.is_available()).collect();
+        if here.is_empty() {
+            eprintln!("no f16 kernel here: this processor lacks f16c or both avx512f and avx2 with fma");
+        }
+        here
+    }
+
+    /// The f16 copies' layouts on widths each side of their 8- and 16-output vectors and 64- and
+    /// 128-output blocks: each output is the f32 sum within the bound the weights' rounding allows
+    /// (half an f16 unit, 2^-11 relative, per weight), so a misplaced weight fails by far more.
     #[test]
     fn half_weights_give_the_f32_sums_within_their_rounding() {
-        if !DenseKernel::Avx512Half.is_available() {
-            eprintln!("skipped: this processor lacks avx512f or f16c");
-            return;
-        }
-        for inp in [1, 7, 16, 29, 300] {
-            for out in [1, 3, 15, 16, 17, 100, 127, 128, 129, 200, 300, 400, 401] {
-                let weight: Vec<f32> = inputs(out * inp).iter().map(|v| v * 0.1).collect();
-                let l = Dense::new(inp, out, weight.clone(), inputs(out + 3)[3..].to_vec());
-                for rows in [1, 2, 5] {
-                    let x = inputs(rows * inp + 1)[1..].to_vec();
-                    let mut want = vec![0.0; rows * out];
-                    scalar_dense(&l, &x, rows, &mut want);
-                    let mut got = vec![f32::NAN; rows * out];
-                    dense(DenseKernel::Avx512Half, &l, &x, rows, &mut got);
-                    for (idx, (g, w)) in got.iter().zip(&want).enumerate() {
-                        let (r, o) = (idx / out, idx % out);
-                        let mass: f32 = (0..inp).map(|k| (weight[o * inp + k] * x[r * inp + k]).abs()).sum();
-                        let bound = mass * 2f32.powi(-11) + 1e-5 * (1.0 + w.abs());
-                        assert!((g - w).abs() <= bound, "inp {inp} out {out} rows {rows} [{idx}]: {g} vs {w} (bound {bound})");
+        for (kernel, _) in half_kernels() {
+            for inp in [1, 7, 16, 29, 300] {
+                for out in [1, 3, 7, 8, 9, 15, 16, 17, 63, 64, 65, 100, 127, 128, 129, 200, 300, 400, 401] {
+                    let weight: Vec<f32> = inputs(out * inp).iter().map(|v| v * 0.1).collect();
+                    let l = Dense::new(inp, out, weight.clone(), inputs(out + 3)[3..].to_vec());
+                    for rows in [1, 2, 5] {
+                        let x = inputs(rows * inp + 1)[1..].to_vec();
+                        let mut want = vec![0.0; rows * out];
+                        scalar_dense(&l, &x, rows, &mut want);
+                        let mut got = vec![f32::NAN; rows * out];
+                        dense(kernel, &l, &x, rows, &mut got);
+                        for (idx, (g, w)) in got.iter().zip(&want).enumerate() {
+                            let (r, o) = (idx / out, idx % out);
+                            let mass: f32 = (0..inp).map(|k| (weight[o * inp + k] * x[r * inp + k]).abs()).sum();
+                            let bound = mass * 2f32.powi(-11) + 1e-5 * (1.0 + w.abs());
+                            assert!(
+                                (g - w).abs() <= bound,
+                                "{kernel:?} inp {inp} out {out} rows {rows} [{idx}]: {g} vs {w} (bound {bound})"
+                            );
+                        }
                     }
                 }
             }
         }
     }
 
+    /// A weight beyond f16's range would round to inf and every action to NaN; such a layer
+    /// stays in f32, so its sums are the f32 kernel's exactly.
+    #[test]
+    fn weights_beyond_half_range_keep_their_layer_in_f32() {
+        let mut weight: Vec<f32> = inputs(40 * 29).iter().map(|v| v * 0.1).collect();
+        let inside = Dense::new(29, 40, weight.clone(), vec![0.0; 40]);
+        assert!(inside.fits_half());
+        weight[7] = HALF_MAX;
+        assert!(Dense::new(29, 40, weight.clone(), vec![0.0; 40]).fits_half(), "f16's largest value fits");
+        for beyond in [-1.0e5, HALF_MAX * 1.001, f32::INFINITY, f32::NAN] {
+            weight[7] = beyond;
+            assert!(!Dense::new(29, 40, weight.clone(), vec![0.0; 40]).fits_half(), "{beyond} does not fit");
+        }
+        weight[7] = 1.0e5;
+        let beyond = Dense::new(29, 40, weight, inputs(43)[3..].to_vec());
+        let x = inputs(2 * 29 + 1)[1..].to_vec();
+        for (half, full) in half_kernels() {
+            let sums = |kernel, l: &Dense| {
+                let mut y = vec![f32::NAN; 80];
+                dense(kernel, l, &x, 2, &mut y);
+                y
+            };
+            assert_eq!(sums(half, &beyond), sums(full, &beyond), "{half:?}");
+            // The contrast: weights inside the range are rounded, so the sums move.
+            assert_ne!(sums(half, &inside), sums(full, &inside), "{half:?}");
+        }
+    }
+
     #[test]
     fn a_kernel_the_processor_lacks_is_refused() {
         let fast = MlpInference::from_mlp(&net(Architecture::A2, 10, OutputActivation::Tanh, 3)).unwrap();
-        for kernel in DenseKernel::ALL.into_iter().chain([DenseKernel::Avx512Half]).filter(|k| !k.is_available()) {
+        for kernel in DenseKernel::EVERY.into_iter().filter(|k| !k.is_available()) {
             let err = fast.forward_with(kernel, &[0.0; 10], 1).unwrap_err();
             assert!(err.contains("cannot run"), "{err}");
         }
