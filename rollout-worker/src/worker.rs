@@ -51,9 +51,9 @@ pub struct WorkerConfig {
     pub applied_labels: bool,
     /// Act with the actor's weights rounded to f16 where the processor has F16C and AVX-512 or
     /// AVX2 ([`DenseKernel::HALF`]), with actions that differ from the f32 ones by about 1e-3.
-    /// It pays with one instance per worker and many steps per published actor: 1.2-1.6x as fast
+    /// It pays with one instance per worker and many steps per published actor: 1.2-1.8x as fast
     /// as f32 at batch 1, no faster from batch 8, and each new actor's f16 copy costs about
-    /// 250 us (docs/learner.md, sessions 22-23). Elsewhere, and always in evaluation and the
+    /// 200-250 us (docs/learner.md, sessions 22-23). Elsewhere, and always in evaluation and the
     /// policy server, f32.
     pub half_weights: bool,
 }
