@@ -50,6 +50,7 @@ impl Dense {
     /// The processor must support f16c.
     #[cfg(target_arch = "x86_64")]
     unsafe fn half(&self, lanes: usize) -> Option<&[u16]> {
+        debug_assert!(lanes == 16 || lanes == 8);
         let cell = if lanes == 16 { &self.half_x16 } else { &self.half_x8 };
         // SAFETY: forwarded from the caller's contract.
         cell.get_or_init(|| self.fits_half().then(|| unsafe { self.round_to_half(lanes) })).as_deref()
@@ -321,12 +322,12 @@ fn dense(kernel: DenseKernel, l: &Dense, x: &[f32], rows: usize, y: &mut [f32]) 
         // SAFETY: the features are present (checked above), and so are the lengths.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512 => unsafe { avx512::dense(l, x, rows, y) },
-        #[cfg(target_arch = "x86_64")]
-        // A weight f16 cannot hold: this layer's sums in f32 rather than inf.
+        // A weight f16 cannot hold: this layer's sums on the f32 kernel of the same width
+        // rather than inf.
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx512Half => match unsafe { l.half(16) } {
             Some(half) => unsafe { avx512::dense_half(l, half, x, rows, y) },
-            None => unsafe { avx512::dense(l, x, rows, y) },
+            None => dense(DenseKernel::Avx512, l, x, rows, y),
         },
         #[cfg(target_arch = "x86_64")]
         DenseKernel::Avx2Half => match unsafe { l.half(8) } {
