@@ -846,6 +846,41 @@ mod tests {
         }
     }
 
+    /// What a worker on f16 weights does to the committed policies: along episodes that their
+    /// f32 actor drives, every action on each f16 kernel is within 1e-2 of the f32 one (the
+    /// largest seen was 5.0e-3, on hard; exploration noise is tens of times larger). A bound on
+    /// use, not on the rounding: that is the layout test's (rounding toward zero here stays
+    /// within it, at 9.2e-3).
+    #[test]
+    fn committed_policies_act_on_half_weights_within_1e_2_of_f32() {
+        let here = half_kernels();
+        if here.is_empty() {
+            return;
+        }
+        let registry = crate::ScenarioRegistry::default();
+        for file in ["easy", "medium", "hard", "easy-body", "medium-body", "hard-body"] {
+            let path = format!("{}/../policies/{file}.safetensors", env!("CARGO_MANIFEST_DIR"));
+            let exported = crate::export::ExportedActor::from_bytes(&std::fs::read(&path).unwrap()).unwrap();
+            let actor = MlpInference::from_weights(&exported.weights).unwrap();
+            let scenario = registry.get(&exported.scenario).unwrap().clone();
+            let mut worst = 0.0f32;
+            for seed in 0..4 {
+                let mut env = crate::Env::new(exported.env.clone(), scenario.clone(), 7_000 + seed).unwrap();
+                while !env.status().done() {
+                    let obs = env.observation();
+                    let action = actor.forward_with(DenseKernel::best(), &obs, 1).unwrap();
+                    for &(half, _) in &here {
+                        let rounded = actor.forward_with(half, &obs, 1).unwrap();
+                        worst = action.iter().zip(&rounded).map(|(a, b)| (a - b).abs()).fold(worst, f32::max);
+                    }
+                    env.step(&action).unwrap();
+                }
+            }
+            eprintln!("{file}: largest action difference {worst:.2e}");
+            assert!(worst <= 1e-2, "{file}: f16 actions differ from f32 by {worst}");
+        }
+    }
+
     #[test]
     fn a_kernel_the_processor_lacks_is_refused() {
         let fast = MlpInference::from_mlp(&net(Architecture::A2, 10, OutputActivation::Tanh, 3)).unwrap();
