@@ -50,7 +50,8 @@ pub struct WorkerConfig {
     /// robot moves the same either way; the student is not asked to push against a wall.
     pub applied_labels: bool,
     /// Act with the actor's weights rounded to f16 where the processor has F16C and AVX-512 or
-    /// AVX2 ([`DenseKernel::HALF`]), with actions that differ from the f32 ones by about 1e-3.
+    /// AVX2 ([`DenseKernel::HALF`]), with actions that differ from the f32 ones by a few 1e-3
+    /// (at most 5.0e-3 along the committed policies' episodes).
     /// It pays with one instance per worker and many steps per published actor: 1.2-1.8x as fast
     /// as f32 at batch 1, no faster from batch 8, and each new actor's f16 copy costs about
     /// 200-250 us (docs/learner.md, sessions 22-23). Elsewhere, and always in evaluation and the
