@@ -306,6 +306,9 @@ impl TrainConfig {
         if !(o.replan_distance.is_finite() && o.replan_distance > 0.0) {
             return bad("worker.oracle.replan_distance", format!("must be a positive number, got {}", o.replan_distance));
         }
+        if !(o.sweep_time.is_finite() && o.sweep_time >= 0.0) {
+            return bad("worker.oracle.sweep_time", format!("must be 0 or more seconds, got {}", o.sweep_time));
+        }
         if !(o.follow_min_norm.is_finite() && o.follow_min_norm >= 0.0) {
             return bad("worker.oracle.follow_min_norm", format!("must be 0 or more, got {}", o.follow_min_norm));
         }
@@ -412,6 +415,8 @@ mod tests {
             (0.0, "grid_step"),
             (f64::NAN, "replan_distance"),
             (-1.0, "replan_distance"),
+            (-0.1, "sweep_time"),
+            (f64::INFINITY, "sweep_time"),
             (-0.5, "follow_min_norm"),
             (f64::INFINITY, "follow_min_norm"),
         ] {
@@ -420,6 +425,7 @@ mod tests {
             match field {
                 "grid_step" => o.grid_step = value,
                 "replan_distance" => o.replan_distance = value,
+                "sweep_time" => o.sweep_time = value,
                 _ => o.follow_min_norm = value,
             }
             assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");

@@ -17,7 +17,7 @@ use crate::config::{CollisionMode, EnvConfig};
 use crate::controller::Controller;
 use crate::env::Env;
 use crate::episode::Episode;
-use crate::geometry::distance;
+use crate::geometry::{distance, Point};
 use crate::kinematics::{backbone, damped_inverse, forward, jacobian, rate_limited_action, Curvatures, SECTIONS};
 use crate::oracle_grid::{node_q, node_tips, BodyRows, NodeTest};
 
@@ -58,6 +58,13 @@ pub struct OracleConfig {
     /// once any obstacle has moved this many metres since the last solve. The grid itself treats
     /// the obstacles as still.
     pub replan_distance: f64,
+    /// With moving obstacles, each solve also keeps its nodes clear of where every obstacle will
+    /// be over the next this many seconds, along its current velocity (0: only where it is now).
+    /// A reactive student cannot replan as the teacher does, so labels that pass close to an
+    /// obstacle's present position teach it to stand in its way; swept obstacles teach it to keep
+    /// clear of the path ahead of one. Where the swept obstacles leave no way from the robot, the
+    /// solve falls back to the obstacles where they are.
+    pub sweep_time: f64,
 }
 
 impl Default for OracleConfig {
@@ -71,6 +78,7 @@ impl Default for OracleConfig {
             follow_learner: None,
             follow_min_norm: 1e-3,
             replan_distance: 0.003,
+            sweep_time: 0.0,
         }
     }
 }
@@ -155,17 +163,21 @@ impl GridOracle {
     /// margin leaves the start cut off from every goal (a narrow gap), it searches again with the
     /// near-goal margin, so a wide margin never makes a solvable episode unsolvable.
     pub fn solve(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
+        let coarse = Self::solve_on_grid(env, episode, cfg);
+        if coarse.steps_from(&episode.q0).is_some() || cfg.node_margin <= NEAR_GOAL_MARGIN || cfg.grid_step <= FINEST_GRID {
+            return coarse;
+        }
+        // Still cut off with the narrow margin: a coarse grid can miss a way a finer one finds.
+        Self::solve_with_margin(env, episode, OracleConfig { grid_step: FINEST_GRID, node_margin: NEAR_GOAL_MARGIN, ..cfg })
+    }
+
+    /// [`GridOracle::solve`] without the finer grid: the wide margin, then the narrow one.
+    fn solve_on_grid(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
         let wide = Self::solve_with_margin(env, episode, cfg);
         if wide.steps_from(&episode.q0).is_some() || cfg.node_margin <= NEAR_GOAL_MARGIN {
             return wide;
         }
-        let narrow_cfg = OracleConfig { node_margin: NEAR_GOAL_MARGIN, ..cfg };
-        let narrow = Self::solve_with_margin(env, episode, narrow_cfg);
-        if narrow.steps_from(&episode.q0).is_some() || cfg.grid_step <= FINEST_GRID {
-            return narrow;
-        }
-        // Still cut off: a coarse grid can miss a way a finer one finds.
-        Self::solve_with_margin(env, episode, OracleConfig { grid_step: FINEST_GRID, ..narrow_cfg })
+        Self::solve_with_margin(env, episode, OracleConfig { node_margin: NEAR_GOAL_MARGIN, ..cfg })
     }
 
     fn solve_with_margin(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
@@ -380,7 +392,7 @@ impl GridOracle {
 
     /// Whether following `dir` at the full rate for one grid step keeps every checked point
     /// beyond `d_col` at each env step on the way.
-    fn move_is_clear(&self, cfg: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures, dir: &[f64; SECTIONS]) -> bool {
+    fn move_is_clear(&self, cfg: &EnvConfig, obstacles: &[Point], q: &Curvatures, dir: &[f64; SECTIONS]) -> bool {
         let r = &cfg.robot;
         let step = r.kdot_max * r.dt;
         let n = self.env_steps_per_move.ceil() as usize;
@@ -423,9 +435,9 @@ fn node_test<'a>(env: &'a EnvConfig, episode: &'a Episode, cfg: &OracleConfig) -
 
 /// The closest any checked point (the tip, or the backbone with body collision) of `q` comes to
 /// an obstacle, less `d_col`: negative means a collision.
-pub(crate) fn clearance(env: &EnvConfig, obstacles: &[crate::geometry::Point], q: &Curvatures) -> f64 {
+pub(crate) fn clearance(env: &EnvConfig, obstacles: &[Point], q: &Curvatures) -> f64 {
     let r = &env.robot;
-    let nearest = |p: &crate::geometry::Point| obstacles.iter().map(|o| distance(p, o)).fold(f64::INFINITY, f64::min);
+    let nearest = |p: &Point| obstacles.iter().map(|o| distance(p, o)).fold(f64::INFINITY, f64::min);
     let d = match env.collision {
         CollisionMode::Tip => nearest(&forward(q, &r.section_lengths).point()),
         CollisionMode::Body => {
@@ -556,10 +568,33 @@ impl Ahead {
     }
 }
 
+/// Largest gap between the points that stand for one swept obstacle, metres. Discs of radius
+/// `d_col` (2.5 cm) whose centres are 1 cm apart cover the capsule between them to within 0.5 mm.
+const SWEEP_SPACING: f64 = 0.01;
+const MAX_SWEEP_POINTS: usize = 64;
+
+/// `obstacles` and, for each that moves, points along its path over the next `seconds` at its
+/// velocity, at most [`SWEEP_SPACING`] apart. The bounding box's reflections are left out: the
+/// box lies beyond the robot's reach (`moving_bounds_hold_the_workspace`), so a reflected path
+/// point could only matter where no node is.
+fn swept_obstacles(obstacles: &[Point], velocities: &[Point], seconds: f64) -> Vec<Point> {
+    let mut points = obstacles.to_vec();
+    for (o, v) in obstacles.iter().zip(velocities) {
+        let travel = seconds * v[0].hypot(v[1]);
+        // Bounded, so a fast obstacle or a long sweep costs at most that many points (wider gaps).
+        let n = ((travel / SWEEP_SPACING).ceil() as usize).min(MAX_SWEEP_POINTS);
+        points.extend((1..=n).map(|i| {
+            let t = seconds * i as f64 / n as f64;
+            [o[0] + v[0] * t, o[1] + v[1] * t]
+        }));
+    }
+    points
+}
+
 /// A grid solved for one episode, with the obstacle centres it was solved for.
 struct Solved {
     episode: Episode,
-    obstacles: Vec<crate::geometry::Point>,
+    obstacles: Vec<Point>,
     grid: GridOracle,
 }
 
@@ -570,7 +605,13 @@ impl Solved {
         } else {
             // The episode as it stands: obstacles where they are, starting from here.
             let now = Episode { q0: *env.q(), obstacles: env.obstacles().to_vec(), ..env.episode().clone() };
-            GridOracle::solve(env.config(), &now, cfg)
+            let swept = swept_obstacles(env.obstacles(), env.velocities(), cfg.sweep_time);
+            // No finer grid for the swept obstacles: where they cut the robot off (one heading
+            // for it), the obstacles as they stand decide, and the finer grid is the dear solve.
+            let ahead = (swept.len() > now.obstacles.len())
+                .then(|| GridOracle::solve_on_grid(env.config(), &Episode { obstacles: swept, ..now.clone() }, cfg))
+                .filter(|grid| grid.steps_from(env.q()).is_some());
+            ahead.unwrap_or_else(|| GridOracle::solve(env.config(), &now, cfg))
         };
         Self::from_grid(env, grid)
     }
@@ -839,14 +880,12 @@ mod tests {
         (successes, collisions, solves, steps)
     }
 
-    /// With obstacles at 1-2 cm/s, twice the built-in scenarios' top speed, the controller that
+    /// With obstacles at 1-2 cm/s ([`fast_hard`]), the controller that
     /// solves again as they move reaches the goal without a collision, and sooner than the same
     /// controller solving once per episode, whose path goes round where the obstacles were.
     #[test]
     fn solving_again_as_obstacles_move_finds_shorter_ways_without_collision() {
-        let hard = ScenarioRegistry::default().get("hard-moving").unwrap().clone();
-        let fast =
-            crate::Scenario { motion: Some(crate::scenario::Motion { speed: [0.01, 0.02], ..crate::scenario::BUILTIN_MOTION }), ..hard };
+        let fast = fast_hard();
         let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, replan_distance: 0.01, ..OracleConfig::default() };
         let seeds = 0..16;
         let (successes, collisions, solves, steps) = control(&fast, oc, seeds.clone());
@@ -859,6 +898,92 @@ mod tests {
             steps.iter().zip(&once.3).filter(|(a, b)| **a < u32::MAX && **b < u32::MAX).map(|(a, b)| (*a, *b)).collect();
         let (again, single) = both.iter().fold((0, 0), |(x, y), (a, b)| (x + a, y + b));
         assert!((again as f64) < 0.9 * single as f64, "steps on the episodes both solve: {again} against {single}");
+    }
+
+    /// Obstacles at 1-2 cm/s, twice the built-in scenarios' top speed.
+    fn fast_hard() -> crate::Scenario {
+        let hard = ScenarioRegistry::default().get("hard-moving").unwrap().clone();
+        crate::Scenario { motion: Some(crate::scenario::Motion { speed: [0.01, 0.02], ..crate::scenario::BUILTIN_MOTION }), ..hard }
+    }
+
+    #[test]
+    fn a_swept_obstacle_is_its_path_ahead_at_most_one_spacing_apart() {
+        let obstacles = [[0.1, 0.2], [0.0, 0.05], [0.2, 0.1]];
+        let velocities = [[0.006, -0.008], [0.0, 0.0], [-0.3, 0.0]];
+        assert_eq!(swept_obstacles(&obstacles, &velocities, 0.0), obstacles, "no time, no sweep");
+        assert_eq!(swept_obstacles(&obstacles, &[], 3.0), obstacles, "still obstacles, no sweep");
+        let swept = swept_obstacles(&obstacles, &velocities, 3.0);
+        assert_eq!(&swept[..3], &obstacles, "the obstacles come first, where they are");
+        // The first sweeps 3 cm in three points; the still one none; the fast one 90 cm in at
+        // most MAX_SWEEP_POINTS.
+        let (first, fast) = (&swept[3..6], &swept[6..]);
+        assert_eq!(fast.len(), MAX_SWEEP_POINTS);
+        for (o, v, path) in [(obstacles[0], velocities[0], first), (obstacles[2], velocities[2], fast)] {
+            let end = path.last().unwrap();
+            assert!(distance(end, &[o[0] + 3.0 * v[0], o[1] + 3.0 * v[1]]) < 1e-12, "ends where it will be in 3 s: {end:?}");
+            let gaps: Vec<f64> = std::iter::once(&o).chain(path).zip(path).map(|(a, b)| distance(a, b)).collect();
+            let spacing = if path.len() == MAX_SWEEP_POINTS { 0.9 / MAX_SWEEP_POINTS as f64 } else { SWEEP_SPACING };
+            assert!(gaps.iter().all(|g| (g - gaps[0]).abs() < 1e-12 && *g <= spacing + 1e-12), "{gaps:?}");
+        }
+    }
+
+    /// Every node a swept solve can reach keeps `d_col` plus the near-goal margin from each
+    /// obstacle's path over the sweep (less the 0.5 mm the spacing can cut off the capsule),
+    /// where the solve of the obstacles as they stand reaches nodes on that path.
+    #[test]
+    fn a_swept_solve_keeps_its_nodes_off_the_obstacles_paths_ahead() {
+        let (scenario, cfg) = (fast_hard(), EnvConfig::default());
+        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, sweep_time: 2.0, ..OracleConfig::default() };
+        let r = &cfg.robot;
+        let mut swept_solves = 0;
+        for seed in 0..6 {
+            let env = Env::new(cfg.clone(), scenario.clone(), seed).unwrap();
+            let swept = Solved::new(&env, oc).grid;
+            let plain = Solved::new(&env, OracleConfig { sweep_time: 0.0, ..oc }).grid;
+            if swept.dist == plain.dist {
+                continue; // fell back: no way from the start clear of the paths
+            }
+            swept_solves += 1;
+            // Within the capsule of `d_col` plus the near-goal margin round an obstacle's path.
+            let on_path = |q: &Curvatures| {
+                let tip = forward(q, &r.section_lengths).point();
+                env.obstacles().iter().zip(env.velocities()).any(|(o, v)| {
+                    let end = [o[0] + v[0] * oc.sweep_time, o[1] + v[1] * oc.sweep_time];
+                    let (dx, dy) = (end[0] - o[0], end[1] - o[1]);
+                    let t = (((tip[0] - o[0]) * dx + (tip[1] - o[1]) * dy) / (dx * dx + dy * dy)).clamp(0.0, 1.0);
+                    distance(&tip, &[o[0] + t * dx, o[1] + t * dy]) < cfg.d_col() + NEAR_GOAL_MARGIN - 5e-4
+                })
+            };
+            let reached_on_path = |grid: &GridOracle| {
+                let (n, p, mut count) = (grid.n, grid.n + 2, 0);
+                for (a, b, c) in (0..n).flat_map(|a| (0..n).flat_map(move |b| (0..n).map(move |c| (a, b, c)))) {
+                    let q = node_q(r.k_min, grid.cfg.grid_step, a, b, c);
+                    count += usize::from(grid.dist[((a + 1) * p + (b + 1)) * p + (c + 1)] != UNREACHED && on_path(&q));
+                }
+                count
+            };
+            assert_eq!(reached_on_path(&swept), 0, "seed {seed}: a reachable node on an obstacle's path");
+            assert!(reached_on_path(&plain) > 0, "seed {seed}: the plain solve reaches no node on the paths either");
+        }
+        assert!(swept_solves >= 4, "only {swept_solves} of 6 swept solves kept a way from the start");
+    }
+
+    /// The teacher that keeps clear of the paths ahead still reaches the goal without collision
+    /// where obstacles move at 1-2 cm/s, falling back to the obstacles as they stand wherever the
+    /// paths leave it no way.
+    #[test]
+    fn a_teacher_that_keeps_off_the_paths_ahead_reaches_the_goal_without_collision() {
+        let oc = OracleConfig {
+            grid_step: 0.2,
+            goal_radius: 0.01,
+            node_margin: 0.01,
+            replan_distance: 0.01,
+            sweep_time: 2.0,
+            ..OracleConfig::default()
+        };
+        let (successes, collisions, _, _) = control(&fast_hard(), oc, 0..16);
+        assert_eq!(collisions, 0, "{successes} successes");
+        assert!(successes >= 14, "{successes} of 16");
     }
 
     #[test]

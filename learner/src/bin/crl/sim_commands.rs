@@ -155,6 +155,10 @@ pub struct SimulateArgs {
     /// (`--policy oracle`).
     #[arg(long, default_value_t = 0.003)]
     replan_distance: f64,
+    /// With moving obstacles, the oracle's solves keep clear of where each obstacle will be over
+    /// this many seconds (`--policy oracle`; 0: where they are).
+    #[arg(long, default_value_t = 0.0)]
+    sweep_time: f64,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -172,12 +176,16 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
     if !(a.replan_distance > 0.0 && a.replan_distance.is_finite()) {
         bail!("--replan-distance must be a positive number, got {}", a.replan_distance);
     }
+    if !(a.sweep_time >= 0.0 && a.sweep_time.is_finite()) {
+        bail!("--sweep-time must be 0 or more seconds, got {}", a.sweep_time);
+    }
     let oracle_cfg = crl_shared::oracle::OracleConfig {
         grid_step: a.grid_step,
         node_margin: a.node_margin,
         goal_radius: a.goal_radius,
         horizon: a.horizon,
         replan_distance: a.replan_distance,
+        sweep_time: a.sweep_time,
         ..Default::default()
     };
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
