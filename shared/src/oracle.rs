@@ -171,6 +171,19 @@ impl GridOracle {
         Self::solve_with_margin(env, episode, OracleConfig { grid_step: FINEST_GRID, node_margin: NEAR_GOAL_MARGIN, ..cfg })
     }
 
+    /// [`GridOracle::solve`] for obstacles that move at `episode.velocities`: keeping clear of
+    /// their paths over the next [`OracleConfig::sweep_time`] seconds too, where that leaves a way
+    /// from `episode.q0`, else of the obstacles as they stand (with still obstacles or no sweep,
+    /// `solve` itself). No finer grid for the swept obstacles: where they cut the robot off (one
+    /// heading for it), the obstacles as they stand decide, and the finer grid is the dear solve.
+    pub fn solve_moving(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
+        let swept = swept_obstacles(&episode.obstacles, &episode.velocities, cfg.sweep_time);
+        let ahead = (swept.len() > episode.obstacles.len())
+            .then(|| Self::solve_on_grid(env, &Episode { obstacles: swept, ..episode.clone() }, cfg))
+            .filter(|grid| grid.steps_from(&episode.q0).is_some());
+        ahead.unwrap_or_else(|| Self::solve(env, episode, cfg))
+    }
+
     /// [`GridOracle::solve`] without the finer grid: the wide margin, then the narrow one.
     fn solve_on_grid(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
         let wide = Self::solve_with_margin(env, episode, cfg);
@@ -604,14 +617,13 @@ impl Solved {
             GridOracle::solve(env.config(), env.episode(), cfg)
         } else {
             // The episode as it stands: obstacles where they are, starting from here.
-            let now = Episode { q0: *env.q(), obstacles: env.obstacles().to_vec(), ..env.episode().clone() };
-            let swept = swept_obstacles(env.obstacles(), env.velocities(), cfg.sweep_time);
-            // No finer grid for the swept obstacles: where they cut the robot off (one heading
-            // for it), the obstacles as they stand decide, and the finer grid is the dear solve.
-            let ahead = (swept.len() > now.obstacles.len())
-                .then(|| GridOracle::solve_on_grid(env.config(), &Episode { obstacles: swept, ..now.clone() }, cfg))
-                .filter(|grid| grid.steps_from(env.q()).is_some());
-            ahead.unwrap_or_else(|| GridOracle::solve(env.config(), &now, cfg))
+            let now = Episode {
+                q0: *env.q(),
+                obstacles: env.obstacles().to_vec(),
+                velocities: env.velocities().to_vec(),
+                ..env.episode().clone()
+            };
+            GridOracle::solve_moving(env.config(), &now, cfg)
         };
         Self::from_grid(env, grid)
     }
@@ -648,7 +660,8 @@ impl OracleController {
             self.ahead.resize_with(slot + 1, VecDeque::new);
         }
         let (cfg, env, of) = (self.cfg, env.clone(), episode.clone());
-        let solving = std::thread::spawn(move || GridOracle::solve(&env, &of, cfg));
+        // `solve_moving`, as the episode's first label call would solve it in place.
+        let solving = std::thread::spawn(move || GridOracle::solve_moving(&env, &of, cfg));
         self.ahead[slot].push_back(Ahead { episode, solving });
     }
 
@@ -966,6 +979,28 @@ mod tests {
             assert!(reached_on_path(&plain) > 0, "seed {seed}: the plain solve reaches no node on the paths either");
         }
         assert!(swept_solves >= 4, "only {swept_solves} of 6 swept solves kept a way from the start");
+    }
+
+    /// A grid solved ahead for a moving episode is the swept one its first label call would
+    /// solve in place, so a worker's labels do not depend on `solve_ahead`.
+    #[test]
+    fn a_moving_episode_solved_ahead_gets_the_swept_grid_it_would_solve_in_place() {
+        let (scenario, cfg) = (fast_hard(), EnvConfig::default());
+        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, sweep_time: 2.0, ..OracleConfig::default() };
+        let mut swept_differs = 0;
+        for seed in 0..3 {
+            let env = Env::new(cfg.clone(), scenario.clone(), seed).unwrap();
+            let (mut ahead, mut in_place) = (OracleController::new(oc), OracleController::new(oc));
+            ahead.solve_ahead(0, &cfg, env.episode().clone());
+            let (mut a, mut b) = ([0.0; SECTIONS], [0.0; SECTIONS]);
+            ahead.label_batch(&[&env], None, &mut a);
+            in_place.label_batch(&[&env], None, &mut b);
+            assert_eq!(ahead.served_ahead(), 1, "seed {seed}: the grid solved ahead served the start");
+            let grid = |c: &OracleController| c.solved[0].as_ref().unwrap().grid.dist.clone();
+            assert!(grid(&ahead) == grid(&in_place) && a == b, "seed {seed}");
+            swept_differs += usize::from(grid(&in_place) != GridOracle::solve(&cfg, env.episode(), oc).dist);
+        }
+        assert!(swept_differs > 0, "no episode's start was swept");
     }
 
     /// The teacher that keeps clear of the paths ahead still reaches the goal without collision
