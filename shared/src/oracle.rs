@@ -60,10 +60,10 @@ pub struct OracleConfig {
     pub replan_distance: f64,
     /// With moving obstacles, each solve also keeps its nodes clear of where every obstacle will
     /// be over the next this many seconds, along its current velocity (0: only where it is now).
-    /// A reactive student cannot replan as the teacher does, so labels that pass close to an
-    /// obstacle's present position teach it to stand in its way; swept obstacles teach it to keep
-    /// clear of the path ahead of one. Where the swept obstacles leave no way from the robot, the
-    /// solve falls back to the obstacles where they are.
+    /// Meant for a reactive student, which cannot replan as the teacher does: labels that keep
+    /// off the path ahead of an obstacle, not only off where it is. Where the swept obstacles
+    /// leave no way from the robot, the solve falls back to the obstacles where they are. One
+    /// run on `medium-moving` showed no gain (docs/moving-obstacles.md).
     pub sweep_time: f64,
 }
 
