@@ -24,7 +24,10 @@ fn queues_of<'a>(all: &'a mut BTreeMap<u64, NStep>, cfg: &TrainConfig, source: u
 }
 
 /// The weights of `cfg.init_actor`, checked against the actor `cfg` trains: the same network
-/// shape and the same observation preset.
+/// shape and the same observation preset. A run that observes more fields (obstacle velocities)
+/// starts from the actor widened by zero weights for them ([`ExportedActor::widened_to`]).
+///
+/// [`ExportedActor::widened_to`]: crl_shared::export::ExportedActor::widened_to
 fn initial_actor(path: &str, cfg: &TrainConfig) -> Result<crl_shared::network::MlpWeights> {
     let bytes = std::fs::read(path).with_context(|| format!("init_actor: cannot read {path}"))?;
     let actor = crl_shared::export::ExportedActor::from_bytes(&bytes).map_err(|e| anyhow::anyhow!("init_actor {path}: {e}"))?;
@@ -35,7 +38,7 @@ fn initial_actor(path: &str, cfg: &TrainConfig) -> Result<crl_shared::network::M
             cfg.env.observation
         );
     }
-    Ok(actor.weights)
+    actor.widened_to(&cfg.env).map_err(|e| anyhow::anyhow!("init_actor {path}: {e}"))
 }
 
 /// Replay, labels, n-step queues and the agent.

@@ -133,6 +133,30 @@ impl ExportedActor {
         Ok(())
     }
 
+    /// The weights for a run whose observation is `env`'s layout, which may add fields to this
+    /// actor's (velocities, say): each added field gets a zero column in the first layer, so the
+    /// widened actor acts exactly as this one whatever the new fields hold, and training starts
+    /// from it. A field of this actor's that `env`'s layout lacks is refused, naming it.
+    pub fn widened_to(&self, env: &EnvConfig) -> Result<MlpWeights, String> {
+        let obstacles = self.obstacles()?;
+        let (own, wanted) =
+            (ObservationLayout::new(&self.env, obstacles).field_names(), ObservationLayout::new(env, obstacles).field_names());
+        if own == wanted {
+            return Ok(self.weights.clone());
+        }
+        let column = |name: &String| own.iter().position(|f| f == name);
+        if let Some(lost) = own.iter().find(|f| !wanted.contains(f)) {
+            return Err(format!("the run's observation has no `{lost}`, which this actor reads (its fields can only be added to)"));
+        }
+        let mut weights = self.weights.clone();
+        weights.spec.in_dim = wanted.len();
+        let (_, shape, values) = weights.tensors.iter_mut().find(|(n, _, _)| n == "l0.weight").ok_or("no first layer `l0.weight`")?;
+        let old_in = shape[1];
+        *values = values.chunks_exact(old_in).flat_map(|row| wanted.iter().map(move |name| column(name).map_or(0.0, |j| row[j]))).collect();
+        shape[1] = wanted.len();
+        Ok(weights)
+    }
+
     /// Obstacle count (or fixed slot count) implied by the network input size and the
     /// observation preset.
     pub fn obstacles(&self) -> Result<usize, String> {
@@ -197,6 +221,33 @@ mod tests {
             back.check_fits(reg.get(name).unwrap()).unwrap();
         }
         assert_eq!(back.check_fits(reg.get("hard").unwrap()).unwrap_err(), "policy has 2 obstacle slots but scenario `hard` has 3");
+    }
+
+    /// Widened by the velocity fields, an actor acts as it did whatever velocities it is shown;
+    /// narrowing is refused, naming the field the run would drop.
+    #[test]
+    fn an_actor_widened_by_velocity_fields_acts_as_before() {
+        let env = EnvConfig { observation: crate::config::ObservationPreset::Kinematic, ..EnvConfig::default() };
+        let (hidden, activation) = Architecture::A1.spec();
+        let spec =
+            MlpSpec { in_dim: ObservationLayout::new(&env, 2).dim(), hidden, out_dim: 3, activation, output: OutputActivation::Tanh };
+        let net = Mlp::new(spec, 0.3, 5, &Device::Cpu).unwrap();
+        let still = ExportedActor { weights: net.to_weights().unwrap(), env: env.clone(), scenario: "medium".into(), version: 1 };
+        assert_eq!(still.widened_to(&env).unwrap(), still.weights, "the same layout is unchanged");
+        let seeing = EnvConfig { observe_velocities: true, ..env.clone() };
+        let widened = Mlp::from_weights(&still.widened_to(&seeing).unwrap()).unwrap();
+        let (old_dim, new_dim) = (still.weights.spec.in_dim, ObservationLayout::new(&seeing, 2).dim());
+        assert_eq!(widened.spec().in_dim, new_dim);
+        let x: Vec<f32> = (0..new_dim).map(|i| ((i * 37 % 11) as f32 - 5.0) / 4.0).collect();
+        let act = |n: &Mlp, x: &[f32]| {
+            n.forward(&candle_core::Tensor::from_slice(x, (1, x.len()), &Device::Cpu).unwrap()).unwrap().to_vec2::<f32>().unwrap()
+        };
+        let before = act(&net, &x[..old_dim]);
+        assert!(before[0].iter().any(|a| a.abs() > 1e-3), "the test needs an actor that acts: {before:?}");
+        assert_eq!(act(&widened, &x), before, "the velocity fields (the last {}) change nothing", new_dim - old_dim);
+        let back = ExportedActor { weights: still.widened_to(&seeing).unwrap(), env: seeing, scenario: "medium".into(), version: 1 };
+        let err = back.widened_to(&env).unwrap_err();
+        assert!(err.contains("`vx_obs1/V`"), "{err}");
     }
 
     #[test]

@@ -899,7 +899,7 @@ mod tests {
     #[test]
     fn solving_again_as_obstacles_move_finds_shorter_ways_without_collision() {
         let fast = fast_hard();
-        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, replan_distance: 0.01, ..OracleConfig::default() };
+        let oc = fast_teacher(0.0);
         let seeds = 0..16;
         let (successes, collisions, solves, steps) = control(&fast, oc, seeds.clone());
         let once = control(&fast, OracleConfig { replan_distance: 1e9, ..oc }, seeds.clone());
@@ -911,6 +911,12 @@ mod tests {
             steps.iter().zip(&once.3).filter(|(a, b)| **a < u32::MAX && **b < u32::MAX).map(|(a, b)| (*a, *b)).collect();
         let (again, single) = both.iter().fold((0, 0), |(x, y), (a, b)| (x + a, y + b));
         assert!((again as f64) < 0.9 * single as f64, "steps on the episodes both solve: {again} against {single}");
+    }
+
+    /// DAgger's teacher (`configs/dagger-moving.toml`: the 0.2 grid, solving again after 1 cm of
+    /// motion), keeping off the obstacles' next `sweep_time` seconds of travel.
+    fn fast_teacher(sweep_time: f64) -> OracleConfig {
+        OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, replan_distance: 0.01, sweep_time, ..OracleConfig::default() }
     }
 
     /// Obstacles at 1-2 cm/s, twice the built-in scenarios' top speed.
@@ -946,7 +952,7 @@ mod tests {
     #[test]
     fn a_swept_solve_keeps_its_nodes_off_the_obstacles_paths_ahead() {
         let (scenario, cfg) = (fast_hard(), EnvConfig::default());
-        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, sweep_time: 2.0, ..OracleConfig::default() };
+        let oc = fast_teacher(2.0);
         let r = &cfg.robot;
         let mut swept_solves = 0;
         for seed in 0..6 {
@@ -986,7 +992,7 @@ mod tests {
     #[test]
     fn a_moving_episode_solved_ahead_gets_the_swept_grid_it_would_solve_in_place() {
         let (scenario, cfg) = (fast_hard(), EnvConfig::default());
-        let oc = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, sweep_time: 2.0, ..OracleConfig::default() };
+        let oc = fast_teacher(2.0);
         let mut swept_differs = 0;
         for seed in 0..3 {
             let env = Env::new(cfg.clone(), scenario.clone(), seed).unwrap();
@@ -1008,15 +1014,7 @@ mod tests {
     /// paths leave it no way.
     #[test]
     fn a_teacher_that_keeps_off_the_paths_ahead_reaches_the_goal_without_collision() {
-        let oc = OracleConfig {
-            grid_step: 0.2,
-            goal_radius: 0.01,
-            node_margin: 0.01,
-            replan_distance: 0.01,
-            sweep_time: 2.0,
-            ..OracleConfig::default()
-        };
-        let (successes, collisions, _, _) = control(&fast_hard(), oc, 0..16);
+        let (successes, collisions, _, _) = control(&fast_hard(), fast_teacher(2.0), 0..16);
         assert_eq!(collisions, 0, "{successes} successes");
         assert!(successes >= 14, "{successes} of 16");
     }
