@@ -89,22 +89,47 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
         eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
     }
 
-    // The trace of one held-out episode is that episode as `crl eval` runs it: as many rows as
-    // steps, each with the teacher's label in the action range.
+    // The trace of one held-out episode is that episode as `crl eval` runs it: a row per step,
+    // each with the teacher's label in the action range, and a last row for the state it ended
+    // in. Tip and obstacles are the simulator's own, so they agree with `crl fk` and `crl episode`.
     let one: Value =
         serde_json::from_str(&ok(&crl(&["eval", "--policy", actor.to_str().unwrap(), "--episodes", "1", "--seed", "1000000", "--json"])))
             .unwrap();
     let traced = crl(&["trace", "--run", run.to_str().unwrap(), "--seed", "1000000"]);
     let csv = ok(&traced);
-    let mut lines = csv.lines();
-    assert_eq!(lines.next(), Some("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3"));
-    let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
-    assert_eq!(rows.len() as u64, one["episodes"][0]["steps"].as_u64().unwrap());
-    assert!(rows.iter().all(|r| r.len() == 12 && r[9..].iter().all(|l| l.abs() <= 1.0)), "{csv}");
     let episode: Value = serde_json::from_str(&ok(&crl(&["episode", "--scenario", "easy", "--seed", "1000000"]))).unwrap();
+    let obstacles = episode["obstacles"].as_array().unwrap();
+    let mut lines = csv.lines();
+    let obstacle_columns: String = (1..=obstacles.len()).map(|i| format!(",obstacle{i}_x,obstacle{i}_y")).collect();
+    assert_eq!(
+        lines.next(),
+        Some(format!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3,tip_x,tip_y{obstacle_columns}").as_str())
+    );
+    let rows: Vec<Vec<Option<f64>>> = lines.map(|l| l.split(',').map(|v| v.parse().ok()).collect()).collect();
+    let steps = one["episodes"][0]["steps"].as_u64().unwrap() as usize;
+    assert_eq!(rows.len(), steps + 1, "a row per step and one for the end: {csv}");
+    assert!(rows.iter().all(|r| r.len() == 14 + 2 * obstacles.len()), "{csv}");
+    let (last, stepped) = rows.split_last().unwrap();
+    assert!(stepped.iter().all(|r| r.iter().all(Option::is_some) && r[9..12].iter().all(|l| l.unwrap().abs() <= 1.0)), "{csv}");
+    assert!(last[6..12].iter().all(Option::is_none) && last[..6].iter().chain(&last[12..]).all(Option::is_some), "{csv}");
+    assert_eq!(last[0], Some(steps as f64));
     for (k, q) in rows[0][3..6].iter().enumerate() {
-        assert!((q - episode["q0"][k].as_f64().unwrap()).abs() < 1e-4, "the trace starts at the episode's q0: {csv}");
+        assert!((q.unwrap() - episode["q0"][k].as_f64().unwrap()).abs() < 1e-4, "the trace starts at the episode's q0: {csv}");
     }
+    for (i, o) in obstacles.iter().enumerate() {
+        for k in 0..2 {
+            assert!((rows[0][14 + 2 * i + k].unwrap() - o[k].as_f64().unwrap()).abs() < 1e-6, "the episode's obstacles: {csv}");
+        }
+    }
+    let q: Vec<String> = last[3..6].iter().map(|v| v.unwrap().to_string()).collect();
+    let fk: Value = serde_json::from_str(&ok(&crl(&["fk", "--q", &q.join(",")]))).unwrap();
+    for (k, axis) in ["x", "y"].iter().enumerate() {
+        // The curvatures are printed to 4 decimals, which moves the tip by well under 0.1 mm.
+        assert!((last[12 + k].unwrap() - fk[axis].as_f64().unwrap()).abs() < 1e-4, "the last tip is the last q's: {csv} vs {fk}");
+    }
+    let goal = &episode["goal"];
+    let error = (last[12].unwrap() - goal[0].as_f64().unwrap()).hypot(last[13].unwrap() - goal[1].as_f64().unwrap());
+    assert!((error - last[1].unwrap()).abs() < 1e-5, "the last tip is the last error away from the goal: {csv}");
     let status = one["episodes"][0]["status"].as_str().unwrap();
     assert!(String::from_utf8_lossy(&traced.stderr).to_lowercase().contains(status), "{traced:?} vs {status}");
     let no_run = crl(&["trace", "--run", root.to_str().unwrap(), "--seed", "1000000"]);

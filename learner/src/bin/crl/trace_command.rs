@@ -1,6 +1,9 @@
 //! `crl trace`: one evaluation episode of a run's policy, step by step, beside the label its
 //! oracle teacher gives at each state, as CSV. This is how a DAgger student's failures are read:
-//! where it stalls, the trace shows whether the teacher still knows its move there.
+//! where it stalls, the trace shows whether the teacher still knows its move there. Each row also
+//! gives the tip and the obstacles where the simulator has them, so an analysis of a collision
+//! needs no kinematics or obstacle motion of its own; the last row is the state the episode ended
+//! in, with no action or label.
 
 use std::path::PathBuf;
 
@@ -8,6 +11,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use crl_shared::controller::Controller;
 use crl_shared::evaluation::trace_episode;
+use crl_shared::geometry::Point;
 use crl_shared::inference::ActorPolicy;
 use crl_shared::oracle::OracleController;
 use crl_shared::seeds::evaluation_seeds;
@@ -33,11 +37,36 @@ pub struct TraceArgs {
     scenarios: Option<PathBuf>,
 }
 
-/// What the trace lacks at the state before one step: the actor's action before clipping and
-/// what the teacher would have done (the curvatures are the trace's own `q`).
-struct Row {
+/// One state of the episode as the simulator has it.
+struct State {
     error: f64,
     clearance: f64,
+    q: [f64; 3],
+    tip: Point,
+    obstacles: Vec<Point>,
+}
+
+impl State {
+    fn of(env: &Env) -> State {
+        State { error: env.error(), clearance: env.clearance(), q: *env.q(), tip: env.tip(), obstacles: env.obstacles().to_vec() }
+    }
+
+    /// The state's columns, in the header's order around the action and label columns.
+    fn columns(&self) -> (String, String) {
+        let [q1, q2, q3] = self.q;
+        let before = format!("{:.6},{:.6},{q1:.4},{q2:.4},{q3:.4}", self.error, self.clearance);
+        let mut after = format!("{:.6},{:.6}", self.tip[0], self.tip[1]);
+        for [x, y] in &self.obstacles {
+            after.push_str(&format!(",{x:.6},{y:.6}"));
+        }
+        (before, after)
+    }
+}
+
+/// A state before one step, with the actor's action before clipping and what the teacher would
+/// have done there.
+struct Row {
+    state: State,
     action: [f32; 3],
     label: [f32; 3],
 }
@@ -55,8 +84,7 @@ impl Controller for Labelled {
         self.actor.act_batch(envs, obs, actions);
         let mut label = [0.0f32; 3];
         self.teacher.label_batch(envs, Some(&*actions), &mut label);
-        let env = envs[0];
-        self.rows.push(Row { error: env.error(), clearance: env.clearance(), action: [actions[0], actions[1], actions[2]], label });
+        self.rows.push(Row { state: State::of(envs[0]), action: [actions[0], actions[1], actions[2]], label });
     }
 }
 
@@ -77,15 +105,17 @@ pub fn trace(a: TraceArgs) -> Result<()> {
         teacher: OracleController::new(cfg.worker.oracle),
         rows: Vec::new(),
     };
-    let trace = trace_episode(&mut env, &mut ctrl)?;
-    outln!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3")?;
-    for (t, (r, q)) in ctrl.rows.iter().zip(&trace.q).enumerate() {
-        let [q1, q2, q3] = *q;
+    let rec = trace_episode(&mut env, &mut ctrl)?.record;
+    let obstacle_columns: String = (1..=env.obstacles().len()).map(|i| format!(",obstacle{i}_x,obstacle{i}_y")).collect();
+    outln!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3,tip_x,tip_y{obstacle_columns}")?;
+    for (t, r) in ctrl.rows.iter().enumerate() {
+        let (before, after) = r.state.columns();
         let [a1, a2, a3] = r.action;
         let [l1, l2, l3] = r.label;
-        outln!("{t},{:.6},{:.6},{q1:.4},{q2:.4},{q3:.4},{a1:.5},{a2:.5},{a3:.5},{l1:.5},{l2:.5},{l3:.5}", r.error, r.clearance)?;
+        outln!("{t},{before},{a1:.5},{a2:.5},{a3:.5},{l1:.5},{l2:.5},{l3:.5},{after}")?;
     }
-    let rec = &trace.record;
+    let (before, after) = State::of(&env).columns();
+    outln!("{},{before},,,,,,,{after}", ctrl.rows.len())?;
     eprintln!("episode {}: {:?} after {} steps, final error {:.4} m", rec.seed, rec.status, rec.steps, rec.final_error);
     Ok(())
 }
