@@ -37,25 +37,24 @@ pub struct TraceArgs {
     scenarios: Option<PathBuf>,
 }
 
-/// One state of the episode as the simulator has it.
+/// What the trace lacks at one state (its curvatures and tip are the trace's own `q` and `tips`).
 struct State {
     error: f64,
     clearance: f64,
-    q: [f64; 3],
-    tip: Point,
     obstacles: Vec<Point>,
 }
 
 impl State {
     fn of(env: &Env) -> State {
-        State { error: env.error(), clearance: env.clearance(), q: *env.q(), tip: env.tip(), obstacles: env.obstacles().to_vec() }
+        State { error: env.error(), clearance: env.clearance(), obstacles: env.obstacles().to_vec() }
     }
 
-    /// The state's columns, in the header's order around the action and label columns.
-    fn columns(&self) -> (String, String) {
-        let [q1, q2, q3] = self.q;
+    /// The state's columns with `q` and `tip`, in the header's order around the action and label
+    /// columns.
+    fn columns(&self, q: &[f64; 3], tip: &Point) -> (String, String) {
+        let [q1, q2, q3] = *q;
         let before = format!("{:.6},{:.6},{q1:.4},{q2:.4},{q3:.4}", self.error, self.clearance);
-        let mut after = format!("{:.6},{:.6}", self.tip[0], self.tip[1]);
+        let mut after = format!("{:.6},{:.6}", tip[0], tip[1]);
         for [x, y] in &self.obstacles {
             after.push_str(&format!(",{x:.6},{y:.6}"));
         }
@@ -105,17 +104,19 @@ pub fn trace(a: TraceArgs) -> Result<()> {
         teacher: OracleController::new(cfg.worker.oracle),
         rows: Vec::new(),
     };
-    let rec = trace_episode(&mut env, &mut ctrl)?.record;
+    let trace = trace_episode(&mut env, &mut ctrl)?;
     let obstacle_columns: String = (1..=env.obstacles().len()).map(|i| format!(",obstacle{i}_x,obstacle{i}_y")).collect();
     outln!("step,error,clearance,q1,q2,q3,action1,action2,action3,label1,label2,label3,tip_x,tip_y{obstacle_columns}")?;
     for (t, r) in ctrl.rows.iter().enumerate() {
-        let (before, after) = r.state.columns();
+        let (before, after) = r.state.columns(&trace.q[t], &trace.tips[t]);
         let [a1, a2, a3] = r.action;
         let [l1, l2, l3] = r.label;
         outln!("{t},{before},{a1:.5},{a2:.5},{a3:.5},{l1:.5},{l2:.5},{l3:.5},{after}")?;
     }
-    let (before, after) = State::of(&env).columns();
-    outln!("{},{before},,,,,,,{after}", ctrl.rows.len())?;
+    let end = ctrl.rows.len();
+    let (before, after) = State::of(&env).columns(&trace.q[end], &trace.tips[end]);
+    outln!("{end},{before},,,,,,,{after}")?;
+    let rec = &trace.record;
     eprintln!("episode {}: {:?} after {} steps, final error {:.4} m", rec.seed, rec.status, rec.steps, rec.final_error);
     Ok(())
 }
