@@ -7,7 +7,8 @@ obstacle slots, training scenario) and the action for one observation (zeros unl
 given). With `obstacle_order` "nearest-first", slot 1 holds the obstacle nearest the tip (the
 backbone with body collision), slot 2 the next, and so on. The forward pass is the paper's
 eq. 24: hidden layers `act(W x + b)` (ReLU, leaky ReLU 0.01 or tanh, per `spec.activation`),
-then `tanh(W x + b)`.
+then `tanh(W x + b)`. A multiple-choice actor (`ddpg.action_heads = K`, last layer `4K` wide)
+gives K candidate actions of 3, then K scores; it acts with the highest-scoring candidate.
 """
 import argparse
 import json
@@ -26,7 +27,11 @@ def actor_forward(tensors, spec, obs):
     for i in range(layers):
         h = tensors[f"actor.l{i}.weight"] @ h + tensors[f"actor.l{i}.bias"]
         h = act(h) if i < layers - 1 else np.tanh(h)
-    return h
+    if spec["out_dim"] == 3:
+        return h
+    heads = spec["out_dim"] // 4
+    k = int(np.argmax(h[3 * heads:]))
+    return h[3 * k:3 * k + 3]
 
 
 def main():

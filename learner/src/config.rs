@@ -291,6 +291,18 @@ impl TrainConfig {
         if d.batch_size == 0 {
             return bad("ddpg.batch_size", "must be at least 1, got 0".into());
         }
+        if !(1..=crl_shared::action_heads::MAX_HEADS).contains(&d.action_heads) {
+            return bad("ddpg.action_heads", format!("must lie in 1..={}, got {}", crl_shared::action_heads::MAX_HEADS, d.action_heads));
+        }
+        if d.action_heads > 1 && self.learner != LearnerKind::Dagger {
+            return bad(
+                "ddpg.action_heads",
+                format!(
+                    "a multiple-choice actor learns from labels (learner = \"dagger\"); {:?} has a critic that takes one action",
+                    self.learner
+                ),
+            );
+        }
         for (f, o) in [("ddpg.actor_optim", &d.actor_optim), ("ddpg.critic_optim", &d.critic_optim)] {
             if !(o.lr.is_finite() && o.lr > 0.0) {
                 return bad(&format!("{f}.lr"), format!("must be a positive number, got {}", o.lr));
@@ -429,6 +441,28 @@ mod tests {
                 _ => o.follow_min_norm = value,
             }
             assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");
+        }
+    }
+
+    /// A multiple-choice actor needs DAgger's labels and at most `MAX_HEADS` heads; 0 is refused.
+    #[test]
+    fn action_heads_are_checked_against_the_learner_and_their_range() {
+        for (learner, heads, refused) in [
+            (LearnerKind::Dagger, 4, None),
+            (LearnerKind::Ddpg, 1, None),
+            (LearnerKind::Ddpg, 2, Some("learns from labels")),
+            (LearnerKind::Td3, 4, Some("learns from labels")),
+            (LearnerKind::Dagger, 0, Some("must lie in 1..=16, got 0")),
+            (LearnerKind::Dagger, 17, Some("got 17")),
+        ] {
+            let mut cfg = TrainConfig { learner, ..TrainConfig::default() };
+            cfg.ddpg.action_heads = heads;
+            cfg.worker.label_actions = learner == LearnerKind::Dagger;
+            match (cfg.validate(), refused) {
+                (Ok(()), None) => {}
+                (Err(e), Some(why)) => assert!(e.contains("`ddpg.action_heads`") && e.contains(why), "{e}"),
+                (got, want) => panic!("{learner:?} with {heads} heads: {got:?}, expected {want:?}"),
+            }
         }
     }
 

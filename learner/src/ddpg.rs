@@ -43,6 +43,10 @@ pub struct DdpgConfig {
     pub bc_weight: f64,
     /// Loss of the regression onto labels: DAgger's update and the behaviour-cloning term.
     pub bc_loss: BcLoss,
+    /// Candidate actions of the actor (`crl_shared::action_heads`): 1 is the paper's actor; `K >= 2`
+    /// is a multiple-choice actor, trained by a winner-takes-all regression (DAgger only, since a
+    /// critic takes one action).
+    pub action_heads: usize,
     /// Threads of the fused update's matrix products (the result is bit-identical for any count).
     /// 1 by default: two threads took 0.67-1.25x the one-thread time in the bench on the machines
     /// measured, and a training run's second core is already busy with the rollout worker
@@ -66,6 +70,7 @@ impl Default for DdpgConfig {
             threads: 1,
             bc_weight: 0.0,
             bc_loss: BcLoss::Mse,
+            action_heads: 1,
         }
     }
 }
@@ -181,12 +186,20 @@ pub struct Ddpg {
     pub(crate) sac: Option<crate::sac::SacState>,
 }
 
+/// The actor's output width: the action, or a multiple-choice actor's candidates and scores.
+fn actor_width(cfg: &DdpgConfig, act_dim: usize) -> usize {
+    match cfg.action_heads {
+        0 | 1 => act_dim,
+        k => k * (act_dim + 1),
+    }
+}
+
 /// Network shapes for an observation and action size.
 pub fn network_specs(cfg: &DdpgConfig, obs_dim: usize, act_dim: usize) -> (MlpSpec, MlpSpec) {
     let (ah, aa) = cfg.actor_architecture.spec();
     let (ch, ca) = cfg.critic_architecture.spec();
     (
-        MlpSpec { in_dim: obs_dim, hidden: ah, out_dim: act_dim, activation: aa, output: OutputActivation::Tanh },
+        MlpSpec { in_dim: obs_dim, hidden: ah, out_dim: actor_width(cfg, act_dim), activation: aa, output: OutputActivation::Tanh },
         MlpSpec { in_dim: obs_dim + act_dim, hidden: ch, out_dim: 1, activation: ca, output: OutputActivation::Linear },
     )
 }

@@ -15,6 +15,7 @@ use candle_core::{bail, CpuStorage, Result, Storage, StorageRef, Var};
 use crl_shared::network::{Activation, Mlp, OutputActivation};
 
 use crate::ddpg::{BcLoss, Ddpg, UpdateStats};
+use crate::label_loss::{label_regression, Regression};
 use crate::optim::Adam;
 use crate::replay::Batch;
 use crate::sgemm::{Matmul as Mm, Operand};
@@ -236,16 +237,6 @@ fn critic_step(critic: &Mlp, opt: &mut Adam, b: &Batch, s: &mut FusedScratch, mm
 
 /// The weight of row `i`: its importance-sampling weight, or 1 for a uniform batch.
 /// `d|x|/dx`, taken as 0 at 0 (a label met exactly pulls no way).
-fn sign(x: f32) -> f32 {
-    if x > 0.0 {
-        1.0
-    } else if x < 0.0 {
-        -1.0
-    } else {
-        0.0
-    }
-}
-
 fn row_weight(b: &Batch, i: usize) -> f32 {
     b.weights.get(i).copied().unwrap_or(1.0)
 }
@@ -377,30 +368,23 @@ impl Ddpg {
         mm: &mut Mm,
     ) -> f32 {
         forward(&self.actor, ap, &demo.obs, demo.len, &mut s.actor_acts, mm);
-        let mu = s.actor_acts.layers.last().expect("layers");
-        let count = mu.len() as f32;
-        let width = self.actor.spec().out_dim;
-        let l1 = self.cfg.bc_loss == BcLoss::L1;
-        let loss = mu.iter().zip(&demo.actions).map(|(m, t)| if l1 { (m - t).abs() } else { (m - t) * (m - t) }).sum::<f32>() / count;
-        s.label_errors.clear();
-        s.label_errors.extend(
-            mu.chunks(width)
-                .zip(demo.actions.chunks(width))
-                .map(|(m, t)| m.iter().zip(t).map(|(m, t)| (m - t) * (m - t)).sum::<f32>().sqrt()),
-        );
-        s.d_mu.clear();
-        s.d_mu.extend(mu.iter().zip(&demo.actions).enumerate().map(|(k, (m, t))| {
-            let slope = if l1 { sign(m - t) } else { 2.0 * (m - t) };
-            weight * row_weight(demo, k / width) * slope / count
-        }));
+        let regression = Regression {
+            out: s.actor_acts.layers.last().expect("layers"),
+            labels: &demo.actions,
+            act_dim: demo.actions.len() / demo.len.max(1),
+            heads: self.cfg.action_heads,
+            l1: self.cfg.bc_loss == BcLoss::L1,
+        };
+        let loss = label_regression(&regression, |i| row_weight(demo, i), weight, &mut s.label_errors, &mut s.d_mu);
         grads.resize_with(ap.guards.len(), Vec::new);
         backward(&self.actor, ap, &demo.obs, demo.len, &s.actor_acts, &s.d_mu, Some(grads), None, &mut s.back, mm);
         loss
     }
 
     /// One behaviour-cloning step: the actor regresses onto the batch's actions
-    /// (`mean (mu(s) - a)^2`, or `mean |mu(s) - a|` with [`BcLoss::L1`]), through the same fused
-    /// backward pass. Returns the loss.
+    /// (`mean (mu(s) - a)^2`, or `mean |mu(s) - a|` with [`BcLoss::L1`]; a multiple-choice actor
+    /// by `crate::label_loss`'s winner-takes-all), through the same fused backward pass. Returns
+    /// the loss.
     pub fn behaviour_clone_fused(&mut self, b: &Batch, s: &mut FusedScratch, mm: &mut Mm) -> Result<f32> {
         flush_denormals();
         let mut grads = std::mem::take(&mut s.actor_grads);
@@ -605,6 +589,32 @@ mod tests {
             last = agent.behaviour_clone_fused(&b, &mut s, &mut mm).unwrap();
         }
         assert!(last < 0.05 * first, "loss {first} -> {last}");
+    }
+
+    /// Labels that disagree at the same states, half `+0.8` and half `-0.8` in every component:
+    /// one head fits their mean, a standstill; two heads each take one side, and the actor acts
+    /// with a full move.
+    #[test]
+    fn a_multiple_choice_actor_commits_where_one_head_averages_disagreeing_labels() {
+        let mut b = batch(64, 9, 0.0);
+        // Rows 2i and 2i + 1 are the same state with opposite labels.
+        b.obs = (0..64 * 9).map(|i| b.obs[(i / 18) * 18 + i % 9]).collect();
+        b.actions = (0..64 * 3).map(|i| if (i / 3) % 2 == 0 { 0.8 } else { -0.8 }).collect();
+        let mean_move = |heads: usize| {
+            let cfg = DdpgConfig { actor_architecture: Architecture::A1, action_heads: heads, ..DdpgConfig::default() };
+            let mut agent = Ddpg::new(cfg, 9, 3, 6).unwrap();
+            let (mut s, mut mm) = (FusedScratch::default(), Mm::new(best_kernel(), 1));
+            for _ in 0..400 {
+                agent.behaviour_clone_fused(&b, &mut s, &mut mm).unwrap();
+            }
+            let actor = crl_shared::inference::MlpInference::from_mlp(agent.actor()).unwrap();
+            let actions = actor.act(&b.obs, 64).unwrap();
+            assert_eq!(actions.len(), 64 * 3);
+            actions.iter().map(|a| a.abs()).sum::<f32>() / actions.len() as f32
+        };
+        let (one, two) = (mean_move(1), mean_move(2));
+        assert!(one < 0.1, "one head: mean |action| {one}");
+        assert!(two > 0.7, "two heads: mean |action| {two}");
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub mod core;
 pub mod ddpg;
 pub mod figures;
 pub mod fused;
+pub mod label_loss;
 pub mod nstep;
 pub mod optim;
 pub mod priority;

@@ -379,7 +379,7 @@ impl RolloutWorker {
         let demonstrating = self.is_demonstrating();
         let learner_acts = !random && !demonstrating;
         if learner_acts {
-            self.actions = self.actor.forward_with(self.kernel, self.envs.obs(), n).map_err(candle_core::Error::msg)?;
+            self.actions = self.actor.act_with(self.kernel, self.envs.obs(), n).map_err(candle_core::Error::msg)?;
         }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();

@@ -5,7 +5,9 @@
 //! `actor.l{i}.bias` `(out,)`, f32 little-endian, and these metadata keys (JSON strings):
 //! `spec` (the `MlpSpec`), `observation` (the `ObservationLayout`; its `order` says whether the
 //! obstacle slots are in the scenario's order or nearest first), `observation_fields` (component
-//! names), `env` (the full `EnvConfig` it was trained on), `scenario`, `version`. From Python:
+//! names), `env` (the full `EnvConfig` it was trained on), `scenario`, `version`. The last
+//! layer is 3 wide (the action) or `4K` wide (a multiple-choice actor with `K` heads:
+//! `crate::action_heads`). From Python:
 //! `safetensors.numpy.load_file(path)` and `safe_open(path, "np").metadata()`.
 
 use std::collections::HashMap;
@@ -89,6 +91,7 @@ impl ExportedActor {
             return Err(format!("format is {:?}, expected {ACTOR_FORMAT:?}", get("format")?));
         }
         let spec: MlpSpec = serde_json::from_str(get("spec")?).map_err(|e| format!("metadata `spec`: {e}"))?;
+        crate::action_heads::heads_for_width(spec.out_dim).map_err(|e| format!("metadata `spec`: {e}"))?;
         let env: EnvConfig = serde_json::from_str(get("env")?).map_err(|e| format!("metadata `env`: {e}"))?;
         env.validate().map_err(|e| format!("metadata `env`: {e}"))?;
         let version: u64 = get("version")?.parse().map_err(|e| format!("metadata `version`: {e}"))?;
@@ -248,6 +251,29 @@ mod tests {
         let back = ExportedActor { weights: still.widened_to(&seeing).unwrap(), env: seeing, scenario: "medium".into(), version: 1 };
         let err = back.widened_to(&env).unwrap_err();
         assert!(err.contains("`vx_obs1/V`"), "{err}");
+    }
+
+    /// A multiple-choice actor (4K outputs) round trips and acts with one of its candidates; a
+    /// last layer of any other width than 3 or 4K is refused on load, before anything runs it.
+    #[test]
+    fn a_multiple_choice_actor_loads_and_other_output_widths_are_refused() {
+        let one = actor();
+        for (width, ok) in [(8, true), (16, true), (5, false), (6, false), (4, false)] {
+            let spec = MlpSpec { out_dim: width, ..one.weights.spec.clone() };
+            let net = Mlp::new(spec, 0.5, 4, &Device::Cpu).unwrap();
+            let a = ExportedActor { weights: net.to_weights().unwrap(), ..one.clone() };
+            match ExportedActor::from_bytes(&a.to_bytes().unwrap()) {
+                Ok(back) => {
+                    assert!(ok, "width {width} loaded");
+                    let actor = crate::inference::MlpInference::from_weights(&back.weights).unwrap();
+                    let x = vec![0.3; back.weights.spec.in_dim];
+                    let (out, action) = (actor.forward(&x, 1).unwrap(), actor.act(&x, 1).unwrap());
+                    let k = crate::action_heads::chosen_head(&out, width / 4);
+                    assert_eq!(action, out[3 * k..3 * k + 3].to_vec(), "width {width}");
+                }
+                Err(e) => assert!(!ok && e.contains(&format!("got {width}")), "width {width}: {e}"),
+            }
+        }
     }
 
     #[test]

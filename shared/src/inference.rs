@@ -198,6 +198,18 @@ impl MlpInference {
         }
         Ok(input)
     }
+
+    /// The actions of `rows` observations: the forward pass, then for a multiple-choice actor
+    /// each row's chosen candidate (`crate::action_heads`). What everything that acts calls.
+    pub fn act(&self, x: &[f32], rows: usize) -> Result<Vec<f32>, String> {
+        self.act_with(DenseKernel::best(), x, rows)
+    }
+
+    /// [`Self::act`] on a chosen kernel.
+    pub fn act_with(&self, kernel: DenseKernel, x: &[f32], rows: usize) -> Result<Vec<f32>, String> {
+        let heads = crate::action_heads::heads_for_width(self.spec.out_dim)?;
+        Ok(crate::action_heads::select_actions(self.forward_with(kernel, x, rows)?, rows, heads))
+    }
 }
 
 /// A trained actor as a [`crate::controller::Controller`]: deterministic, one forward per batch.
@@ -227,7 +239,7 @@ impl crate::controller::Controller for ActorPolicy {
     fn act_batch(&mut self, envs: &[&crate::env::Env], obs: &[f32], actions: &mut [f32]) {
         // Observations come from the simulator, so they are of the declared size; a size
         // mismatch here would be a bug in this crate, not bad input.
-        let out = self.actor.forward(obs, envs.len()).expect("actor forward on simulator observations");
+        let out = self.actor.act(obs, envs.len()).expect("actor forward on simulator observations");
         actions.copy_from_slice(&out);
     }
 }

@@ -17,7 +17,9 @@
 //! - [`controller`], [`evaluation`]: what picks actions, and the evaluation protocol.
 //! - [`network`]: the actor and critic MLPs (candle), their weights as plain data.
 //! - [`inference`]: the actor's forward pass on plain slices, and the actor as a controller.
+//! - [`action_heads`]: an actor's output as an action (one head, or a multiple-choice actor's pick).
 
+pub mod action_heads;
 pub mod config;
 pub mod controller;
 pub mod env;

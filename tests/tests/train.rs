@@ -82,6 +82,7 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
         let out = std::process::Command::new("python3").arg(script).arg(&actor).arg("--obs").arg(&obs).output().unwrap();
         let py: Value = serde_json::from_str(&ok(&out)).unwrap();
         assert_eq!(py["spec"]["in_dim"], in_dim);
+        assert_eq!(py["action"].as_array().unwrap().len(), 3);
         for (a, b) in py["action"].as_array().unwrap().iter().zip(rust["action"].as_array().unwrap()) {
             assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5, "python {a} vs crl {b}");
         }
@@ -192,5 +193,74 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
     assert_eq!(kept.iter().filter(|p| p.exists()).count(), kept.len(), "with none usable, nothing is moved");
     let bad = crl(&["eval", "--policy", cfg.to_str().unwrap()]);
     assert_eq!(bad.status.code(), Some(2));
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// A DAgger run with a two-head multiple-choice actor (`ddpg.action_heads`), on a tiny budget.
+const TINY_MULTIPLE_CHOICE: &str = r#"
+scenario = "easy"
+seed = 4
+learner = "dagger"
+[ddpg]
+actor_architecture = "A1"
+batch_size = 32
+action_heads = 2
+[env]
+max_steps = 60
+[worker]
+num_envs = 2
+demonstrator = "oracle"
+label_actions = true
+[worker.oracle]
+grid_step = 0.5
+[schedule]
+total_env_steps = 240
+min_replay = 64
+eval_every_env_steps = 240
+eval_episodes = 2
+final_eval_episodes = 3
+"#;
+
+/// The exported multiple-choice actor's last layer holds two candidates and two scores, and
+/// every way of acting with it (`crl act`, the Python loader, `crl eval`, `crl trace`) gives one
+/// action of 3, the same one.
+#[test]
+fn a_multiple_choice_actor_acts_with_one_candidate_everywhere() {
+    let root = std::env::temp_dir().join(format!("crl-train-mc-test-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    std::fs::create_dir_all(&root).unwrap();
+    let cfg = root.join("mc.toml");
+    std::fs::write(&cfg, TINY_MULTIPLE_CHOICE).unwrap();
+    let runs = root.join("runs");
+    ok(&crl(&["train", "--config", cfg.to_str().unwrap(), "--runs-dir", runs.to_str().unwrap(), "--name", "mc"]));
+    let run = only_run(&runs);
+    let actor = run.join("actor.safetensors");
+    let obs: Vec<String> = (0..5).map(|i| format!("{:.3}", (i as f32 * 0.9).cos())).collect();
+    let obs = obs.join(",");
+    let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", &obs]))).unwrap();
+    let action: Vec<f64> = rust["action"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect();
+    assert_eq!(action.len(), 3, "{rust}");
+    let have_python = std::process::Command::new("python3")
+        .args(["-c", "import safetensors, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if have_python {
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/load_actor.py");
+        let out = std::process::Command::new("python3").arg(script).arg(&actor).arg("--obs").arg(&obs).output().unwrap();
+        let py: Value = serde_json::from_str(&ok(&out)).unwrap();
+        assert_eq!(py["spec"]["out_dim"], 8, "two candidates of 3 and two scores");
+        let theirs: Vec<f64> = py["action"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect();
+        assert_eq!(theirs.len(), 3);
+        assert!(theirs.iter().zip(&action).all(|(a, b)| (a - b).abs() < 1e-5), "python {theirs:?} vs crl {action:?}");
+    } else {
+        eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
+    }
+    let v: Value = serde_json::from_str(&ok(&crl(&["eval", "--policy", actor.to_str().unwrap(), "--episodes", "2", "--json"]))).unwrap();
+    assert_eq!(v["summary"]["episodes"], 2);
+    // The trace acts through the same controller as `crl eval` (a wider action would not fit its
+    // row), and runs to the episode's end.
+    let csv = ok(&crl(&["trace", "--run", run.to_str().unwrap(), "--seed", "1000000"]));
+    assert!(csv.lines().last().unwrap().contains(",,,,,,"), "the final state's row ends the trace: {csv}");
     std::fs::remove_dir_all(&root).ok();
 }

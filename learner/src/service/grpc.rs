@@ -253,7 +253,7 @@ impl pb::learner_server::Learner for LearnerService {
             None => return Err(Status::invalid_argument("give either observations or a task")),
         };
         let p = s.current();
-        let actions = p.actor.forward(&obs, rows).map_err(Status::internal)?;
+        let actions = p.actor.act(&obs, rows).map_err(Status::internal)?;
         Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions }))
     }
 
@@ -317,7 +317,7 @@ impl pb::learner_server::Learner for LearnerService {
         let mut steps = Vec::new();
         let mut status = EpStatus::Running;
         for _ in 0..cap {
-            let a = p.actor.forward(&env.observation(), 1).map_err(Status::internal)?;
+            let a = p.actor.act(&env.observation(), 1).map_err(Status::internal)?;
             let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
             let tip = env.tip();
             steps.push(pb::RolloutStep { curvatures: env.q().to_vec(), tip_x: tip[0], tip_y: tip[1], action: a, error: env.error() });

@@ -282,7 +282,7 @@ pub fn act(a: ActArgs) -> Result<()> {
         bail!("--obs has {} values, the actor expects {}", obs.len(), actor.weights.spec.in_dim);
     }
     let net = MlpInference::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
-    let action = net.forward(&obs, 1).map_err(anyhow::Error::msg)?;
+    let action = net.act(&obs, 1).map_err(anyhow::Error::msg)?;
     outln!("{}", json!({ "action": action, "version": actor.version }))?;
     Ok(())
 }
