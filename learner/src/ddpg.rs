@@ -186,11 +186,12 @@ pub struct Ddpg {
     pub(crate) sac: Option<crate::sac::SacState>,
 }
 
-/// The actor's output width: the action, or a multiple-choice actor's candidates and scores.
+/// The actor's output width: the action, or a multiple-choice actor's candidates (the robot's
+/// actions) and scores.
 fn actor_width(cfg: &DdpgConfig, act_dim: usize) -> usize {
     match cfg.action_heads {
         0 | 1 => act_dim,
-        k => k * (act_dim + 1),
+        k => crl_shared::action_heads::width_for_heads(k),
     }
 }
 

@@ -236,7 +236,6 @@ fn critic_step(critic: &Mlp, opt: &mut Adam, b: &Batch, s: &mut FusedScratch, mm
 }
 
 /// The weight of row `i`: its importance-sampling weight, or 1 for a uniform batch.
-/// `d|x|/dx`, taken as 0 at 0 (a label met exactly pulls no way).
 fn row_weight(b: &Batch, i: usize) -> f32 {
     b.weights.get(i).copied().unwrap_or(1.0)
 }
@@ -371,7 +370,6 @@ impl Ddpg {
         let regression = Regression {
             out: s.actor_acts.layers.last().expect("layers"),
             labels: &demo.actions,
-            act_dim: demo.actions.len() / demo.len.max(1),
             heads: self.cfg.action_heads,
             l1: self.cfg.bc_loss == BcLoss::L1,
         };

@@ -12,6 +12,9 @@
 //! candidate the labels there were nearest. The loss reported is the winner's, per component:
 //! the number the one-head loss is, so the two compare.
 
+use crl_shared::action_heads::width_for_heads;
+use crl_shared::kinematics::SECTIONS;
+
 /// The share of a label's pull that the candidates it is not nearest get, between them. It biases
 /// a winner towards the other labels: two candidates for labels of +0.8 and -0.8 at one state
 /// settle at +-0.769 (`(0.8 - 0.02 * 0.8) / 1.02`), which
@@ -22,9 +25,8 @@ pub const LOSER_SHARE: f32 = 0.02;
 pub(crate) struct Regression<'a> {
     /// The actor's outputs, `rows` rows of its width (after its tanh).
     pub out: &'a [f32],
-    /// The labels, `rows` rows of `act_dim`.
+    /// The labels, `rows` rows of `SECTIONS`.
     pub labels: &'a [f32],
-    pub act_dim: usize,
     pub heads: usize,
     /// Absolute instead of squared error.
     pub l1: bool,
@@ -40,9 +42,9 @@ pub(crate) fn label_regression(
     errors: &mut Vec<f32>,
     slope: &mut Vec<f32>,
 ) -> f32 {
-    let (a, heads) = (r.act_dim, r.heads.max(1));
+    let (a, heads) = (SECTIONS, r.heads.max(1));
     let rows = r.labels.len() / a;
-    let width = if heads == 1 { a } else { heads * (a + 1) };
+    let width = width_for_heads(heads);
     let count = (rows * a) as f32;
     let err = |m: f32, t: f32| if r.l1 { (m - t).abs() } else { (m - t) * (m - t) };
     let derr = |m: f32, t: f32| if r.l1 { sign(m - t) } else { 2.0 * (m - t) };
@@ -77,6 +79,7 @@ pub(crate) fn label_regression(
     loss / count
 }
 
+/// `d|x|/dx`, taken as 0 at 0 (a label met exactly pulls no way).
 fn sign(x: f32) -> f32 {
     if x > 0.0 {
         1.0
@@ -122,7 +125,7 @@ mod tests {
         let labels: Vec<f32> = (0..rows * 3).map(|i| (i as f32 * 1.37).cos()).collect();
         for l1 in [false, true] {
             let (mut errors, mut slope) = (Vec::new(), Vec::new());
-            let r = Regression { out: &out, labels: &labels, act_dim: 3, heads, l1 };
+            let r = Regression { out: &out, labels: &labels, heads, l1 };
             let loss = label_regression(&r, |_| 1.0, 1.0, &mut errors, &mut slope);
             assert_eq!((errors.len(), slope.len()), (rows, rows * width));
             for p in 0..out.len() {
@@ -147,7 +150,7 @@ mod tests {
         let out = [0.5, -0.25, 0.0, 1.0, 0.0, -1.0];
         let labels = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
         let (mut errors, mut slope) = (Vec::new(), Vec::new());
-        let r = Regression { out: &out, labels: &labels, act_dim: 3, heads: 1, l1: false };
+        let r = Regression { out: &out, labels: &labels, heads: 1, l1: false };
         let loss = label_regression(&r, |i| [1.0, 2.0][i], 0.5, &mut errors, &mut slope);
         assert!((loss - (0.25 + 0.0625 + 1.0 + 1.0) / 6.0).abs() < 1e-6);
         assert!((errors[0] - 0.3125f32.sqrt()).abs() < 1e-6 && (errors[1] - 2f32.sqrt()).abs() < 1e-6);
