@@ -36,6 +36,31 @@ fn ok(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// Checks that `crl act` gives one action of 3 for `obs` and, where python3 has safetensors and
+/// numpy (CI installs both; elsewhere the check says it was skipped), that
+/// `examples/load_actor.py` gives the same; returns the loader's output (spec and metadata).
+fn act_in_crl_and_python(actor: &Path, obs: &str) -> Option<Value> {
+    let numbers = |v: &Value| -> Vec<f64> { v.as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect() };
+    let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", obs]))).unwrap();
+    let action = numbers(&rust["action"]);
+    assert_eq!(action.len(), 3, "{rust}");
+    let have_python = std::process::Command::new("python3")
+        .args(["-c", "import safetensors, numpy"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    if !have_python {
+        eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
+        return None;
+    }
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/load_actor.py");
+    let out = std::process::Command::new("python3").arg(script).arg(actor).arg("--obs").arg(obs).output().unwrap();
+    let py: Value = serde_json::from_str(&ok(&out)).unwrap();
+    let theirs = numbers(&py["action"]);
+    assert!(theirs.len() == 3 && theirs.iter().zip(&action).all(|(a, b)| (a - b).abs() < 1e-5), "python {theirs:?} vs crl {action:?}");
+    Some(py)
+}
+
 fn only_run(dir: &Path) -> PathBuf {
     let runs: Vec<PathBuf> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
     assert_eq!(runs.len(), 1, "{runs:?}");
@@ -71,23 +96,8 @@ fn train_writes_a_run_directory_that_eval_resume_and_figures_use() {
     let in_dim = 4 + 1; // the default `paper` observation with easy's one obstacle
     let obs: Vec<String> = (0..in_dim).map(|i| format!("{:.3}", (i as f32 * 0.7).sin())).collect();
     let obs = obs.join(",");
-    let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", &obs]))).unwrap();
-    let have_python = std::process::Command::new("python3")
-        .args(["-c", "import safetensors, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if have_python {
-        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/load_actor.py");
-        let out = std::process::Command::new("python3").arg(script).arg(&actor).arg("--obs").arg(&obs).output().unwrap();
-        let py: Value = serde_json::from_str(&ok(&out)).unwrap();
+    if let Some(py) = act_in_crl_and_python(&actor, &obs) {
         assert_eq!(py["spec"]["in_dim"], in_dim);
-        assert_eq!(py["action"].as_array().unwrap().len(), 3);
-        for (a, b) in py["action"].as_array().unwrap().iter().zip(rust["action"].as_array().unwrap()) {
-            assert!((a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-5, "python {a} vs crl {b}");
-        }
-    } else {
-        eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
     }
 
     // The trace of one held-out episode is that episode as `crl eval` runs it: a row per step,
@@ -237,24 +247,8 @@ fn a_multiple_choice_actor_acts_with_one_candidate_everywhere() {
     let actor = run.join("actor.safetensors");
     let obs: Vec<String> = (0..5).map(|i| format!("{:.3}", (i as f32 * 0.9).cos())).collect();
     let obs = obs.join(",");
-    let rust: Value = serde_json::from_str(&ok(&crl(&["act", "--policy", actor.to_str().unwrap(), "--obs", &obs]))).unwrap();
-    let action: Vec<f64> = rust["action"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect();
-    assert_eq!(action.len(), 3, "{rust}");
-    let have_python = std::process::Command::new("python3")
-        .args(["-c", "import safetensors, numpy"])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false);
-    if have_python {
-        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../examples/load_actor.py");
-        let out = std::process::Command::new("python3").arg(script).arg(&actor).arg("--obs").arg(&obs).output().unwrap();
-        let py: Value = serde_json::from_str(&ok(&out)).unwrap();
+    if let Some(py) = act_in_crl_and_python(&actor, &obs) {
         assert_eq!(py["spec"]["out_dim"], 8, "two candidates of 3 and two scores");
-        let theirs: Vec<f64> = py["action"].as_array().unwrap().iter().map(|a| a.as_f64().unwrap()).collect();
-        assert_eq!(theirs.len(), 3);
-        assert!(theirs.iter().zip(&action).all(|(a, b)| (a - b).abs() < 1e-5), "python {theirs:?} vs crl {action:?}");
-    } else {
-        eprintln!("SKIPPED: the Python loading check (python3 with safetensors and numpy not found)");
     }
     let v: Value = serde_json::from_str(&ok(&crl(&["eval", "--policy", actor.to_str().unwrap(), "--episodes", "2", "--json"]))).unwrap();
     assert_eq!(v["summary"]["episodes"], 2);
