@@ -8,8 +8,8 @@
 //! Why: a regression onto labels fits their mean, and where the labels near one state disagree
 //! (two ways round an obstacle) that mean is a standstill. A multiple-choice actor trained by a
 //! winner-takes-all regression (each label teaches the candidate nearest it, and the scores
-//! learn which candidate that was; `crl-learner`'s `fused`) can keep each way round in its own
-//! candidate and commit to one.
+//! learn which candidate that was; `crl-learner`'s `label_loss`) can keep each way round in its
+//! own candidate and commit to one.
 
 use crate::kinematics::SECTIONS;
 
