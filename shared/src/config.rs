@@ -81,6 +81,11 @@ pub enum ObservationPreset {
     /// that backbone point to the centre, its clearance and its position along the robot. For
     /// whole-body collision, where the tip's distances no longer say what collides.
     Body,
+    /// `body` plus, per obstacle, the damped least-squares action that moves that nearest backbone
+    /// point straight away from it: the tip's away action of `kinematic`, for whatever part of the
+    /// body is closest. Where the body, not the tip, is about to touch, the tip's away action can
+    /// point the wrong way.
+    BodyAway,
 }
 
 /// Parameters of the `kinematic` observation features.
@@ -214,6 +219,10 @@ pub struct EnvConfig {
     pub observe_velocities: bool,
     /// The speed, m/s, that an observed velocity component of 1 stands for.
     pub velocity_scale: f64,
+    /// Append the clipped action of the last step (zeros after a reset), after the velocities: a
+    /// reactive policy that sees which way it was going can keep going that way, where two ways
+    /// round an obstacle are nearly as good and its labels pick either.
+    pub observe_last_action: bool,
     /// Parameters of the `kinematic` observation's features.
     pub features: FeatureConfig,
     /// Reward weights.
@@ -237,6 +246,7 @@ impl Default for EnvConfig {
             obstacle_slots: 0,
             observe_velocities: false,
             velocity_scale: 0.01,
+            observe_last_action: false,
             features: FeatureConfig::default(),
             reward: RewardConfig::default(),
             generation: GenerationConfig::default(),

@@ -346,6 +346,7 @@ impl Env {
                 tip_distances: &self.tip_distances,
                 contact_distances: &self.contact_distances,
                 nearest: &self.nearest,
+                last_action: self.last_action,
             },
             out,
         );
@@ -603,6 +604,26 @@ mod tests {
             e = Env::new(seeing, still, 3).unwrap();
             assert!(e.observation()[y.len()..].iter().all(|&v| v == 0.0));
         }
+    }
+
+    #[test]
+    fn the_observed_last_action_is_the_clipped_action_of_the_last_step() {
+        use crate::config::ObservationPreset;
+        let s = ScenarioRegistry::default().get("easy").unwrap().clone();
+        let cfg = EnvConfig { observation: ObservationPreset::Body, collision: CollisionMode::Body, ..EnvConfig::default() };
+        let acting = EnvConfig { observe_last_action: true, ..cfg.clone() };
+        let (mut blind, mut e) = (Env::new(cfg, s.clone(), 5).unwrap(), Env::new(acting, s, 5).unwrap());
+        assert_eq!(e.layout().field_names()[blind.obs_dim()..], ["last_action_1", "last_action_2", "last_action_3"]);
+        assert_eq!(e.observation()[blind.obs_dim()..], [0.0; SECTIONS], "nothing was done yet");
+        for a in [[0.5, -2.0, 0.25], [-1.0, 0.0, 3.0]] {
+            e.step(&a).unwrap();
+            blind.step(&a).unwrap();
+            let (x, y) = (e.observation(), blind.observation());
+            assert_eq!(x[..y.len()], y[..], "the other fields are unchanged");
+            assert_eq!(x[y.len()..], a.map(|v: f32| v.clamp(-1.0, 1.0)));
+        }
+        e.reset(6).unwrap();
+        assert_eq!(e.observation()[blind.obs_dim()..], [0.0; SECTIONS], "a reset clears it");
     }
 
     #[test]

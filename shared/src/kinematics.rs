@@ -131,34 +131,52 @@ pub fn backbone_into(q: &Curvatures, lengths: &[f64; SECTIONS], points_per_secti
     }
 }
 
-/// Jacobian `d(x, y, heading) / dq` (paper eq. 3-5), analytic.
-///
-/// Column j is the change of section j's own translation plus the swing of everything distal to
-/// it about the end of section j: `R(Theta_{j-1}) t'(k_j) + l_j * perp(p_tip - p_j)`, and
-/// `d heading / d k_j = l_j`.
+/// Jacobian `d(x, y, heading) / dq` of the tip (paper eq. 3-5), analytic.
 pub fn jacobian(q: &Curvatures, lengths: &[f64; SECTIONS]) -> [[f64; SECTIONS]; 3] {
-    // Joint positions p_0 .. p_3 and the frame angles Theta_0 .. Theta_2.
+    point_jacobian(q, lengths, lengths.iter().sum())
+}
+
+/// Jacobian `d(x, y, heading) / dq` of the backbone point `arc` metres from the base (clamped to
+/// the robot's length), analytic.
+///
+/// For the point in section j at `u` metres into it, column j is `R(Theta_{j-1}) t'(k_j, u)`;
+/// column i < j is section i's own translation change plus the swing of everything distal to it
+/// about the end of section i, `R(Theta_{i-1}) t'(k_i) + l_i * perp(p - p_i)`; sections beyond j
+/// do not move the point. `d heading / d k_i` is `l_i`, and `u` for section j.
+pub fn point_jacobian(q: &Curvatures, lengths: &[f64; SECTIONS], arc: f64) -> [[f64; SECTIONS]; 3] {
+    // The section the point lies on, and how far into it; the tip belongs to the last section.
+    let (mut section, mut u) = (SECTIONS - 1, 0.0);
+    let mut start = 0.0;
+    for (i, &l) in lengths.iter().enumerate() {
+        if arc <= start + l || i == SECTIONS - 1 {
+            (section, u) = (i, (arc - start).clamp(0.0, l));
+            break;
+        }
+        start += l;
+    }
+    // Joint positions p_0 .. p_j and the frame angles Theta_0 .. Theta_j, then the point itself.
     let mut joints = [[0.0_f64; 2]; SECTIONS + 1];
     let mut angles = [0.0_f64; SECTIONS];
     let mut angle = 0.0;
-    for i in 0..SECTIONS {
+    for i in 0..=section {
         angles[i] = angle;
+        let l = if i == section { u } else { lengths[i] };
         let (s0, c0) = angle.sin_cos();
-        let (tx, ty) = section_translation(q[i], lengths[i]);
+        let (tx, ty) = section_translation(q[i], l);
         joints[i + 1] = [joints[i][0] + c0 * tx + s0 * ty, joints[i][1] - s0 * tx + c0 * ty];
-        angle += q[i] * lengths[i];
+        angle += q[i] * l;
     }
-    let tip = joints[SECTIONS];
+    let point = joints[section + 1];
     let mut jac = [[0.0; SECTIONS]; 3];
-    for j in 0..SECTIONS {
-        let l = lengths[j];
-        let (s0, c0) = angles[j].sin_cos();
-        let (dtx, dty) = section_translation_derivative(q[j], l);
-        // A clockwise turn d(phi) of a vector w about p_j changes it by (w_y, -w_x) d(phi).
-        let w = [tip[0] - joints[j + 1][0], tip[1] - joints[j + 1][1]];
-        jac[0][j] = c0 * dtx + s0 * dty + l * w[1];
-        jac[1][j] = -s0 * dtx + c0 * dty - l * w[0];
-        jac[2][j] = l;
+    for i in 0..=section {
+        let l = if i == section { u } else { lengths[i] };
+        let (s0, c0) = angles[i].sin_cos();
+        let (dtx, dty) = section_translation_derivative(q[i], l);
+        // A clockwise turn d(phi) of a vector w about p_i changes it by (w_y, -w_x) d(phi).
+        let w = [point[0] - joints[i + 1][0], point[1] - joints[i + 1][1]];
+        jac[0][i] = c0 * dtx + s0 * dty + l * w[1];
+        jac[1][i] = -s0 * dtx + c0 * dty - l * w[0];
+        jac[2][i] = l;
     }
     jac
 }
@@ -319,6 +337,30 @@ mod tests {
                     prop_assert!(close(a[r][c], n[r][c], 1e-8), "J[{r}][{c}]: {} vs {}", a[r][c], n[r][c]);
                 }
             }
+        }
+
+        /// Every backbone point's Jacobian against central differences of [`backbone`] itself, at
+        /// the arc lengths the `body` observation names its nearest points by.
+        #[test]
+        fn point_jacobian_equals_central_differences_of_the_backbone(k1 in -4.0..16.0f64, k2 in -4.0..16.0f64, k3 in -4.0..16.0f64) {
+            let (q, per, eps) = ([k1, k2, k3], 10, NUMERIC_JACOBIAN_EPS);
+            let at = |q: &Curvatures| backbone(q, &L, per);
+            for idx in 1..=SECTIONS * per {
+                let (section, part) = ((idx - 1) / per, ((idx - 1) % per + 1) as f64 / per as f64);
+                let arc = L[..section].iter().sum::<f64>() + part * L[section];
+                let a = point_jacobian(&q, &L, arc);
+                for c in 0..SECTIONS {
+                    let (mut plus, mut minus) = (q, q);
+                    plus[c] += eps;
+                    minus[c] -= eps;
+                    for r in 0..2 {
+                        let n = (at(&plus)[idx][r] - at(&minus)[idx][r]) / (2.0 * eps);
+                        prop_assert!(close(a[r][c], n, 1e-8), "point {idx} J[{r}][{c}]: {} vs {n}", a[r][c]);
+                    }
+                }
+            }
+            prop_assert_eq!(point_jacobian(&q, &L, L.iter().sum()), jacobian(&q, &L));
+            prop_assert_eq!(point_jacobian(&q, &L, 0.0), [[0.0; SECTIONS]; 3], "the base never moves");
         }
     }
 

@@ -5,7 +5,7 @@ use serde::Serialize;
 
 use crate::config::{EnvConfig, FeatureConfig, ObservationPreset, ObstacleOrder};
 use crate::geometry::Point;
-use crate::kinematics::{damped_inverse, jacobian, rate_limited_action, Curvatures, SECTIONS};
+use crate::kinematics::{damped_inverse, jacobian, point_jacobian, rate_limited_action, Curvatures, SECTIONS};
 
 /// What an observation is made from.
 #[derive(Debug, Clone, Copy)]
@@ -27,6 +27,8 @@ pub struct ObservationInputs<'a> {
     pub contact_distances: &'a [f64],
     /// Per obstacle, that nearest checked point (`body` only; may be empty otherwise).
     pub nearest: &'a [NearestPoint],
+    /// The clipped action of the last step (read only with `observe_last_action`).
+    pub last_action: [f32; SECTIONS],
 }
 
 /// Where the robot comes nearest to one obstacle.
@@ -61,8 +63,10 @@ pub struct ObservationLayout {
     pub max_step: f64,
     /// `kinematic`: feature parameters.
     pub features: FeatureConfig,
-    /// When set, each obstacle's velocity divided by this (m/s) ends the vector.
+    /// When set, each obstacle's velocity divided by this (m/s) follows the preset's fields.
     pub velocity_scale: Option<f64>,
+    /// Whether the last step's action follows them.
+    pub last_action: bool,
 }
 
 impl ObservationLayout {
@@ -82,14 +86,23 @@ impl ObservationLayout {
             max_step: cfg.robot.kdot_max * cfg.robot.dt,
             features: cfg.features,
             velocity_scale: cfg.observe_velocities.then_some(cfg.velocity_scale),
+            last_action: cfg.observe_last_action,
         }
     }
 
     /// Length of the vector: `4 + N` (`paper`), `7 + 3N` (`rich`), `10 + 6N` (`kinematic`) or
-    /// `10 + 10N` (`body`), plus `2N` with observed velocities, plus `N` presence flags with
-    /// fixed slots.
+    /// `10 + 10N` (`body`) or `10 + 13N` (`body-away`), plus `2N` with observed velocities, plus
+    /// `N` presence flags with fixed slots, plus 3 with the last action observed.
     pub fn dim(&self) -> usize {
-        self.dim_without_velocities() + self.velocity_fields() + self.mask_fields()
+        self.dim_without_velocities() + self.velocity_fields() + self.last_action_fields() + self.mask_fields()
+    }
+
+    fn last_action_fields(&self) -> usize {
+        if self.last_action {
+            SECTIONS
+        } else {
+            0
+        }
     }
 
     fn mask_fields(&self) -> usize {
@@ -106,6 +119,7 @@ impl ObservationLayout {
             ObservationPreset::Rich => 4 + SECTIONS + 3 * self.obstacles,
             ObservationPreset::Kinematic => 4 + 2 * SECTIONS + 6 * self.obstacles,
             ObservationPreset::Body => 4 + 2 * SECTIONS + 10 * self.obstacles,
+            ObservationPreset::BodyAway => 4 + 2 * SECTIONS + 13 * self.obstacles,
         }
     }
 
@@ -125,7 +139,7 @@ impl ObservationLayout {
                 names.extend(["x", "y", "x_goal", "y_goal"].map(String::from));
                 names.extend((1..=self.obstacles).map(|i| format!("d_{i}")));
             }
-            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body | ObservationPreset::BodyAway => {
                 names.extend(["x/L", "y/L", "(x_goal-x)/L", "(y_goal-y)/L"].map(String::from));
                 names.extend((1..=SECTIONS).map(|i| format!("k{i}_scaled")));
                 for i in 1..=self.obstacles {
@@ -137,7 +151,7 @@ impl ObservationLayout {
                         names.extend((1..=SECTIONS).map(|k| format!("away{i}_action_{k}")));
                     }
                 }
-                if self.preset == ObservationPreset::Body {
+                if self.sees_the_body() {
                     for i in 1..=self.obstacles {
                         names.extend([
                             format!("(x_obs{i}-x_near{i})/L"),
@@ -147,12 +161,20 @@ impl ObservationLayout {
                         ]);
                     }
                 }
+                if self.preset == ObservationPreset::BodyAway {
+                    for i in 1..=self.obstacles {
+                        names.extend((1..=SECTIONS).map(|k| format!("near_away{i}_action_{k}")));
+                    }
+                }
             }
         }
         if self.velocity_scale.is_some() {
             for i in 1..=self.obstacles {
                 names.extend([format!("vx_obs{i}/V"), format!("vy_obs{i}/V")]);
             }
+        }
+        if self.last_action {
+            names.extend((1..=SECTIONS).map(|k| format!("last_action_{k}")));
         }
         if self.masked {
             names.extend((1..=self.obstacles).map(|i| format!("present_{i}")));
@@ -197,6 +219,8 @@ impl ObservationLayout {
                 *m = if i < x.obstacles.len() { 1.0 } else { 0.0 };
             }
         }
+        let (out, last_action_out) = out.split_at_mut(out.len() - self.last_action_fields());
+        last_action_out.copy_from_slice(&x.last_action[..last_action_out.len()]);
         let (out, velocity_out) = out.split_at_mut(self.dim_without_velocities());
         if let Some(scale) = self.velocity_scale {
             // Obstacles that stay put have no velocities: zeros.
@@ -214,7 +238,7 @@ impl ObservationLayout {
                     *o = *d as f32;
                 }
             }
-            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body => {
+            ObservationPreset::Rich | ObservationPreset::Kinematic | ObservationPreset::Body | ObservationPreset::BodyAway => {
                 let s = 1.0 / self.length_scale;
                 out[0] = (tx * s) as f32;
                 out[1] = (ty * s) as f32;
@@ -234,7 +258,7 @@ impl ObservationLayout {
                     let start = 4 + SECTIONS + 3 * self.obstacles;
                     self.write_features(x, &mut out[start..start + SECTIONS * (1 + self.obstacles)]);
                 }
-                if self.preset == ObservationPreset::Body {
+                if self.sees_the_body() {
                     let start = 4 + 2 * SECTIONS + 6 * self.obstacles;
                     for (i, ((c, n), d)) in x.obstacles.iter().zip(x.nearest).zip(x.contact_distances).enumerate() {
                         let o = &mut out[start + 4 * i..start + 4 * i + 4];
@@ -244,31 +268,61 @@ impl ObservationLayout {
                         o[3] = n.arc as f32;
                     }
                 }
+                if self.preset == ObservationPreset::BodyAway {
+                    let start = 4 + 2 * SECTIONS + 10 * self.obstacles;
+                    self.write_near_away(x, &mut out[start..start + SECTIONS * self.obstacles]);
+                }
             }
         }
     }
 
+    /// Whether the per-obstacle nearest backbone points are in the vector (`body`, `body-away`).
+    fn sees_the_body(&self) -> bool {
+        matches!(self.preset, ObservationPreset::Body | ObservationPreset::BodyAway)
+    }
+
+    /// The rate-limited damped least-squares action that moves the point whose Jacobian is `jac`
+    /// by `v` metres, `v` first capped at `cap` metres long.
+    fn action_toward(&self, jac: &[[f64; SECTIONS]; 3], v: [f64; 2], cap: f64) -> [f64; SECTIONS] {
+        let len = v[0].hypot(v[1]);
+        let scale = if len > cap { cap / len } else { 1.0 };
+        let dq = damped_inverse(jac, [v[0] * scale, v[1] * scale], self.features.damping);
+        rate_limited_action(dq, self.max_step)
+    }
+
+    /// The action that moves the point `from` one feature step straight away from `c`.
+    fn action_away(&self, jac: &[[f64; SECTIONS]; 3], from: Point, c: Point) -> [f64; SECTIONS] {
+        let step = self.features.step_length;
+        let away = [from[0] - c[0], from[1] - c[1]];
+        let len = away[0].hypot(away[1]).max(1e-12);
+        self.action_toward(jac, [away[0] / len * step, away[1] / len * step], step)
+    }
+
     /// The `kinematic` features: the goal-seeking action, then one moving away from each obstacle.
     fn write_features(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
-        let f = &self.features;
         let jac = jacobian(x.q, &self.section_lengths);
-        let toward = |v: [f64; 2], cap: f64| {
-            let len = v[0].hypot(v[1]);
-            let scale = if len > cap { cap / len } else { 1.0 };
-            let dq = damped_inverse(&jac, [v[0] * scale, v[1] * scale], f.damping);
-            rate_limited_action(dq, self.max_step)
-        };
         let [tx, ty] = x.tip;
-        let goal = toward([x.goal[0] - tx, x.goal[1] - ty], f.step_length);
+        let goal = self.action_toward(&jac, [x.goal[0] - tx, x.goal[1] - ty], self.features.step_length);
         for k in 0..SECTIONS {
             out[k] = goal[k] as f32;
         }
         for (i, c) in x.obstacles.iter().enumerate() {
-            let away = [tx - c[0], ty - c[1]];
-            let len = away[0].hypot(away[1]).max(1e-12);
-            let a = toward([away[0] / len * f.step_length, away[1] / len * f.step_length], f.step_length);
+            let a = self.action_away(&jac, x.tip, *c);
             for k in 0..SECTIONS {
                 out[SECTIONS * (i + 1) + k] = a[k] as f32;
+            }
+        }
+    }
+
+    /// The `body-away` features: per obstacle, the action that moves the backbone point nearest
+    /// to it straight away from it (through that point's own Jacobian).
+    fn write_near_away(&self, x: &ObservationInputs<'_>, out: &mut [f32]) {
+        let length: f64 = self.section_lengths.iter().sum();
+        for (i, (c, n)) in x.obstacles.iter().zip(x.nearest).enumerate() {
+            let jac = point_jacobian(x.q, &self.section_lengths, n.arc * length);
+            let a = self.action_away(&jac, n.point, *c);
+            for k in 0..SECTIONS {
+                out[SECTIONS * i + k] = a[k] as f32;
             }
         }
     }
@@ -289,14 +343,22 @@ mod tests {
 
     #[test]
     fn sizes_and_names_agree_for_both_presets() {
-        for preset in [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic, ObservationPreset::Body] {
+        for preset in [
+            ObservationPreset::Paper,
+            ObservationPreset::Rich,
+            ObservationPreset::Kinematic,
+            ObservationPreset::Body,
+            ObservationPreset::BodyAway,
+        ] {
             for n in 0..4 {
                 let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
                 let l = ObservationLayout::new(&cfg, n);
                 assert_eq!(l.field_names().len(), l.dim());
-                let seeing = ObservationLayout::new(&EnvConfig { observe_velocities: true, ..cfg }, n);
+                let seeing = ObservationLayout::new(&EnvConfig { observe_velocities: true, ..cfg.clone() }, n);
                 assert_eq!(seeing.field_names().len(), seeing.dim());
                 assert_eq!(seeing.dim(), l.dim() + 2 * n);
+                let acting = ObservationLayout::new(&EnvConfig { observe_last_action: true, ..cfg }, n);
+                assert_eq!((acting.field_names().len(), acting.dim()), (l.dim() + SECTIONS, l.dim() + SECTIONS));
             }
         }
         let paper = ObservationLayout::new(&EnvConfig::paper(), 3);
@@ -316,10 +378,23 @@ mod tests {
             tip_distances: &[0.07, 0.09],
             contact_distances: &[0.03, 0.02],
             nearest: &[nearest, far],
+            last_action: [0.5, -1.0, 0.25],
         };
-        let presets = [ObservationPreset::Paper, ObservationPreset::Rich, ObservationPreset::Kinematic, ObservationPreset::Body];
+        let presets = [
+            ObservationPreset::Paper,
+            ObservationPreset::Rich,
+            ObservationPreset::Kinematic,
+            ObservationPreset::Body,
+            ObservationPreset::BodyAway,
+        ];
         for (preset, order) in presets.into_iter().flat_map(|p| [(p, ObstacleOrder::Scenario), (p, ObstacleOrder::NearestFirst)]) {
-            let cfg = EnvConfig { observation: preset, obstacle_order: order, observe_velocities: true, ..EnvConfig::default() };
+            let cfg = EnvConfig {
+                observation: preset,
+                obstacle_order: order,
+                observe_velocities: true,
+                observe_last_action: true,
+                ..EnvConfig::default()
+            };
             let plain = ObservationLayout::new(&cfg, 2);
             let slotted = ObservationLayout::new(&EnvConfig { obstacle_slots: 4, ..cfg.clone() }, 2);
             assert_eq!(slotted, ObservationLayout::new(&EnvConfig { obstacle_slots: 4, ..cfg }, 3), "the slot count fixes the layout");
@@ -357,6 +432,7 @@ mod tests {
             tip_distances: &[0.05],
             contact_distances: &[0.05],
             nearest: &[],
+            last_action: [0.0; SECTIONS],
         };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
@@ -376,6 +452,61 @@ mod tests {
         assert!(w[0] < 0.0 && -w[0] > 2.0 * w[1].abs(), "{w:?}");
     }
 
+    /// The `body-away` action of each obstacle moves the backbone point nearest to it away from it,
+    /// and moves only the sections at or below that point.
+    #[test]
+    fn body_away_features_move_the_nearest_backbone_point_off_its_obstacle() {
+        let cfg = EnvConfig { observation: ObservationPreset::BodyAway, ..EnvConfig::default() };
+        let lengths = cfg.robot.section_lengths;
+        let (per, total) = (10, lengths.iter().sum::<f64>());
+        let q = [2.0, 3.0, -1.0];
+        let body = crate::kinematics::backbone(&q, &lengths, per);
+        // One obstacle 3 cm to the side of a point on section 1, one beside a point on section 2.
+        let (picked, side) = ([6usize, 16], [0.03, -0.03]);
+        let mut obstacles = Vec::new();
+        let mut nearest = Vec::new();
+        for (&i, &off) in picked.iter().zip(&side) {
+            let t = [body[i + 1][0] - body[i - 1][0], body[i + 1][1] - body[i - 1][1]];
+            let n = t[0].hypot(t[1]);
+            obstacles.push([body[i][0] - t[1] / n * off, body[i][1] + t[0] / n * off]);
+            let (section, part) = ((i - 1) / per, ((i - 1) % per + 1) as f64 / per as f64);
+            let arc = (lengths[..section].iter().sum::<f64>() + part * lengths[section]) / total;
+            nearest.push(NearestPoint { point: body[i], arc });
+        }
+        let tip = *body.last().unwrap();
+        let x = ObservationInputs {
+            tip,
+            goal: [0.0, 0.2],
+            q: &q,
+            obstacles: &obstacles,
+            velocities: &[],
+            tip_distances: &[0.1, 0.1],
+            contact_distances: &[0.03, 0.03],
+            nearest: &nearest,
+            last_action: [0.0; SECTIONS],
+        };
+        let l = ObservationLayout::new(&cfg, 2);
+        let mut out = vec![f32::NAN; l.dim()];
+        l.write(&x, &mut out);
+        let names = l.field_names();
+        let start = names.iter().position(|n| n == "near_away1_action_1").unwrap();
+        assert_eq!(start, 4 + 2 * SECTIONS + 10 * 2);
+        for (o, &i) in picked.iter().enumerate() {
+            let a = &out[start + SECTIONS * o..start + SECTIONS * (o + 1)];
+            assert!(a.iter().all(|v| v.is_finite() && v.abs() <= 1.0), "{a:?}");
+            let section = (i - 1) / per;
+            assert!(a[section + 1..].iter().all(|&v| v == 0.0), "obstacle {o}: sections beyond {section} stay: {a:?}");
+            let q2: Curvatures = std::array::from_fn(|k| q[k] + a[k] as f64 * l.max_step);
+            let moved = crate::kinematics::backbone(&q2, &lengths, per)[i];
+            let c = obstacles[o];
+            let (away, shift) = ([body[i][0] - c[0], body[i][1] - c[1]], [moved[0] - body[i][0], moved[1] - body[i][1]]);
+            // Near the base one step moves a point little (about u^2/2 per unit of curvature), but
+            // straight off the obstacle.
+            let along = (away[0] * shift[0] + away[1] * shift[1]) / away[0].hypot(away[1]);
+            assert!(along > 1e-5 && along > 0.9 * shift[0].hypot(shift[1]), "obstacle {o}: moved {shift:?}, {along} away");
+        }
+    }
+
     #[test]
     fn rich_observation_is_scaled_to_unit_ranges() {
         let cfg = EnvConfig { observation: ObservationPreset::Rich, ..EnvConfig::default() };
@@ -390,6 +521,7 @@ mod tests {
             tip_distances: &[0.3],
             contact_distances: &[0.3],
             nearest: &[],
+            last_action: [0.0; SECTIONS],
         };
         let mut out = vec![0.0; l.dim()];
         l.write(&x, &mut out);
