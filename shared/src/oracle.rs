@@ -65,6 +65,11 @@ pub struct OracleConfig {
     /// leave no way from the robot, the solve falls back to the obstacles where they are. One
     /// run on `medium-moving` showed no gain (docs/moving-obstacles.md).
     pub sweep_time: f64,
+    /// When the final approach stalls against an obstacle (a step would close in, but only an
+    /// unsafe one), move toward more clearance while keeping the tip-goal distance, so the body
+    /// makes room for the next step in. Off: toward more room from the curvature limits, as in
+    /// every stall. Measured on whole-body collision (docs/body-collision.md, session 30).
+    pub make_room: bool,
 }
 
 impl Default for OracleConfig {
@@ -79,6 +84,7 @@ impl Default for OracleConfig {
             follow_min_norm: 1e-3,
             replan_distance: 0.003,
             sweep_time: 0.0,
+            make_room: false,
         }
     }
 }
@@ -309,7 +315,7 @@ impl GridOracle {
         }
         match best {
             Some((d, _, dir)) if here == UNREACHED || d < here => dir.map(|v| v as f32),
-            _ if here == 0 || env.error() <= self.cfg.approach_radius => finishing_action(env),
+            _ if here == 0 || env.error() <= self.cfg.approach_radius => finishing_action(env, self.cfg.make_room),
             // No move parallel to the grid is clear: head for a nearby node instead, which
             // removes the offset from the grid that brought the robot this close.
             // Pressed against an obstacle with nowhere to go: back away; otherwise close in.
@@ -317,7 +323,7 @@ impl GridOracle {
                 if clearance(env.config(), env.obstacles(), env.q()) < self.cfg.node_margin {
                     escape_action(env)
                 } else {
-                    finishing_action(env)
+                    finishing_action(env, self.cfg.make_room)
                 }
             }),
         }
@@ -485,8 +491,8 @@ fn escape_action(env: &Env) -> [f32; SECTIONS] {
 /// least-squares step and the 26 directions at full, half and quarter rate, the one that brings
 /// the tip closest to the goal in one env step while keeping clear of the obstacles. A search
 /// over steps, unlike the least-squares step alone, keeps going where the Jacobian is nearly
-/// singular (a goal near the edge of the workspace).
-pub fn finishing_action(env: &Env) -> [f32; SECTIONS] {
+/// singular (a goal near the edge of the workspace). `make_room`: see [`OracleConfig::make_room`].
+pub fn finishing_action(env: &Env, make_room: bool) -> [f32; SECTIONS] {
     let q = *env.q();
     let cfg = env.config();
     let r = &cfg.robot;
@@ -509,30 +515,34 @@ pub fn finishing_action(env: &Env) -> [f32; SECTIONS] {
         .chain([null, null.map(|v| -v)])
         .collect();
     let e_now = env.error();
-    // (unsafe, error, room to the nearest curvature limit, action) per candidate.
+    // (unsafe, error, room to the nearest curvature limit, clearance, action) per candidate.
     let scored: Vec<_> = candidates
         .iter()
         .map(|a| {
             let next: Curvatures = std::array::from_fn(|s| (q[s] + a[s] * max_step).clamp(r.k_min, r.k_max));
-            let unsafe_ = clearance(cfg, env.obstacles(), &next) <= FINISH_CLEARANCE;
+            let clear = clearance(cfg, env.obstacles(), &next);
             let e = distance(&forward(&next, &r.section_lengths).point(), &goal);
             let room = next.iter().fold(f64::INFINITY, |m, k| m.min((k - r.k_min).min(r.k_max - k)));
-            (unsafe_, e, room, *a)
+            (clear <= FINISH_CLEARANCE, e, room, clear, *a)
         })
         .collect();
     // Safe candidates first, then the smaller error.
     let best = scored.iter().min_by(|x, y| (x.0, x.1).partial_cmp(&(y.0, y.1)).unwrap_or(std::cmp::Ordering::Equal));
-    match best {
-        Some(b) if b.0 || b.1 < e_now - STALL => b.3.map(|v| v as f32),
-        // Stalled (a singular Jacobian, a curvature at its limit): any safe move that keeps the
-        // error, the self-motion among them, toward more room from the curvature limits. (It
-        // does not rescue a goal node on the wrong side of a limit; nothing local does.)
-        _ => scored
-            .iter()
-            .filter(|c| !c.0 && c.1 <= e_now + STALL)
-            .max_by(|x, y| x.2.partial_cmp(&y.2).unwrap_or(std::cmp::Ordering::Equal))
-            .map_or([0.0; SECTIONS], |c| c.3.map(|v| v as f32)),
+    if let Some(b) = best.filter(|b| b.0 || b.1 < e_now - STALL) {
+        return b.4.map(|v| v as f32);
     }
+    // Stalled: any safe move that keeps the error, the self-motion among them. Against an
+    // obstacle (a step would close in, but only an unsafe one) and with `make_room`, toward more
+    // clearance, so the body makes room for the next step in. Otherwise (a singular Jacobian, a
+    // curvature at its limit) toward more room from the curvature limits. (Neither rescues a
+    // goal node on the wrong side of a limit; nothing local does.)
+    let blocked = make_room && scored.iter().any(|c| c.0 && c.1 < e_now - STALL);
+    let gain = |c: &(bool, f64, f64, f64, [f64; SECTIONS])| if blocked { c.3 } else { c.2 };
+    scored
+        .iter()
+        .filter(|c| !c.0 && c.1 <= e_now + STALL)
+        .max_by(|x, y| gain(x).partial_cmp(&gain(y)).unwrap_or(std::cmp::Ordering::Equal))
+        .map_or([0.0; SECTIONS], |c| c.4.map(|v| v as f32))
 }
 
 /// Error change per step, metres, below which the final approach counts as stalled.
@@ -834,6 +844,39 @@ mod tests {
         }
         assert!(successes >= 5, "{successes} of 6 episodes succeeded");
         assert!(differing > 0, "following the learner never changed a label");
+    }
+
+    /// Two whole-body episodes of easy where the plain final approach stalls 6 mm from the goal,
+    /// a backbone point against an obstacle: making room first (`make_room`) reaches the goal.
+    #[test]
+    fn making_room_finishes_where_the_plain_final_approach_stalls_against_the_body() {
+        let cfg = EnvConfig { collision: CollisionMode::Body, ..EnvConfig::default() };
+        let easy = ScenarioRegistry::default().get("easy").unwrap().clone();
+        for seed in [1_000_073, 1_000_097] {
+            let mut ends = Vec::new();
+            for make_room in [false, true] {
+                let oc = OracleConfig {
+                    grid_step: 0.2,
+                    goal_radius: 0.01,
+                    node_margin: 0.003,
+                    horizon: 8,
+                    make_room,
+                    ..OracleConfig::default()
+                };
+                let mut env = Env::new(cfg.clone(), easy.clone(), seed).unwrap();
+                let grid = GridOracle::solve(&cfg, env.episode(), oc);
+                let status = loop {
+                    let out = env.step(&grid.smoothed_action(&env)).unwrap();
+                    if out.status.done() {
+                        break out.status;
+                    }
+                };
+                ends.push((status, env.error()));
+            }
+            let (plain, room) = (ends[0], ends[1]);
+            assert!(plain.0 == crate::env::Status::Truncated && plain.1 < 0.007, "seed {seed}: plain {plain:?}");
+            assert_eq!(room.0, crate::env::Status::Success, "seed {seed}: making room {room:?}");
+        }
     }
 
     /// `follow_min_norm` is where following starts: a learner action shorter than it gets the

@@ -159,6 +159,10 @@ pub struct SimulateArgs {
     /// this many seconds (`--policy oracle`; 0: where they are).
     #[arg(long, default_value_t = 0.0)]
     sweep_time: f64,
+    /// When the oracle's final approach stalls against an obstacle, it moves toward more
+    /// clearance (`--policy oracle`; `[worker.oracle] make_room`).
+    #[arg(long)]
+    make_room: bool,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -186,6 +190,7 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         horizon: a.horizon,
         replan_distance: a.replan_distance,
         sweep_time: a.sweep_time,
+        make_room: a.make_room,
         ..Default::default()
     };
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
