@@ -149,7 +149,9 @@ pub fn point_jacobian(q: &Curvatures, lengths: &[f64; SECTIONS], arc: f64) -> [[
     let mut start = 0.0;
     for (i, &l) in lengths.iter().enumerate() {
         if arc <= start + l || i == SECTIONS - 1 {
-            (section, u) = (i, (arc - start).clamp(0.0, l));
+            // At or past the section's end the point is that end, exactly: the tip's Jacobian is
+            // the same arithmetic as over whole sections.
+            (section, u) = (i, if arc >= start + l { l } else { (arc - start).max(0.0) });
             break;
         }
         start += l;
