@@ -12,7 +12,7 @@ use crate::config::{CollisionMode, EnvConfig};
 use crate::episode::{generate, Episode};
 use crate::error::{ConfigError, EnvError};
 use crate::geometry::{distance, distance_squared, Point};
-use crate::kinematics::{backbone_into, forward, Curvatures, SECTIONS};
+use crate::kinematics::{backbone_arc, backbone_into, forward, Curvatures, SECTIONS};
 use crate::observation::{NearestPoint, ObservationInputs, ObservationLayout};
 use crate::reward::{step_reward, RewardInputs};
 use crate::scenario::Scenario;
@@ -325,9 +325,7 @@ impl Env {
                         .enumerate()
                         .fold((0, f64::INFINITY), |best, (i, d2)| if d2 < best.1 { (i, d2) } else { best });
                     *d = d2.sqrt();
-                    // Point `at` is the `(at % per + 1)`-th of `per` along section `at / per`.
-                    let (section, part) = (at / per, (at % per + 1) as f64 / per as f64);
-                    let arc = lengths[..section].iter().sum::<f64>() + part * lengths[section];
+                    let arc = backbone_arc(lengths, per, at);
                     *n = NearestPoint { point: self.body[at], arc: arc / lengths.iter().sum::<f64>() };
                 }
             }

@@ -131,6 +131,13 @@ pub fn backbone_into(q: &Curvatures, lengths: &[f64; SECTIONS], points_per_secti
     }
 }
 
+/// Arc length from the base, metres, of the `i`-th point [`backbone_into`] appends (from 0; the
+/// base is not one of them): the `(i % per + 1)`-th of `per` along section `i / per`.
+pub fn backbone_arc(lengths: &[f64; SECTIONS], points_per_section: usize, i: usize) -> f64 {
+    let (section, part) = (i / points_per_section, (i % points_per_section + 1) as f64 / points_per_section as f64);
+    lengths[..section].iter().sum::<f64>() + part * lengths[section]
+}
+
 /// Jacobian `d(x, y, heading) / dq` of the tip (paper eq. 3-5), analytic.
 pub fn jacobian(q: &Curvatures, lengths: &[f64; SECTIONS]) -> [[f64; SECTIONS]; 3] {
     point_jacobian(q, lengths, lengths.iter().sum())
@@ -348,9 +355,7 @@ mod tests {
             let (q, per, eps) = ([k1, k2, k3], 10, NUMERIC_JACOBIAN_EPS);
             let at = |q: &Curvatures| backbone(q, &L, per);
             for idx in 1..=SECTIONS * per {
-                let (section, part) = ((idx - 1) / per, ((idx - 1) % per + 1) as f64 / per as f64);
-                let arc = L[..section].iter().sum::<f64>() + part * L[section];
-                let a = point_jacobian(&q, &L, arc);
+                let a = point_jacobian(&q, &L, backbone_arc(&L, per, idx - 1));
                 for c in 0..SECTIONS {
                     let (mut plus, mut minus) = (q, q);
                     plus[c] += eps;

@@ -469,8 +469,7 @@ mod tests {
             let t = [body[i + 1][0] - body[i - 1][0], body[i + 1][1] - body[i - 1][1]];
             let n = t[0].hypot(t[1]);
             obstacles.push([body[i][0] - t[1] / n * off, body[i][1] + t[0] / n * off]);
-            let (section, part) = ((i - 1) / per, ((i - 1) % per + 1) as f64 / per as f64);
-            let arc = (lengths[..section].iter().sum::<f64>() + part * lengths[section]) / total;
+            let arc = crate::kinematics::backbone_arc(&lengths, per, i - 1) / total;
             nearest.push(NearestPoint { point: body[i], arc });
         }
         let tip = *body.last().unwrap();
