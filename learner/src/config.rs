@@ -324,6 +324,10 @@ impl TrainConfig {
         if !(o.follow_min_norm.is_finite() && o.follow_min_norm >= 0.0) {
             return bad("worker.oracle.follow_min_norm", format!("must be 0 or more, got {}", o.follow_min_norm));
         }
+        if o.finish_search > crl_shared::oracle::MAX_FINISH_SEARCH {
+            let max = crl_shared::oracle::MAX_FINISH_SEARCH;
+            return bad("worker.oracle.finish_search", format!("must be at most {max} env steps, got {}", o.finish_search));
+        }
         let s = &self.schedule;
         if s.replay_capacity == 0 {
             return bad("schedule.replay_capacity", "must be at least 1, got 0".into());
@@ -442,6 +446,11 @@ mod tests {
             }
             assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");
         }
+        let mut cfg = TrainConfig::default();
+        cfg.worker.oracle.finish_search = crl_shared::oracle::MAX_FINISH_SEARCH;
+        assert_eq!(cfg.validate(), Ok(()));
+        cfg.worker.oracle.finish_search += 1;
+        assert!(cfg.validate().unwrap_err().contains("worker.oracle.finish_search"));
     }
 
     /// A multiple-choice actor needs DAgger's labels and at most `MAX_HEADS` heads; 0 is refused.

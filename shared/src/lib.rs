@@ -33,6 +33,7 @@ pub mod kinematics;
 pub mod network;
 pub mod observation;
 pub mod oracle;
+mod oracle_finish;
 mod oracle_grid;
 pub mod reward;
 pub mod scenario;

@@ -70,6 +70,11 @@ pub struct OracleConfig {
     /// makes room for the next step in. Off: toward more room from the curvature limits, as in
     /// every stall. Measured on whole-body collision (docs/body-collision.md, session 30).
     pub make_room: bool,
+    /// The final approach searches the lattice of whole env steps within this many steps of the
+    /// robot's configuration on every axis for a fewest-steps way into the goal tolerance, and
+    /// takes its first move; where the lattice holds none, the one-step finisher acts (0: always
+    /// the one-step finisher). See [`crate::oracle_finish`].
+    pub finish_search: u16,
 }
 
 impl Default for OracleConfig {
@@ -85,15 +90,19 @@ impl Default for OracleConfig {
             replan_distance: 0.003,
             sweep_time: 0.0,
             make_room: false,
+            finish_search: 0,
         }
     }
 }
 
-const UNREACHED: u16 = u16::MAX;
+/// The largest [`OracleConfig::finish_search`]: a lattice of 61^3 (227k) nodes per search.
+pub const MAX_FINISH_SEARCH: u16 = 30;
+
+pub(crate) const UNREACHED: u16 = u16::MAX;
 
 /// A node the search may not enter (an obstacle too close, or the border), while it searches;
 /// [`backward_search`] leaves it [`UNREACHED`].
-const BLOCKED: u16 = u16::MAX - 1;
+pub(crate) const BLOCKED: u16 = u16::MAX - 1;
 
 /// The 26 neighbours of a node of a padded `p x p x p` grid, as index offsets.
 fn neighbour_offsets(p: usize) -> [isize; 26] {
@@ -118,7 +127,7 @@ fn neighbour_offsets(p: usize) -> [isize; 26] {
 /// free mask beside the distances: the comparison is the search's unpredictable branch, and it
 /// was most of a solve (BFS distances do not depend on the visiting order, so the result is the
 /// two-array search's, tested).
-fn backward_search(mut cells: Vec<u16>, goals: Vec<u32>, p: usize) -> Vec<u16> {
+pub(crate) fn backward_search(mut cells: Vec<u16>, goals: Vec<u32>, p: usize) -> Vec<u16> {
     let offsets = neighbour_offsets(p);
     let mut queue = VecDeque::from(goals);
     while let Some(i) = queue.pop_front() {
@@ -257,6 +266,31 @@ impl GridOracle {
     /// [`GridOracle::action`], or with `learner` (the learner's action at this state) and
     /// `follow_learner` set, the near-best move closest to it.
     pub fn action_following(&self, env: &Env, learner: Option<[f32; SECTIONS]>) -> [f32; SECTIONS] {
+        self.action_searching(env, learner, true)
+    }
+
+    /// Whether `env`'s state is in the final approach: at a goal node, or within
+    /// `approach_radius` of the goal.
+    fn approaching(&self, env: &Env) -> bool {
+        env.error() <= self.cfg.approach_radius || self.dist[self.nearest(env.q())] == 0
+    }
+
+    /// The way in over the lattice of whole env steps ([`OracleConfig::finish_search`]), when
+    /// it is on and `env` is in the final approach.
+    fn finish_plan(&self, env: &Env) -> Option<Vec<[f32; SECTIONS]>> {
+        (self.cfg.finish_search > 0 && self.approaching(env))
+            .then(|| crate::oracle_finish::finish_plan(env, self.cfg.finish_search as usize))
+            .flatten()
+    }
+
+    /// [`GridOracle::action_following`]; `search`: whether the final approach may search the
+    /// lattice (off where the caller found it holds no way in).
+    fn action_searching(&self, env: &Env, learner: Option<[f32; SECTIONS]>, search: bool) -> [f32; SECTIONS] {
+        if search {
+            if let Some(plan) = self.finish_plan(env) {
+                return plan[0];
+            }
+        }
         let q = *env.q();
         let cfg = env.config();
         let r = &cfg.robot;
@@ -387,7 +421,16 @@ impl GridOracle {
     /// [`GridOracle::smoothed_action`] with every action of the look-ahead following `learner`
     /// (see [`OracleConfig::follow_learner`]), so the mean stays on the learner's side.
     pub fn smoothed_action_following(&self, env: &Env, learner: Option<[f32; SECTIONS]>) -> [f32; SECTIONS] {
-        let first = self.action_following(env, learner);
+        // In the final approach with a way in over the lattice, the look-ahead is that way's
+        // next moves (one search, not one per step); where it has none, no step searches again.
+        let plan = self.finish_plan(env);
+        if let Some(plan) = &plan {
+            let ahead = &plan[..plan.len().min(self.cfg.horizon.max(1) as usize)];
+            let n = ahead.len() as f64;
+            return std::array::from_fn(|s| (ahead.iter().map(|a| a[s] as f64).sum::<f64>() / n) as f32);
+        }
+        let search = self.cfg.finish_search == 0 || !self.approaching(env);
+        let first = self.action_searching(env, learner, search);
         if self.cfg.horizon <= 1 {
             return first;
         }
@@ -400,7 +443,7 @@ impl GridOracle {
                 Ok(out) if !out.status.done() => {}
                 _ => break,
             }
-            a = self.action_following(&sim, learner);
+            a = self.action_searching(&sim, learner, search);
             for s in 0..SECTIONS {
                 sum[s] += a[s] as f64;
             }
@@ -435,7 +478,7 @@ fn cosine(dir: &[f64; SECTIONS], unit: &[f64; SECTIONS]) -> f64 {
 }
 
 /// Clearance the finishing step and the grid moves keep beyond `d_col`, metres.
-const FINISH_CLEARANCE: f64 = 0.001;
+pub(crate) const FINISH_CLEARANCE: f64 = 0.001;
 
 /// The node test of one solve. Goals may lie 1 cm from an obstacle's edge (the scenario rule),
 /// where the full margin would leave no goal node, so near the goal the margin shrinks.
@@ -549,7 +592,7 @@ pub fn finishing_action(env: &Env, make_room: bool) -> [f32; SECTIONS] {
 const STALL: f64 = 1e-5;
 
 /// The 26 grid moves: each curvature -1, 0 or +1 grid steps, not all zero.
-const MOVES: [[f64; SECTIONS]; 26] = {
+pub(crate) const MOVES: [[f64; SECTIONS]; 26] = {
     let mut m = [[0.0; SECTIONS]; 26];
     let mut k = 0;
     let mut code = 0;
@@ -707,9 +750,15 @@ impl OracleController {
     pub fn label_batch(&mut self, envs: &[&Env], learner: Option<&[f32]>, actions: &mut [f32]) {
         self.solved.resize_with(envs.len().max(self.solved.len()), || None);
         for (slot, (env, out)) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)).enumerate() {
-            let fresh = !matches!(&self.solved[slot], Some(s) if s.serves(env, self.cfg.replan_distance));
-            if fresh {
-                self.solved[slot] = Some(self.fresh(slot, env));
+            let serves = |solved: &Option<Solved>| matches!(solved, Some(s) if s.serves(env, self.cfg.replan_distance));
+            if !serves(&self.solved[slot]) {
+                // A batch whose finished episodes drop out (an evaluation) shifts its envs to
+                // lower slots: take the grid this env's episode already has, rather than solve
+                // it again at every shift.
+                match (0..self.solved.len()).find(|&k| k != slot && serves(&self.solved[k])) {
+                    Some(k) => self.solved.swap(slot, k),
+                    None => self.solved[slot] = Some(self.fresh(slot, env)),
+                }
             }
             let grid = &self.solved[slot].as_ref().expect("solved above").grid;
             let own = learner.map(|a| std::array::from_fn(|s| a[slot * SECTIONS + s]));

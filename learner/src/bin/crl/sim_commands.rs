@@ -7,6 +7,7 @@ use clap::{Args, ValueEnum};
 use crl_shared::controller::{BaselineConfig, JacobianBaseline};
 use crl_shared::evaluation::evaluate;
 use crl_shared::kinematics::forward;
+use crl_shared::oracle::MAX_FINISH_SEARCH;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{EnvConfig, Scenario, ScenarioRegistry};
 use serde_json::json;
@@ -163,6 +164,10 @@ pub struct SimulateArgs {
     /// clearance (`--policy oracle`; `[worker.oracle] make_room`).
     #[arg(long)]
     make_room: bool,
+    /// The oracle's final approach searches the lattice of whole env steps this many steps
+    /// round the robot (`--policy oracle`; `[worker.oracle] finish_search`; 0: off).
+    #[arg(long, default_value_t = 0)]
+    finish_search: u16,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -180,6 +185,9 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
     if !(a.replan_distance > 0.0 && a.replan_distance.is_finite()) {
         bail!("--replan-distance must be a positive number, got {}", a.replan_distance);
     }
+    if a.finish_search > MAX_FINISH_SEARCH {
+        bail!("--finish-search must be at most {MAX_FINISH_SEARCH} steps (a lattice of (2n+1)^3 nodes per step), got {}", a.finish_search);
+    }
     if !(a.sweep_time >= 0.0 && a.sweep_time.is_finite()) {
         bail!("--sweep-time must be 0 or more seconds, got {}", a.sweep_time);
     }
@@ -191,6 +199,7 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         replan_distance: a.replan_distance,
         sweep_time: a.sweep_time,
         make_room: a.make_room,
+        finish_search: a.finish_search,
         ..Default::default()
     };
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
