@@ -98,11 +98,11 @@ impl Default for OracleConfig {
 /// The largest [`OracleConfig::finish_search`]: a lattice of 61^3 (227k) nodes per search.
 pub const MAX_FINISH_SEARCH: u16 = 30;
 
-pub(crate) const UNREACHED: u16 = u16::MAX;
+const UNREACHED: u16 = u16::MAX;
 
 /// A node the search may not enter (an obstacle too close, or the border), while it searches;
 /// [`backward_search`] leaves it [`UNREACHED`].
-pub(crate) const BLOCKED: u16 = u16::MAX - 1;
+const BLOCKED: u16 = u16::MAX - 1;
 
 /// The 26 neighbours of a node of a padded `p x p x p` grid, as index offsets.
 fn neighbour_offsets(p: usize) -> [isize; 26] {
@@ -127,7 +127,7 @@ fn neighbour_offsets(p: usize) -> [isize; 26] {
 /// free mask beside the distances: the comparison is the search's unpredictable branch, and it
 /// was most of a solve (BFS distances do not depend on the visiting order, so the result is the
 /// two-array search's, tested).
-pub(crate) fn backward_search(mut cells: Vec<u16>, goals: Vec<u32>, p: usize) -> Vec<u16> {
+fn backward_search(mut cells: Vec<u16>, goals: Vec<u32>, p: usize) -> Vec<u16> {
     let offsets = neighbour_offsets(p);
     let mut queue = VecDeque::from(goals);
     while let Some(i) = queue.pop_front() {
