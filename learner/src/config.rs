@@ -311,22 +311,11 @@ impl TrainConfig {
         if self.worker.num_envs == 0 {
             return bad("worker.num_envs", "must be at least 1, got 0".into());
         }
-        let o = &self.worker.oracle;
-        if !(o.grid_step.is_finite() && o.grid_step > 0.0) {
-            return bad("worker.oracle.grid_step", format!("must be a positive number, got {}", o.grid_step));
+        if let Err((field, why)) = self.worker.oracle.validate() {
+            return bad(&format!("worker.oracle.{field}"), why);
         }
-        if !(o.replan_distance.is_finite() && o.replan_distance > 0.0) {
-            return bad("worker.oracle.replan_distance", format!("must be a positive number, got {}", o.replan_distance));
-        }
-        if !(o.sweep_time.is_finite() && o.sweep_time >= 0.0) {
-            return bad("worker.oracle.sweep_time", format!("must be 0 or more seconds, got {}", o.sweep_time));
-        }
-        if !(o.follow_min_norm.is_finite() && o.follow_min_norm >= 0.0) {
-            return bad("worker.oracle.follow_min_norm", format!("must be 0 or more, got {}", o.follow_min_norm));
-        }
-        if o.finish_search > crl_shared::oracle::MAX_FINISH_SEARCH {
-            let max = crl_shared::oracle::MAX_FINISH_SEARCH;
-            return bad("worker.oracle.finish_search", format!("must be at most {max} env steps, got {}", o.finish_search));
+        if let Some(Err(why)) = self.worker.shield.map(crl_shared::shield::check_margin) {
+            return bad("worker.shield", why);
         }
         let s = &self.schedule;
         if s.replay_capacity == 0 {
@@ -435,6 +424,9 @@ mod tests {
             (f64::INFINITY, "sweep_time"),
             (-0.5, "follow_min_norm"),
             (f64::INFINITY, "follow_min_norm"),
+            (-0.001, "node_margin"),
+            (f64::NAN, "goal_radius"),
+            (-0.01, "approach_radius"),
         ] {
             let mut cfg = TrainConfig::default();
             let o = &mut cfg.worker.oracle;
@@ -442,10 +434,16 @@ mod tests {
                 "grid_step" => o.grid_step = value,
                 "replan_distance" => o.replan_distance = value,
                 "sweep_time" => o.sweep_time = value,
+                "node_margin" => o.node_margin = value,
+                "goal_radius" => o.goal_radius = value,
+                "approach_radius" => o.approach_radius = value,
                 _ => o.follow_min_norm = value,
             }
             assert!(cfg.validate().unwrap_err().contains(&format!("worker.oracle.{field}")), "{field} = {value}");
         }
+        let mut cfg = TrainConfig::default();
+        cfg.worker.shield = Some(-0.001);
+        assert!(cfg.validate().unwrap_err().contains("worker.shield"));
         let mut cfg = TrainConfig::default();
         cfg.worker.oracle.finish_search = crl_shared::oracle::MAX_FINISH_SEARCH;
         assert_eq!(cfg.validate(), Ok(()));

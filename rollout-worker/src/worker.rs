@@ -9,6 +9,7 @@ use crl_shared::inference::{DenseKernel, MlpInference};
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::MlpWeights;
 use crl_shared::oracle::OracleController;
+use crl_shared::shield::shield_action;
 use crl_shared::vec_env::{VecEnv, VecStep};
 use crl_shared::{EnvConfig, EnvError, Scenario};
 use rand::{Rng, SeedableRng};
@@ -57,6 +58,12 @@ pub struct WorkerConfig {
     /// 200-250 us (docs/learner.md, sessions 22-23). Elsewhere, and always in evaluation and the
     /// policy server, f32.
     pub half_weights: bool,
+    /// Put a one-step safety shield ([`crl_shared::shield`]) keeping this many metres beyond
+    /// the collision distance in front of the actor's (noisy) actions; unset, none. With DAgger
+    /// labels, the student then keeps going where it would have collided, and its teacher
+    /// labels the states along the obstacles it would not otherwise reach. Acting only; the
+    /// policy learns nothing of the shield, and evaluation runs it bare unless asked.
+    pub shield: Option<f64>,
 }
 
 /// The controller that demonstrates.
@@ -84,6 +91,7 @@ impl Default for WorkerConfig {
             solve_ahead: true,
             applied_labels: false,
             half_weights: false,
+            shield: None,
         }
     }
 }
@@ -413,6 +421,12 @@ impl RolloutWorker {
         for a in self.actions.iter_mut() {
             *a = a.clamp(-1.0, 1.0);
         }
+        if let (Some(margin), true) = (self.cfg.shield, learner_acts) {
+            for (env, a) in self.envs.envs().iter().zip(self.actions.chunks_exact_mut(SECTIONS)) {
+                let (shielded, _) = shield_action(env, std::array::from_fn(|i| a[i]), margin);
+                a.copy_from_slice(&shielded);
+            }
+        }
         self.envs.step(&self.actions, &mut self.step_out).map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         self.env_steps += n as u64;
         out.actions.clear();
@@ -491,6 +505,28 @@ mod tests {
                 (block, episodes)
             })
             .collect()
+    }
+
+    /// With `shield` set, the actor's noisy actions never collide among still obstacles, where
+    /// the same worker without it does; the transitions carry the shielded actions.
+    #[test]
+    fn a_shielded_worker_acts_without_collisions() {
+        let env = EnvConfig { max_steps: 150, collision: crl_shared::config::CollisionMode::Body, ..EnvConfig::default() };
+        let scenario = ScenarioRegistry::default().get("hard").unwrap().clone();
+        let in_dim = crl_shared::observation::ObservationLayout::new(&env, 3).dim();
+        let spec = MlpSpec { in_dim, hidden: vec![16], out_dim: SECTIONS, activation: Activation::Relu, output: OutputActivation::Tanh };
+        let actor = MlpInference::from_mlp(&Mlp::new(spec, 3e-3, 1, &Device::Cpu).unwrap()).unwrap();
+        let collisions = |shield: Option<f64>| {
+            // Wide, slow noise drives the robot far in one direction: into the obstacles.
+            let noise = NoiseConfig::OrnsteinUhlenbeck { theta: 0.15, sigma: 4.0, dt: 0.01 };
+            let cfg = WorkerConfig { num_envs: 4, noise, shield, ..WorkerConfig::default() };
+            let mut w = RolloutWorker::new(0, &env, &scenario, cfg, actor.clone(), 3).unwrap();
+            let run = steps(&mut w, 600);
+            assert!(run.iter().all(|(b, _)| b.actions.iter().all(|a| (-1.0..=1.0).contains(a))));
+            run.iter().flat_map(|(_, e)| e).filter(|e| e.status == crl_shared::env::Status::Collision).count()
+        };
+        assert!(collisions(None) >= 3, "the bare worker should collide: {}", collisions(None));
+        assert_eq!(collisions(Some(0.0003)), 0);
     }
 
     #[test]

@@ -15,6 +15,7 @@
 //! - [`reward`], [`observation`]: pure functions of the state.
 //! - [`env`], [`vec_env`]: one instance, and many with automatic reset.
 //! - [`controller`], [`evaluation`]: what picks actions, and the evaluation protocol.
+//! - [`shield`]: a one-step safety shield round any controller, for evaluation.
 //! - [`network`]: the actor and critic MLPs (candle), their weights as plain data.
 //! - [`inference`]: the actor's forward pass on plain slices, and the actor as a controller.
 //! - [`action_heads`]: an actor's output as an action (one head, or a multiple-choice actor's pick).
@@ -38,6 +39,7 @@ mod oracle_grid;
 pub mod reward;
 pub mod scenario;
 pub mod seeds;
+pub mod shield;
 pub mod vec_env;
 
 pub use config::{CollisionMode, EnvConfig, ObservationPreset, ObstacleOrder, RewardConfig, RobotConfig};

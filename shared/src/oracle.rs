@@ -98,27 +98,48 @@ impl Default for OracleConfig {
 /// The largest [`OracleConfig::finish_search`]: a lattice of 61^3 (227k) nodes per search.
 pub const MAX_FINISH_SEARCH: u16 = 30;
 
+impl OracleConfig {
+    /// The first out-of-range field, as its name and what is wrong with it. One check for the
+    /// config file (`[worker.oracle]`) and the `crl simulate` flags, which each name the field
+    /// their own way.
+    pub fn validate(&self) -> Result<(), (&'static str, String)> {
+        let positive = |field, v: f64| match v.is_finite() && v > 0.0 {
+            true => Ok(()),
+            false => Err((field, format!("must be a positive number, got {v}"))),
+        };
+        let at_least_zero = |field, v: f64| match v.is_finite() && v >= 0.0 {
+            true => Ok(()),
+            false => Err((field, format!("must be 0 or more, got {v}"))),
+        };
+        positive("grid_step", self.grid_step)?;
+        positive("replan_distance", self.replan_distance)?;
+        at_least_zero("approach_radius", self.approach_radius)?;
+        at_least_zero("node_margin", self.node_margin)?;
+        at_least_zero("goal_radius", self.goal_radius)?;
+        at_least_zero("sweep_time", self.sweep_time)?;
+        at_least_zero("follow_min_norm", self.follow_min_norm)?;
+        if self.finish_search > MAX_FINISH_SEARCH {
+            let got = self.finish_search;
+            return Err((
+                "finish_search",
+                format!("must be at most {MAX_FINISH_SEARCH} env steps (a lattice of (2n+1)^3 nodes per search), got {got}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 const UNREACHED: u16 = u16::MAX;
 
 /// A node the search may not enter (an obstacle too close, or the border), while it searches;
 /// [`backward_search`] leaves it [`UNREACHED`].
 const BLOCKED: u16 = u16::MAX - 1;
 
-/// The 26 neighbours of a node of a padded `p x p x p` grid, as index offsets.
-fn neighbour_offsets(p: usize) -> [isize; 26] {
-    let mut offsets = [0isize; 26];
-    let mut k = 0;
-    for da in -1..=1isize {
-        for db in -1..=1isize {
-            for dc in -1..=1isize {
-                if (da, db, dc) != (0, 0, 0) {
-                    offsets[k] = (da * p as isize + db) * p as isize + dc;
-                    k += 1;
-                }
-            }
-        }
-    }
-    offsets
+/// The 26 neighbours of a node of a padded `p x p x p` grid, as index offsets, in the order of
+/// [`MOVES`] (so an offset's index names its move).
+pub(crate) fn neighbour_offsets(p: usize) -> [isize; 26] {
+    let p = p as isize;
+    MOVES.map(|d| (d[0] as isize * p + d[1] as isize) * p + d[2] as isize)
 }
 
 /// Breadth-first search from `goals` over a padded `p x p x p` grid whose `cells` are

@@ -16,7 +16,7 @@ use crate::config::{CollisionMode, EnvConfig};
 use crate::env::Env;
 use crate::geometry::{distance, distance_squared, Point};
 use crate::kinematics::{section_translation, Curvatures, SECTIONS};
-use crate::oracle::{FINISH_CLEARANCE, MOVES};
+use crate::oracle::{neighbour_offsets, FINISH_CLEARANCE, MOVES};
 
 /// Lattice nodes count as goals when their tip is this much inside the goal tolerance, so a
 /// rounding difference between the lattice and the env's own update cannot lose the success.
@@ -45,7 +45,7 @@ pub(crate) fn finish_plan(env: &Env, half_width: usize) -> Option<Vec<[f32; SECT
     // Stored with a border of nodes marked not clear, so the 26 neighbours are index offsets.
     let side = 2 * half_width + 1;
     let p = side + 2;
-    let offsets = MOVES.map(|d| (d[0] as isize * p as isize + d[1] as isize) * p as isize + d[2] as isize);
+    let offsets = neighbour_offsets(p);
     let coords = |i: usize| [i / (p * p) - 1, (i / p) % p - 1, i % p - 1];
     let mut how = vec![NOT_CLEAR; p * p * p];
     for a in 1..=side {

@@ -7,7 +7,6 @@ use clap::{Args, ValueEnum};
 use crl_shared::controller::{BaselineConfig, JacobianBaseline};
 use crl_shared::evaluation::evaluate;
 use crl_shared::kinematics::forward;
-use crl_shared::oracle::MAX_FINISH_SEARCH;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{EnvConfig, Scenario, ScenarioRegistry};
 use serde_json::json;
@@ -179,18 +178,6 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         bail!("--episodes must be at least 1");
     }
     let mut baseline = JacobianBaseline::new(BaselineConfig::default());
-    if !(a.grid_step > 0.0 && a.grid_step.is_finite() && a.node_margin >= 0.0) {
-        bail!("--grid-step must be a positive number and --node-margin 0 or more, got {} and {}", a.grid_step, a.node_margin);
-    }
-    if !(a.replan_distance > 0.0 && a.replan_distance.is_finite()) {
-        bail!("--replan-distance must be a positive number, got {}", a.replan_distance);
-    }
-    if a.finish_search > MAX_FINISH_SEARCH {
-        bail!("--finish-search must be at most {MAX_FINISH_SEARCH} steps (a lattice of (2n+1)^3 nodes per step), got {}", a.finish_search);
-    }
-    if !(a.sweep_time >= 0.0 && a.sweep_time.is_finite()) {
-        bail!("--sweep-time must be 0 or more seconds, got {}", a.sweep_time);
-    }
     let oracle_cfg = crl_shared::oracle::OracleConfig {
         grid_step: a.grid_step,
         node_margin: a.node_margin,
@@ -202,6 +189,9 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         finish_search: a.finish_search,
         ..Default::default()
     };
+    if let Err((field, why)) = oracle_cfg.validate() {
+        bail!("--{} {why}", field.replace('_', "-"));
+    }
     let mut oracle = crl_shared::oracle::OracleController::new(oracle_cfg);
     let ctrl: &mut dyn crl_shared::controller::Controller = match a.policy {
         PolicyKind::Baseline => &mut baseline,

@@ -15,6 +15,7 @@ use crl_shared::evaluation::{evaluate_mix, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::seeds::evaluation_seeds;
+use crl_shared::shield::Shield;
 use crl_shared::{ScenarioRegistry, Status};
 use serde_json::json;
 
@@ -361,6 +362,10 @@ pub struct EvalArgs {
     /// Extra scenarios (TOML `[[scenario]]` tables).
     #[arg(long, value_name = "FILE")]
     scenarios: Option<PathBuf>,
+    /// Put a one-step safety shield in front of the policy that keeps this many metres beyond
+    /// the collision distance (`crl_shared::shield`); reported as a shielded policy.
+    #[arg(long, value_name = "METRES")]
+    shield: Option<f64>,
 }
 
 /// Loads an exported actor file with a message that names it.
@@ -387,11 +392,28 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     }
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
     let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
-    let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
+    let (summary, records, shield) = match a.shield {
+        None => {
+            let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
+            (summary, records, None)
+        }
+        Some(margin) => {
+            let mut shield = Shield::new(&mut policy, margin).map_err(|e| anyhow::anyhow!("--shield: {e}"))?;
+            let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut shield, seeds)?;
+            (summary, records, Some(json!({ "margin": margin, "counts": shield.counts() })))
+        }
+    };
     if a.json {
-        outln!("{}", serde_json::to_string_pretty(&json!({ "summary": summary, "episodes": records, "policy_version": actor.version }))?)?;
+        let mut out = json!({ "summary": summary, "episodes": records, "policy_version": actor.version });
+        if let Some(shield) = shield {
+            out["shield"] = shield;
+        }
+        outln!("{}", serde_json::to_string_pretty(&out)?)?;
     } else {
         out!("{}", summary.table())?;
+        if let Some(shield) = shield {
+            outln!("shield: {shield}")?;
+        }
     }
     Ok(())
 }
