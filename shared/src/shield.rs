@@ -157,7 +157,7 @@ fn project(env: &Env, proposed: [f32; SECTIONS], margin: f64) -> Option<[f32; SE
             *g = (slack_up - slack_down) / (up[i] - down[i]) as f64;
         }
         let norm2: f64 = gradient.iter().map(|g| g * g).sum();
-        if !(norm2 > 1e-12) {
+        if norm2.is_nan() || norm2 <= 1e-12 {
             return None;
         }
         let t = (target - slack) / norm2;
