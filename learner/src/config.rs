@@ -303,6 +303,18 @@ impl TrainConfig {
                 ),
             );
         }
+        if !(d.label_proximity_gain.is_finite() && d.label_proximity_gain >= 0.0) {
+            return bad("ddpg.label_proximity_gain", format!("must be 0 or more, got {}", d.label_proximity_gain));
+        }
+        if !(d.label_proximity_radius.is_finite() && d.label_proximity_radius > 0.0) {
+            return bad("ddpg.label_proximity_radius", format!("must be a positive distance in metres, got {}", d.label_proximity_radius));
+        }
+        if d.label_proximity_gain > 0.0 && self.learner != LearnerKind::Dagger {
+            return bad(
+                "ddpg.label_proximity_gain",
+                format!("weighs DAgger's labels (learner = \"dagger\"); {:?} regresses on none", self.learner),
+            );
+        }
         for (f, o) in [("ddpg.actor_optim", &d.actor_optim), ("ddpg.critic_optim", &d.critic_optim)] {
             if !(o.lr.is_finite() && o.lr > 0.0) {
                 return bad(&format!("{f}.lr"), format!("must be a positive number, got {}", o.lr));
@@ -469,6 +481,32 @@ mod tests {
                 (Ok(()), None) => {}
                 (Err(e), Some(why)) => assert!(e.contains("`ddpg.action_heads`") && e.contains(why), "{e}"),
                 (got, want) => panic!("{learner:?} with {heads} heads: {got:?}, expected {want:?}"),
+            }
+        }
+    }
+
+    /// Label proximity weights: a gain of 0 or more and a positive radius, finite, and a gain
+    /// only where DAgger has labels to weigh.
+    #[test]
+    fn label_proximity_weights_are_checked_against_the_learner_and_their_range() {
+        for (learner, gain, radius, refused) in [
+            (LearnerKind::Dagger, 3.0, 0.02, None),
+            (LearnerKind::Ddpg, 0.0, 0.02, None),
+            (LearnerKind::Ddpg, 1.0, 0.02, Some(("gain", "weighs DAgger's labels"))),
+            (LearnerKind::Dagger, -1.0, 0.02, Some(("gain", "got -1"))),
+            (LearnerKind::Dagger, f64::NAN, 0.02, Some(("gain", "got NaN"))),
+            (LearnerKind::Dagger, 3.0, 0.0, Some(("radius", "positive distance"))),
+            (LearnerKind::Dagger, 3.0, f64::INFINITY, Some(("radius", "got inf"))),
+        ] {
+            let mut cfg = TrainConfig { learner, ..TrainConfig::default() };
+            (cfg.ddpg.label_proximity_gain, cfg.ddpg.label_proximity_radius) = (gain, radius);
+            cfg.worker.label_actions = learner == LearnerKind::Dagger;
+            match (cfg.validate(), refused) {
+                (Ok(()), None) => {}
+                (Err(e), Some((field, why))) => {
+                    assert!(e.contains(&format!("`ddpg.label_proximity_{field}`")) && e.contains(why), "{e}")
+                }
+                (got, want) => panic!("{learner:?}, gain {gain}, radius {radius}: {got:?}, expected {want:?}"),
             }
         }
     }

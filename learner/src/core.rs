@@ -14,6 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::{LearnerKind, TrainConfig};
 use crate::ddpg::{Ddpg, UpdateStats};
+use crate::label_weight::ProximityWeights;
 use crate::nstep::{NStep, Step};
 use crate::replay::{Batch, ReplayBuffer, Transition};
 
@@ -62,6 +63,8 @@ pub struct LearnerCore {
     pub samples: u64,
     batch: Batch,
     demo_batch: Batch,
+    /// DAgger's labels weighted by proximity to the obstacles, when configured.
+    proximity: Option<ProximityWeights>,
 }
 
 impl LearnerCore {
@@ -102,6 +105,7 @@ impl LearnerCore {
             samples: 0,
             batch: Batch::default(),
             demo_batch: Batch::default(),
+            proximity: ProximityWeights::new(&cfg.env, obs_dim, cfg.ddpg.label_proximity_gain, cfg.ddpg.label_proximity_radius)?,
             cfg: cfg.clone(),
         })
     }
@@ -215,6 +219,9 @@ impl LearnerCore {
     fn imitation_update(&mut self) -> Result<UpdateStats> {
         let labels = self.demos.as_mut().filter(|d| !d.is_empty()).context("DAgger has no expert labels yet")?;
         labels.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.demo_batch);
+        if let Some(p) = self.proximity.as_mut() {
+            p.apply(&mut self.demo_batch);
+        }
         let bc_loss = self.agent.behaviour_clone(&self.demo_batch)?;
         labels.update_priorities(&self.demo_batch, self.agent.label_errors());
         if self.cfg.schedule.policy_average_tau > 0.0 {
@@ -320,6 +327,34 @@ mod tests {
                 let p = main.priority(slot).unwrap();
                 assert!(p != 1.0 && p > 0.0, "{learner:?}: slot {slot} re-priced to {p}");
             }
+        }
+    }
+
+    /// With `ddpg.label_proximity_gain`, a DAgger update regresses on its labels weighted by
+    /// the clearance their observations carry: in `labelled_block`'s rows (the paper layout,
+    /// one obstacle), row 2 sits inside the collision distance and weighs `1 + gain` against
+    /// 1 for the two rows far from it, before the batch is scaled to a mean of 1.
+    #[test]
+    fn dagger_labels_near_an_obstacle_weigh_more() {
+        let d = 5;
+        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
+        cfg.worker.label_actions = true;
+        cfg.ddpg.batch_size = 6;
+        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        cfg.ddpg.label_proximity_gain = 3.0;
+        cfg.validate().unwrap();
+        let mut core = LearnerCore::new(&cfg, d).unwrap();
+        core.ingest(0, &labelled_block(d, 3), false);
+        core.update(0).unwrap();
+        let b = &core.demo_batch;
+        let near = |row: usize| b.obs[row * d + 4] < cfg.env.d_col() as f32;
+        assert_eq!(b.weights.len(), 6);
+        let mean = b.weights.iter().sum::<f32>() / 6.0;
+        assert!((mean - 1.0).abs() < 1e-5, "{:?}", b.weights);
+        let (far, close): (Vec<usize>, Vec<usize>) = (0..6).partition(|&r| !near(r));
+        assert!(!far.is_empty() && !close.is_empty(), "slots {:?}", b.slots);
+        for (&f, &c) in far.iter().zip(close.iter().cycle()) {
+            assert!((b.weights[c] / b.weights[f] - 4.0).abs() < 1e-4, "{:?}", b.weights);
         }
     }
 

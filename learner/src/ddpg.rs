@@ -47,6 +47,12 @@ pub struct DdpgConfig {
     /// is a multiple-choice actor, trained by a winner-takes-all regression (DAgger only, since a
     /// critic takes one action).
     pub action_heads: usize,
+    /// Extra weight of a DAgger label whose state has the robot near an obstacle
+    /// (`crate::label_weight`): up to `1 + gain` at contact, 1 beyond
+    /// `label_proximity_radius`, scaled to a mean of 1 per batch. 0: every label alike.
+    pub label_proximity_gain: f64,
+    /// Clearance beyond `d_col`, metres, inside which a label weighs more (2 cm).
+    pub label_proximity_radius: f64,
     /// Threads of the fused update's matrix products (the result is bit-identical for any count).
     /// 1 by default: two threads took 0.67-1.25x the one-thread time in the bench on the machines
     /// measured, and a training run's second core is already busy with the rollout worker
@@ -71,6 +77,8 @@ impl Default for DdpgConfig {
             bc_weight: 0.0,
             bc_loss: BcLoss::Mse,
             action_heads: 1,
+            label_proximity_gain: 0.0,
+            label_proximity_radius: 0.02,
         }
     }
 }

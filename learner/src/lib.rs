@@ -12,6 +12,7 @@ pub mod ddpg;
 pub mod figures;
 pub mod fused;
 pub mod label_loss;
+pub mod label_weight;
 pub mod nstep;
 pub mod optim;
 pub mod priority;

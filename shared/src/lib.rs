@@ -21,6 +21,7 @@
 //! - [`action_heads`]: an actor's output as an action (one head, or a multiple-choice actor's pick).
 
 pub mod action_heads;
+mod backbone_table;
 pub mod config;
 pub mod controller;
 pub mod env;

@@ -40,6 +40,10 @@ pub struct NearestPoint {
     pub arc: f64,
 }
 
+/// Where the per-obstacle fields start in the scaled presets (`rich` and those after it): after
+/// the tip, the goal offset and the curvatures.
+const OBSTACLE_FIELDS: usize = 4 + SECTIONS;
+
 /// The layout of one observation vector: preset, obstacle count and scales.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ObservationLayout {
@@ -88,6 +92,33 @@ impl ObservationLayout {
             velocity_scale: cfg.observe_velocities.then_some(cfg.velocity_scale),
             last_action: cfg.observe_last_action,
         }
+    }
+
+    /// The layout of `cfg` whose vectors have `dim` entries: the one obstacle count that gives
+    /// that length (with fixed slots, the slot count's), or `None` when none does.
+    pub fn for_dim(cfg: &EnvConfig, dim: usize) -> Option<Self> {
+        let none = Self::new(cfg, 0);
+        let per_obstacle = Self::new(cfg, 1).dim() - none.dim();
+        if none.masked {
+            return (none.dim() == dim).then_some(none);
+        }
+        let extra = dim.checked_sub(none.dim())?;
+        (extra % per_obstacle == 0).then(|| Self::new(cfg, extra / per_obstacle))
+    }
+
+    /// The smallest clearance beyond `d_col`, metres, that the observation `obs` carries over
+    /// the obstacles present: the backbone's with `body` and `body-away`, the tip's otherwise
+    /// (what the env checks is the backbone's under body collision; the preset decides what the
+    /// vector holds). Infinite with no obstacle present.
+    pub fn nearest_clearance(&self, obs: &[f32]) -> f64 {
+        debug_assert_eq!(obs.len(), self.dim());
+        let present = |i: usize| !self.masked || obs[obs.len() - self.obstacles + i] > 0.5;
+        let clearance = |i: usize| match self.preset {
+            ObservationPreset::Paper => obs[4 + i] as f64 - self.d_col,
+            ObservationPreset::Rich | ObservationPreset::Kinematic => obs[OBSTACLE_FIELDS + 3 * i + 2] as f64 * self.length_scale,
+            ObservationPreset::Body | ObservationPreset::BodyAway => obs[self.body_fields() + 4 * i + 2] as f64 * self.length_scale,
+        };
+        (0..self.obstacles).filter(|&i| present(i)).map(clearance).fold(f64::INFINITY, f64::min)
     }
 
     /// Length of the vector: `4 + N` (`paper`), `7 + 3N` (`rich`), `10 + 6N` (`kinematic`) or
@@ -248,7 +279,7 @@ impl ObservationLayout {
                 for i in 0..SECTIONS {
                     out[4 + i] = (2.0 * (x.q[i] - lo) / (hi - lo) - 1.0) as f32;
                 }
-                let rest = &mut out[4 + SECTIONS..];
+                let rest = &mut out[OBSTACLE_FIELDS..];
                 for (i, (c, d)) in x.obstacles.iter().zip(x.tip_distances).enumerate() {
                     rest[3 * i] = ((c[0] - tx) * s) as f32;
                     rest[3 * i + 1] = ((c[1] - ty) * s) as f32;
@@ -259,7 +290,7 @@ impl ObservationLayout {
                     self.write_features(x, &mut out[start..start + SECTIONS * (1 + self.obstacles)]);
                 }
                 if self.sees_the_body() {
-                    let start = 4 + 2 * SECTIONS + 6 * self.obstacles;
+                    let start = self.body_fields();
                     for (i, ((c, n), d)) in x.obstacles.iter().zip(x.nearest).zip(x.contact_distances).enumerate() {
                         let o = &mut out[start + 4 * i..start + 4 * i + 4];
                         o[0] = ((c[0] - n.point[0]) * s) as f32;
@@ -274,6 +305,12 @@ impl ObservationLayout {
                 }
             }
         }
+    }
+
+    /// Where the per-obstacle nearest-backbone-point fields start (`body`, `body-away`): after
+    /// the obstacle, goal-action and away-action fields.
+    fn body_fields(&self) -> usize {
+        4 + 2 * SECTIONS + 6 * self.obstacles
     }
 
     /// Whether the per-obstacle nearest backbone points are in the vector (`body`, `body-away`).
@@ -341,15 +378,55 @@ fn by_slot<T: Copy>(v: &[T], slots: &[usize]) -> Vec<T> {
 mod tests {
     use super::*;
 
+    /// Every preset.
+    const PRESETS: [ObservationPreset; 5] = [
+        ObservationPreset::Paper,
+        ObservationPreset::Rich,
+        ObservationPreset::Kinematic,
+        ObservationPreset::Body,
+        ObservationPreset::BodyAway,
+    ];
+
+    /// The clearance read back from a vector is the env's own, for every preset (the tip's for
+    /// the tip presets under tip collision, the backbone's for the body presets under body
+    /// collision), with scenario slots and with fixed slots holding fewer obstacles; and
+    /// `for_dim` finds the layout back from the vector's length.
+    #[test]
+    fn the_nearest_clearance_read_from_a_vector_is_the_envs() {
+        use crate::config::CollisionMode;
+        let reg = crate::scenario::ScenarioRegistry::default();
+        for preset in PRESETS {
+            let collision = if matches!(preset, ObservationPreset::Body | ObservationPreset::BodyAway) {
+                CollisionMode::Body
+            } else {
+                CollisionMode::Tip
+            };
+            for slots in [0, 8] {
+                let cfg = EnvConfig { observation: preset, collision, obstacle_slots: slots, ..EnvConfig::default() };
+                for name in ["easy", "hard"] {
+                    let mut env = crate::env::Env::new(cfg.clone(), reg.get(name).unwrap().clone(), 77).unwrap();
+                    let layout = ObservationLayout::for_dim(&cfg, env.obs_dim()).expect("the layout of its own length");
+                    assert_eq!(&layout, env.layout(), "{preset:?} {name} slots {slots}");
+                    for t in 0..40 {
+                        let obs = env.observation();
+                        let want = env.clearance() - (cfg.d_col() - cfg.r_obs);
+                        let got = layout.nearest_clearance(&obs);
+                        assert!((got - want).abs() < 1e-5, "{preset:?} {name} slots {slots} step {t}: {got} against {want}");
+                        let a = [((t % 3) as f32 - 1.0) * 0.8, 0.6, -0.4];
+                        if env.step(&a).unwrap().status.done() {
+                            break;
+                        }
+                    }
+                }
+            }
+            let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
+            assert!(ObservationLayout::for_dim(&cfg, ObservationLayout::new(&cfg, 0).dim() - 1).is_none(), "{preset:?}");
+        }
+    }
+
     #[test]
     fn sizes_and_names_agree_for_both_presets() {
-        for preset in [
-            ObservationPreset::Paper,
-            ObservationPreset::Rich,
-            ObservationPreset::Kinematic,
-            ObservationPreset::Body,
-            ObservationPreset::BodyAway,
-        ] {
+        for preset in PRESETS {
             for n in 0..4 {
                 let cfg = EnvConfig { observation: preset, ..EnvConfig::default() };
                 let l = ObservationLayout::new(&cfg, n);
@@ -380,14 +457,7 @@ mod tests {
             nearest: &[nearest, far],
             last_action: [0.5, -1.0, 0.25],
         };
-        let presets = [
-            ObservationPreset::Paper,
-            ObservationPreset::Rich,
-            ObservationPreset::Kinematic,
-            ObservationPreset::Body,
-            ObservationPreset::BodyAway,
-        ];
-        for (preset, order) in presets.into_iter().flat_map(|p| [(p, ObstacleOrder::Scenario), (p, ObstacleOrder::NearestFirst)]) {
+        for (preset, order) in PRESETS.into_iter().flat_map(|p| [(p, ObstacleOrder::Scenario), (p, ObstacleOrder::NearestFirst)]) {
             let cfg = EnvConfig {
                 observation: preset,
                 obstacle_order: order,

@@ -241,7 +241,7 @@ impl GridOracle {
         let body = (env.collision == CollisionMode::Body).then(|| BodyRows::new(env, cfg.grid_step, n));
         for a in 0..n {
             for b in 0..n {
-                let row = body.as_ref().map(|rows| rows.row(&test, &node_q(r.k_min, cfg.grid_step, a, b, 0)));
+                let row = body.as_ref().map(|rows| rows.row(&test, a, b));
                 for c in 0..n {
                     let q = node_q(r.k_min, cfg.grid_step, a, b, c);
                     let tip = tips.as_ref().map_or_else(|| forward(&q, &r.section_lengths).point(), |t| t[(a * n + b) * n + c]);
@@ -299,9 +299,13 @@ impl GridOracle {
     /// The way in over the lattice of whole env steps ([`OracleConfig::finish_search`]), when
     /// it is on and `env` is in the final approach.
     fn finish_plan(&self, env: &Env) -> Option<Vec<[f32; SECTIONS]>> {
-        (self.cfg.finish_search > 0 && self.approaching(env))
-            .then(|| crate::oracle_finish::finish_plan(env, self.cfg.finish_search as usize))
-            .flatten()
+        self.searches_the_lattice(env).then(|| crate::oracle_finish::finish_plan(env, self.cfg.finish_search as usize)).flatten()
+    }
+
+    /// Whether the final approach at `env`'s state searches the lattice: `finish_search` is on
+    /// and the state is in the final approach.
+    fn searches_the_lattice(&self, env: &Env) -> bool {
+        self.cfg.finish_search > 0 && self.approaching(env)
     }
 
     /// [`GridOracle::action_following`]; `search`: whether the final approach may search the
@@ -444,33 +448,25 @@ impl GridOracle {
     pub fn smoothed_action_following(&self, env: &Env, learner: Option<[f32; SECTIONS]>) -> [f32; SECTIONS] {
         // In the final approach with a way in over the lattice, the look-ahead is that way's
         // next moves (one search, not one per step); where it has none, no step searches again.
-        let plan = self.finish_plan(env);
-        if let Some(plan) = &plan {
-            let ahead = &plan[..plan.len().min(self.cfg.horizon.max(1) as usize)];
-            let n = ahead.len() as f64;
-            return std::array::from_fn(|s| (ahead.iter().map(|a| a[s] as f64).sum::<f64>() / n) as f32);
+        let horizon = self.cfg.horizon.max(1) as usize;
+        let searching = self.searches_the_lattice(env);
+        if searching {
+            if let Some(plan) = crate::oracle_finish::finish_plan(env, self.cfg.finish_search as usize) {
+                return mean_action(&plan[..plan.len().min(horizon)]);
+            }
         }
-        let search = self.cfg.finish_search == 0 || !self.approaching(env);
-        let first = self.action_searching(env, learner, search);
-        if self.cfg.horizon <= 1 {
-            return first;
-        }
-        let mut sum = first.map(f64::from);
-        let mut count = 1.0;
+        // This state's search is settled above (no way in, or none to search for).
+        let first = self.action_searching(env, learner, false);
+        let mut ahead = vec![first];
         let mut sim = env.clone();
-        let mut a = first;
-        for _ in 1..self.cfg.horizon {
-            match sim.step(&a) {
+        while ahead.len() < horizon {
+            match sim.step(&ahead[ahead.len() - 1]) {
                 Ok(out) if !out.status.done() => {}
                 _ => break,
             }
-            a = self.action_searching(&sim, learner, search);
-            for s in 0..SECTIONS {
-                sum[s] += a[s] as f64;
-            }
-            count += 1.0;
+            ahead.push(self.action_searching(&sim, learner, !searching));
         }
-        sum.map(|v| (v / count) as f32)
+        mean_action(&ahead)
     }
 
     /// Whether following `dir` at the full rate for one grid step keeps every checked point
@@ -484,6 +480,12 @@ impl GridOracle {
             clearance(cfg, obstacles, &qi) > FINISH_CLEARANCE
         })
     }
+}
+
+/// The mean of `actions` (not empty), summed in f64.
+fn mean_action(actions: &[[f32; SECTIONS]]) -> [f32; SECTIONS] {
+    let n = actions.len() as f64;
+    std::array::from_fn(|s| (actions.iter().map(|a| a[s] as f64).sum::<f64>() / n) as f32)
 }
 
 /// `v` scaled to unit length, or `None` when it is no longer than `min_norm`.

@@ -9,13 +9,14 @@
 //! the body must first move out of the way; the lattice finds such detours
 //! (docs/body-collision.md, session 31). The search tests a node only when it first reaches it,
 //! and stops at the first layer that holds a goal, so a short way costs a small ball of nodes.
-//! A node's test shares its work with the lattice's rows, as the grid oracle's does
-//! ([`LatticeBody`]).
+//! A node's test shares its work with the lattice's rows on a [`BackboneTable`], as the grid
+//! oracle's does ([`LatticeBody`]).
 
+use crate::backbone_table::{nearest_squared, BackboneTable, Row};
 use crate::config::{CollisionMode, EnvConfig};
 use crate::env::Env;
-use crate::geometry::{distance, distance_squared, Point};
-use crate::kinematics::{section_translation, Curvatures, SECTIONS};
+use crate::geometry::{distance, Point};
+use crate::kinematics::{Curvatures, SECTIONS};
 use crate::oracle::{neighbour_offsets, FINISH_CLEARANCE, MOVES};
 
 /// Lattice nodes count as goals when their tip is this much inside the goal tolerance, so a
@@ -96,27 +97,20 @@ pub(crate) fn finish_plan(env: &Env, half_width: usize) -> Option<Vec<[f32; SECT
     None
 }
 
-/// The whole-body test of lattice nodes with the work shared along the lattice: section `s`'s
-/// points in its own frame depend only on the node's index along axis `s`, and the end frame of
-/// section 2 with the nearest approach of sections 1 and 2 only on the first two indices (a
-/// row), so a node costs one rotation per section-3 point. The test keeps every checked point
-/// (the env's: the tip, or the base and the whole backbone) more than [`FINISH_CLEARANCE`]
-/// beyond `d_col`, on squared distances: the decision can differ from the env's `hypot` only
-/// within rounding of that threshold, where the node is still 1 mm clear.
+/// The node test of the lattice, on a [`BackboneTable`] whose axes hold the lattice's
+/// curvatures, with each row computed when a node of it is first tested. The test keeps every
+/// checked point (the env's: the tip, or the base and the whole backbone) more than
+/// [`FINISH_CLEARANCE`] beyond `d_col`, on squared distances: the decision can differ from the
+/// env's `hypot` only within rounding of that threshold, where the node is still 1 mm clear.
 struct LatticeBody<'a> {
     obstacles: &'a [Point],
     body: bool,
     /// `(d_col + FINISH_CLEARANCE)^2`: a point must be farther than this from every obstacle.
     limit_sq: f64,
-    half_width: usize,
-    lengths: [f64; SECTIONS],
-    curvatures: [Vec<f64>; SECTIONS],
-    /// Per axis and index, the section's checked points in its own frame, its end last.
-    local: [Vec<Point>; SECTIONS],
-    per_section: usize,
-    /// Per row `(a, b)`, once computed: section 2's end, the sine and cosine of its heading,
-    /// and the smallest squared distance of the base and sections 1 and 2 to an obstacle.
-    rows: Vec<Option<(Point, f64, f64, f64)>>,
+    side: usize,
+    table: BackboneTable,
+    /// Per row `(a, b)`, once computed.
+    rows: Vec<Option<Row>>,
     k_range: (f64, f64),
 }
 
@@ -127,92 +121,41 @@ impl<'a> LatticeBody<'a> {
         let body = cfg.collision == CollisionMode::Body;
         // Tip collision checks only each section's end (the tip is section 3's).
         let per_section = if body { cfg.body_points_per_section } else { 1 };
-        let curvatures: [Vec<f64>; SECTIONS] =
-            std::array::from_fn(|s| (0..side).map(|v| q[s] + step * (v as f64 - half_width as f64)).collect());
-        let local = std::array::from_fn(|s| {
-            let l = r.section_lengths[s];
-            curvatures[s]
-                .iter()
-                .flat_map(|&k| (1..=per_section).map(move |j| section_translation(k, l * j as f64 / per_section as f64)))
-                .map(|(x, y)| [x, y])
-                .collect()
-        });
+        let curvatures = std::array::from_fn(|s| (0..side).map(|v| q[s] + step * (v as f64 - half_width as f64)).collect());
         let limit = cfg.d_col() + FINISH_CLEARANCE;
         Self {
             obstacles,
             body,
             limit_sq: limit * limit,
-            half_width,
-            lengths: r.section_lengths,
-            curvatures,
-            local,
-            per_section,
+            side,
+            table: BackboneTable::new(&r.section_lengths, per_section, curvatures),
             rows: vec![None; side * side],
             k_range: (r.k_min, r.k_max),
         }
-    }
-
-    /// Section `s`'s points at axis index `v`, in its own frame.
-    fn points(&self, s: usize, v: usize) -> &[Point] {
-        &self.local[s][v * self.per_section..(v + 1) * self.per_section]
-    }
-
-    fn nearest_sq(&self, p: &Point) -> f64 {
-        self.obstacles.iter().map(|o| distance_squared(p, o)).fold(f64::INFINITY, f64::min)
     }
 
     /// The tip of the node at indices `at` when the node lies within the curvature limits and
     /// every checked point keeps clear; `None` otherwise.
     fn clear_tip(&mut self, at: [usize; SECTIONS]) -> Option<Point> {
         let (lo, hi) = self.k_range;
-        if (0..SECTIONS).any(|s| !(lo..=hi).contains(&self.curvatures[s][at[s]])) {
+        if (0..SECTIONS).any(|s| !(lo..=hi).contains(&self.table.curvature(s, at[s]))) {
             return None;
         }
-        let side = 2 * self.half_width + 1;
-        let row = at[0] * side + at[1];
-        let (end, sin, cos, row_sq) = match self.rows[row] {
-            Some(r) => r,
-            None => {
-                let r = self.row(at[0], at[1]);
-                self.rows[row] = Some(r);
-                r
-            }
-        };
-        if row_sq <= self.limit_sq {
+        let i = at[0] * self.side + at[1];
+        // In tip mode the row measures nothing: only the tip is checked.
+        let obstacles = self.body.then_some(self.obstacles);
+        let row = *self.rows[i].get_or_insert_with(|| self.table.row(at[0], at[1], obstacles));
+        if row.min_sq <= self.limit_sq {
             return None;
         }
-        let mut tip = end;
-        for (i, p) in self.points(2, at[2]).iter().enumerate() {
-            let w = [end[0] + cos * p[0] + sin * p[1], end[1] - sin * p[0] + cos * p[1]];
-            let last = i + 1 == self.per_section;
-            if (self.body || last) && self.nearest_sq(&w) <= self.limit_sq {
+        let mut tip = None;
+        for p in self.table.section3(&row, at[2]) {
+            tip = Some(p);
+            if self.body && nearest_squared(&p, self.obstacles) <= self.limit_sq {
                 return None;
             }
-            tip = w;
         }
-        Some(tip)
-    }
-
-    /// Section 2's end frame and the nearest approach of the base and sections 1 and 2 (in tip
-    /// mode, none: only the tip is checked) for the row `(a, b)`.
-    fn row(&self, a: usize, b: usize) -> (Point, f64, f64, f64) {
-        let mut min_sq = if self.body { self.nearest_sq(&[0.0, 0.0]) } else { f64::INFINITY };
-        // Section 1 starts at the base, heading 0.
-        let s1 = self.points(0, a);
-        if self.body {
-            min_sq = s1.iter().fold(min_sq, |m, p| m.min(self.nearest_sq(p)));
-        }
-        let e1 = s1[s1.len() - 1];
-        let (sin1, cos1) = (self.curvatures[0][a] * self.lengths[0]).sin_cos();
-        let mut e2 = e1;
-        for p in self.points(1, b) {
-            e2 = [e1[0] + cos1 * p[0] + sin1 * p[1], e1[1] - sin1 * p[0] + cos1 * p[1]];
-            if self.body {
-                min_sq = min_sq.min(self.nearest_sq(&e2));
-            }
-        }
-        let (sin2, cos2) = (self.curvatures[0][a] * self.lengths[0] + self.curvatures[1][b] * self.lengths[1]).sin_cos();
-        (e2, sin2, cos2, min_sq)
+        tip.filter(|t| self.body || nearest_squared(t, self.obstacles) > self.limit_sq)
     }
 }
 

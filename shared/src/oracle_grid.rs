@@ -11,14 +11,15 @@
 //!   threshold; the few that are fall back to the plain `hypot` expression;
 //! - with whole-body collision, the backbone of sections 1 and 2 depends only on `(a, b)` and
 //!   section 3's points in its own frame only on `c`, so a node costs one rotation per section-3
-//!   point instead of a backbone's thirty `sin_cos` ([`BodyRows`]); the screen above absorbs
-//!   the rounding of the other order of operations.
+//!   point instead of a backbone's thirty `sin_cos` ([`BodyRows`], on
+//!   [`crate::backbone_table`]); the screen above absorbs the rounding of the tabled points.
 
 use std::sync::{Arc, Mutex, OnceLock};
 
+use crate::backbone_table::{nearest_squared, BackboneTable, Row};
 use crate::config::{CollisionMode, EnvConfig, RobotConfig};
 use crate::geometry::{distance, distance_squared, Point};
-use crate::kinematics::{backbone, forward, section_translation, Curvatures};
+use crate::kinematics::{forward, Curvatures};
 use crate::oracle::clearance;
 
 /// Relative distance from a threshold inside which the exact `hypot` comparison decides. Squared
@@ -72,61 +73,33 @@ pub(crate) fn node_tips(robot: &RobotConfig, grid_step: f64, n: usize) -> Option
     Some(tips)
 }
 
-/// Section 3's backbone points in its own frame for every curvature of a grid, and what the
-/// first two sections of a grid row `(a, b)` give every node of it.
-pub(crate) struct BodyRows {
-    per_section: usize,
-    /// `section_translation(k_c, l_3 j / m)` at index `c m + j - 1`, j = 1..=m.
-    local: Vec<(f64, f64)>,
-}
+/// The whole-body test's shared work over a grid: its [`BackboneTable`], every axis holding the
+/// grid's curvatures.
+pub(crate) struct BodyRows(BackboneTable);
 
-/// The part of the whole-body test that nodes `(a, b, *)` share.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct BodyRow {
-    /// Where section 2 ends, and the sine and cosine of the heading there.
-    x: f64,
-    y: f64,
-    sin: f64,
-    cos: f64,
-    /// The smallest squared distance from the base or a section-1 or -2 point to an obstacle.
-    min_sq: f64,
-}
-
-/// One node's view of [`BodyRows`]: its row and its section-3 points.
+/// One node's view of [`BodyRows`]: its row and its index on the third axis.
 pub(crate) struct BodyNode<'a> {
-    row: &'a BodyRow,
-    section3: &'a [(f64, f64)],
+    table: &'a BackboneTable,
+    row: &'a Row,
+    c: usize,
 }
 
 impl BodyRows {
-    /// The section-3 tables of the `n`-per-axis grid of `grid_step` for `env`'s robot.
+    /// The tables of the `n`-per-axis grid of `grid_step` for `env`'s robot.
     pub(crate) fn new(env: &EnvConfig, grid_step: f64, n: usize) -> Self {
-        let m = env.body_points_per_section;
-        let l = env.robot.section_lengths[2];
-        let mut local = Vec::with_capacity(n * m);
-        for c in 0..n {
-            let k = node_q(env.robot.k_min, grid_step, 0, 0, c)[2];
-            local.extend((1..=m).map(|j| section_translation(k, l * j as f64 / m as f64)));
-        }
-        Self { per_section: m, local }
+        let axis: Vec<f64> = (0..n).map(|v| node_q(env.robot.k_min, grid_step, v, 0, 0)[0]).collect();
+        let curvatures = [axis.clone(), axis.clone(), axis];
+        Self(BackboneTable::new(&env.robot.section_lengths, env.body_points_per_section, curvatures))
     }
 
-    /// The row of `q`'s first two curvatures (its third is not read).
-    pub(crate) fn row(&self, test: &NodeTest, q: &Curvatures) -> BodyRow {
-        let m = self.per_section;
-        let points = backbone(q, &test.env.robot.section_lengths, m);
-        let min_sq =
-            points[..=2 * m].iter().flat_map(|p| test.obstacles.iter().map(move |o| distance_squared(p, o))).fold(f64::INFINITY, f64::min);
-        let l = &test.env.robot.section_lengths;
-        let (sin, cos) = (q[0] * l[0] + q[1] * l[1]).sin_cos();
-        let [x, y] = points[2 * m];
-        BodyRow { x, y, sin, cos, min_sq }
+    /// Row `(a, b)` against `test`'s obstacles.
+    pub(crate) fn row(&self, test: &NodeTest, a: usize, b: usize) -> Row {
+        self.0.row(a, b, Some(test.obstacles))
     }
 
     /// Node `c` of `row`.
-    pub(crate) fn node<'a>(&'a self, row: &'a BodyRow, c: usize) -> BodyNode<'a> {
-        let m = self.per_section;
-        BodyNode { row, section3: &self.local[c * m..(c + 1) * m] }
+    pub(crate) fn node<'a>(&'a self, row: &'a Row, c: usize) -> BodyNode<'a> {
+        BodyNode { table: &self.0, row, c }
     }
 }
 
@@ -176,14 +149,7 @@ impl NodeTest<'_> {
     fn body_clear(&self, node: &BodyNode, q: &Curvatures, margin: f64) -> bool {
         let limit = self.env.d_col() + margin;
         if limit > 0.0 {
-            let BodyRow { x, y, sin, cos, mut min_sq } = *node.row;
-            for &(tx, ty) in node.section3 {
-                // backbone_into's frame change of a section-3 point.
-                let p = [x + cos * tx + sin * ty, y - sin * tx + cos * ty];
-                for o in self.obstacles {
-                    min_sq = min_sq.min(distance_squared(&p, o));
-                }
-            }
+            let min_sq = node.table.section3(node.row, node.c).fold(node.row.min_sq, |m, p| m.min(nearest_squared(&p, self.obstacles)));
             if min_sq < squared(limit * (1.0 - SCREEN)) {
                 return false;
             }
@@ -259,7 +225,7 @@ mod tests {
                         };
                         for a in 0..n {
                             for b in 0..n {
-                                let row = rows.row(&t, &node_q(env.robot.k_min, step, a, b, 0));
+                                let row = rows.row(&t, a, b);
                                 for c in 0..n {
                                     let q = node_q(env.robot.k_min, step, a, b, c);
                                     let tip = tips[(a * n + b) * n + c];
