@@ -4,10 +4,11 @@
     python3 examples/query_learner.py 127.0.0.1:50051
 
 Generates the client stubs from `proto/continuum_rl/v1/learner.proto` into a temporary folder
-(grpcio-tools' protoc), then calls Status, GetPolicy and Act (with an observation of zeros and
-with a task given as curvatures, goal and obstacles) and prints one JSON object. Exits non-zero
-if any answer breaks the contract (an action outside [-1, 1], a wrong count). A learner that
-requires tokens gets the reader token from the CRL_TOKEN variable as `authorization: Bearer`.
+(grpcio-tools' protoc), then calls Status, GetPolicy and Act (with an observation of zeros, and
+with a task given as curvatures, goal and obstacles, alone and behind the safety shield) and
+prints one JSON object. Exits non-zero if any answer breaks the contract (an action outside
+[-1, 1], a wrong count). A learner that requires tokens gets the reader token from the CRL_TOKEN
+variable as `authorization: Bearer`.
 """
 import importlib
 import json
@@ -67,8 +68,11 @@ def main():
         try:
             by_task = stub.Act(pb.ActRequest(task=task), timeout=10)
             task_actions = list(by_task.actions)
+            # The same task behind the one-step safety shield, keeping 1 mm beyond contact.
+            shielded = stub.Act(pb.ActRequest(task=task, shield_margin=0.001), timeout=10)
+            task_shield = pb.ShieldVerdict.Name(shielded.shield)
         except grpc.RpcError as e:  # a scenario whose layout names no d_i fields
-            task_actions = f"{e.code().name}: {e.details()}"
+            task_actions = task_shield = f"{e.code().name}: {e.details()}"
         try:
             stub.Act(pb.ActRequest(observations=pb.Observations(rows=1, values=[0.0])), timeout=10)
             bad = "accepted"
@@ -84,6 +88,7 @@ def main():
         "policy_bytes": len(policy.safetensors),
         "action": actions,
         "task_action": task_actions,
+        "task_shield": task_shield,
         "wrong_size_act": bad,
     }
     print(json.dumps(report))

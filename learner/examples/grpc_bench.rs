@@ -155,8 +155,10 @@ async fn load(addr: &str) {
 
 /// `n` concurrent clients calling batch-1 `Act` for 5 s.
 async fn queries(addr: &str, n: usize, obs_dim: usize) {
-    let req =
-        pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })) };
+    let req = pb::ActRequest {
+        input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })),
+        shield_margin: None,
+    };
     let stop = Instant::now() + Duration::from_secs(5);
     let t0 = Instant::now();
     let tasks: Vec<_> = (0..n)
@@ -237,6 +239,7 @@ fn main() {
             let obs_dim = client.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
             let req = pb::ActRequest {
                 input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })),
+                shield_margin: None,
             };
             let mut lat = Vec::new();
             let t0 = Instant::now();

@@ -5,7 +5,8 @@
 
 use crl_learner::service::validate;
 use crl_proto::v1 as pb;
-use crl_shared::{EnvConfig, ScenarioRegistry};
+use crl_shared::shield::{shield_action, Verdict};
+use crl_shared::{CollisionMode, Env, EnvConfig, ScenarioRegistry};
 use proptest::prelude::*;
 use prost::Message;
 
@@ -157,6 +158,36 @@ proptest! {
         let _ = pb::GetPolicyRequest::decode(bytes.as_slice());
         let _ = pb::WatchPolicyRequest::decode(bytes.as_slice());
         let _ = pb::StatusRequest::decode(bytes.as_slice());
+    }
+
+    /// Any task the validation accepts, still or moving, tip or whole-body rule, with any action
+    /// a policy can give (tanh's range) and any margin of 0 to 5 cm: the served shield
+    /// answers with a finite action in [-1, 1], and an action it keeps comes back as it was.
+    #[test]
+    fn the_shield_answers_any_accepted_task_with_an_action_in_range(
+        q in proptest::array::uniform3(-4.0f64..=16.0), goal in proptest::array::uniform2(-0.3f64..0.4),
+        obstacles in proptest::collection::vec((-0.26f64..0.36, -0.21f64..0.41, -0.02f64..0.02, -0.02f64..0.02), 3),
+        proposed in proptest::array::uniform3(-1.0f32..=1.0), moving in any::<bool>(), body in any::<bool>(),
+        margin in prop_oneof![Just(0.0), 0.0f64..0.05]) {
+        let reg = ScenarioRegistry::default();
+        let scenario = reg.get(if moving { "hard-moving" } else { "hard" }).unwrap();
+        let env_cfg = EnvConfig { collision: if body { CollisionMode::Body } else { CollisionMode::Tip }, ..EnvConfig::default() };
+        // Still obstacles carry no velocity (a velocity there is refused, which another test checks).
+        let moves = f64::from(u8::from(moving));
+        let obstacles = obstacles.iter().map(|&(x, y, vx, vy)| pb::Obstacle { x, y, vx: vx * moves, vy: vy * moves }).collect();
+        let task = pb::Task { curvatures: q.to_vec(), goal_x: goal[0], goal_y: goal[1], obstacles };
+        // Most draws are accepted (moving obstacles a little outside the motion box are not);
+        // proptest fails the test if too few are.
+        let accepted = validate::task(&task, &env_cfg, scenario);
+        prop_assume!(accepted.is_ok());
+        let episode = accepted.unwrap();
+        let mut env = Env::new(env_cfg, scenario.clone(), 0).unwrap();
+        env.reset_to(episode);
+        let (action, verdict) = shield_action(&env, proposed, margin);
+        prop_assert!(action.iter().all(|a| a.is_finite() && (-1.0..=1.0).contains(a)), "{action:?}");
+        if verdict == Verdict::Kept {
+            prop_assert_eq!(action, proposed);
+        }
     }
 
     #[test]

@@ -30,18 +30,28 @@ pub fn learner(args: &[&str]) -> Proc {
 /// A `crl learner` process whose log (stderr) goes to `log` when given, with extra environment
 /// variables.
 pub fn learner_logged(args: &[&str], log: Option<&std::path::Path>, env: &[(&str, &str)]) -> Proc {
+    crl_process("learner", args, log, env)
+}
+
+/// A `crl serve` process (a fixed policy, no training) with these arguments, its output discarded.
+pub fn server(args: &[&str]) -> Proc {
+    crl_process("serve", args, None, &[])
+}
+
+/// `crl <command> <args>`, its log (stderr) in `log` when given, with extra environment variables.
+fn crl_process(command: &str, args: &[&str], log: Option<&std::path::Path>, env: &[(&str, &str)]) -> Proc {
     let stderr = match log {
         Some(p) => Stdio::from(std::fs::File::create(p).expect("log file")),
         None => Stdio::null(),
     };
     let child = Command::new(binary("crl"))
-        .arg("learner")
+        .arg(command)
         .args(args)
         .envs(env.iter().copied())
         .stdout(Stdio::null())
         .stderr(stderr)
         .spawn()
-        .expect("learner starts");
+        .unwrap_or_else(|e| panic!("crl {command} starts: {e}"));
     Proc(child)
 }
 

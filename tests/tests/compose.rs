@@ -185,8 +185,10 @@ async fn the_compose_stack_trains_scales_survives_restarts_and_tears_down_cleanl
     // Act from outside the stack, through the published port.
     let mut c = LearnerClient::connect(addr.clone()).await.unwrap();
     let obs_dim = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
-    let req =
-        pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })) };
+    let req = pb::ActRequest {
+        input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.1; obs_dim] })),
+        shield_margin: None,
+    };
     let act = c.act(req).await.expect("Act answers from outside").into_inner();
     assert_eq!(act.actions.len(), 3);
     assert!(act.actions.iter().all(|a| (-1.0..=1.0).contains(a)));

@@ -5,8 +5,8 @@ use std::process::Command;
 use std::time::{Duration, Instant};
 
 use crl_proto::v1 as pb;
-use crl_tests::binary;
 use crl_tests::local_cluster::*;
+use crl_tests::{binary, crl};
 
 #[tokio::test(flavor = "current_thread")]
 async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_bad_requests() {
@@ -36,6 +36,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     let act = client
         .act(pb::ActRequest {
             input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 2, values: vec![0.1; 2 * obs_dim] })),
+            shield_margin: None,
         })
         .await
         .expect("act answers")
@@ -45,25 +46,39 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
     assert!(act.version > 0);
 
     // Malformed requests get INVALID_ARGUMENT and change nothing.
-    let wrong_size =
-        pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.0; obs_dim + 1] })) };
+    let wrong_size = pb::ActRequest {
+        input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: vec![0.0; obs_dim + 1] })),
+        shield_margin: None,
+    };
     let err = client.act(wrong_size).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
     let mut nan = vec![0.0; obs_dim];
     nan[0] = f32::NAN;
     let err = client
-        .act(pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: nan })) })
+        .act(pb::ActRequest {
+            input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: nan })),
+            shield_margin: None,
+        })
         .await
         .unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument);
     assert!(err.message().contains("NaN"), "{}", err.message());
     let bad_task = pb::Task { curvatures: vec![0.0, 0.0], goal_x: 0.1, goal_y: 0.2, obstacles: vec![] };
-    let err = client.act(pb::ActRequest { input: Some(pb::act_request::Input::Task(bad_task)) }).await.unwrap_err();
+    let err = client.act(pb::ActRequest { input: Some(pb::act_request::Input::Task(bad_task)), shield_margin: None }).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument);
 
     // A task answers too, and a rollout returns a trajectory.
-    let task = pb::Task { curvatures: vec![1.0, 2.0, 3.0], goal_x: 0.1, goal_y: 0.2, obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3 }] };
-    let r = client.rollout(pb::RolloutRequest { task: Some(task), max_steps: 20 }).await.expect("rollout answers").into_inner();
+    let task = pb::Task {
+        curvatures: vec![1.0, 2.0, 3.0],
+        goal_x: 0.1,
+        goal_y: 0.2,
+        obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3, ..Default::default() }],
+    };
+    let r = client
+        .rollout(pb::RolloutRequest { task: Some(task), max_steps: 20, shield_margin: None })
+        .await
+        .expect("rollout answers")
+        .into_inner();
     assert!(!r.steps.is_empty() && r.steps.len() <= 20);
 
     // Killing one worker leaves training running on the other.
@@ -132,13 +147,14 @@ async fn one_learner_trains_a_mix_with_workers_per_scenario() {
         curvatures: vec![1.0, 2.0, 3.0],
         goal_x: 0.1,
         goal_y: 0.2,
-        obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3 }; n],
+        obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3, ..Default::default() }; n],
     };
     for n in [0, 1] {
-        let r = c.rollout(pb::RolloutRequest { task: Some(task(n)), max_steps: 5 }).await.expect("a task of the mix runs");
+        let r =
+            c.rollout(pb::RolloutRequest { task: Some(task(n)), max_steps: 5, shield_margin: None }).await.expect("a task of the mix runs");
         assert!(!r.into_inner().steps.is_empty());
     }
-    let err = c.rollout(pb::RolloutRequest { task: Some(task(2)), max_steps: 5 }).await.unwrap_err();
+    let err = c.rollout(pb::RolloutRequest { task: Some(task(2)), max_steps: 5, shield_margin: None }).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
     let p = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner();
     assert_eq!(p.scenario, "free+easy");
@@ -222,6 +238,8 @@ fn the_python_grpc_example_queries_a_real_learner() {
     assert_eq!(report["wrong_size_act"], "INVALID_ARGUMENT");
     assert_eq!(report["action"].as_array().unwrap().len(), 3);
     assert_eq!(report["task_action"].as_array().map(|a| a.len()), Some(3), "{report}");
+    let shield = report["task_shield"].as_str().unwrap_or_default();
+    assert!(["SHIELD_VERDICT_KEPT", "SHIELD_VERDICT_REPLACED"].contains(&shield), "{report}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -284,6 +302,68 @@ async fn a_learner_with_tokens_answers_only_the_right_role() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("\"updates\""));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `crl serve` on the committed whole-body hard policy, over real gRPC. The same hard tasks
+/// rolled out with and without `shield_margin`: alone the policy collides on some of them;
+/// behind the shield it collides on none, every step says what the shield did, and some steps
+/// were replaced. The shield previews the step from the robot's state, so a request that gives
+/// observations instead of a task, or a negative margin, is refused.
+#[tokio::test(flavor = "current_thread")]
+async fn a_served_policy_rolls_out_behind_the_shield_without_collisions() {
+    use crl_learner::service::validate::task_message;
+    use crl_shared::episode::generate;
+    let policy = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/hard-body.safetensors");
+    let actor = crl_shared::export::ExportedActor::from_bytes(&std::fs::read(&policy).unwrap()).unwrap();
+    let hard = crl_shared::ScenarioRegistry::default().get("hard").unwrap().clone();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let _server = server(&["--policy", policy.to_str().unwrap(), "--listen", &listen]);
+    let mut c = connect(&format!("http://{listen}")).await;
+    let task = |seed| task_message(&generate(&hard, &actor.env, seed).unwrap());
+    let verdicts = |r: &pb::RolloutResponse, v: pb::ShieldVerdict| r.steps.iter().filter(|s| s.shield == v as i32).count();
+    let (mut alone, mut shielded, mut replaced) = (0, 0, 0);
+    for seed in SHIELD_TASK_SEEDS {
+        let rollout = |margin| pb::RolloutRequest { task: Some(task(seed)), max_steps: 0, shield_margin: margin };
+        let r = c.rollout(rollout(None)).await.expect("a rollout answers").into_inner();
+        assert_eq!(verdicts(&r, pb::ShieldVerdict::Off), r.steps.len(), "seed {seed}: no shield was asked for");
+        alone += usize::from(r.status == "collision");
+        let r = c.rollout(rollout(Some(0.001))).await.expect("a shielded rollout answers").into_inner();
+        assert_eq!(verdicts(&r, pb::ShieldVerdict::Off), 0, "seed {seed}: every step went through the shield");
+        shielded += usize::from(r.status == "collision");
+        replaced += verdicts(&r, pb::ShieldVerdict::Replaced);
+    }
+    assert!(alone > 0, "the policy alone collided on none of the tasks, so they test nothing");
+    assert_eq!(shielded, 0, "behind the shield no rollout may collide ({alone} collided alone)");
+    assert!(replaced > 0);
+    // `crl query rollout` draws the task from its seed, the same way; 1000015 is one where the
+    // policy alone collides.
+    let query = |extra: &[&str]| {
+        let out = crl(&[&["query", "--learner", &format!("http://{listen}"), "rollout", "--seed", "1000015"], extra].concat());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("one JSON object")
+    };
+    let (bare, guarded) = (query(&[]), query(&["--shield", "0.001"]));
+    assert_eq!((&bare["status"], &bare["shield"]), (&"collision".into(), &serde_json::Value::Null), "{bare}");
+    assert_ne!(guarded["status"], "collision", "{guarded}");
+    assert!(guarded["shield"]["replaced"].as_u64() > Some(0), "{guarded}");
+    let obs = pb::Observations { rows: 1, values: vec![0.0; actor.weights.spec.in_dim] };
+    let cases = [
+        (
+            "observations",
+            pb::ActRequest { input: Some(pb::act_request::Input::Observations(obs)), shield_margin: Some(0.001) },
+            "send a task",
+        ),
+        ("negative margin", pb::ActRequest { input: Some(pb::act_request::Input::Task(task(1))), shield_margin: Some(-1.0) }, "0 or more"),
+    ];
+    for (what, req, why) in cases {
+        let err = c.act(req).await.expect_err(what);
+        assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
+        assert!(err.message().contains(why), "{what}: {}", err.message());
+    }
+}
+
+/// Hard tasks (episode seeds of the held-out evaluation range) among which the committed
+/// whole-body policy collides on some when it acts alone.
+const SHIELD_TASK_SEEDS: std::ops::Range<u64> = 1_000_000..1_000_030;
 
 /// `deploy/make-test-cert.sh DIR`: a test CA and a server certificate for 127.0.0.1.
 fn test_certs(dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
@@ -372,6 +452,7 @@ async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
     let obs_dim = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner().obs_dim as usize;
     let act = |rows: u32, values: Vec<f32>| pb::ActRequest {
         input: Some(pb::act_request::Input::Observations(pb::Observations { rows, values })),
+        shield_margin: None,
     };
     let mut inf = vec![0.0; obs_dim];
     inf[1] = f32::INFINITY;
@@ -380,7 +461,7 @@ async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
         ("NaN", act(1, vec![f32::NAN; obs_dim]), Code::InvalidArgument),
         ("inf", act(1, inf), Code::InvalidArgument),
         ("too many rows", act(1 << 20, vec![]), Code::InvalidArgument),
-        ("empty", pb::ActRequest { input: None }, Code::InvalidArgument),
+        ("empty", pb::ActRequest { input: None, shield_margin: None }, Code::InvalidArgument),
         // Over the 4 MiB message bound: tonic refuses it before decoding.
         ("huge", act(300_000, vec![0.0; 300_000 * obs_dim]), Code::OutOfRange),
     ];
@@ -388,7 +469,7 @@ async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
         let err = c.act(req).await.expect_err(what);
         assert_eq!(err.code(), code, "{what}: {err:?}");
     }
-    let err = c.rollout(pb::RolloutRequest { task: None, max_steps: 5 }).await.unwrap_err();
+    let err = c.rollout(pb::RolloutRequest { task: None, max_steps: 5, shield_margin: None }).await.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument, "rollout without a task: {err:?}");
     // Bytes that are no protobuf message at all: tonic's decoder refuses them (INTERNAL,
     // "failed to decode Protobuf message") before any handler runs.

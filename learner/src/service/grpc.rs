@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 use crl_proto::v1 as pb;
 use crl_rollout_worker::client::{status_from_name, status_name};
 use crl_rollout_worker::EpisodeSummary;
+use crl_shared::shield::{shield_action, Verdict};
 use crl_shared::{Env, Status as EpStatus};
 use pb::learner_message::Kind as Down;
 use pb::worker_message::Kind as Up;
@@ -91,6 +92,20 @@ fn task_env(s: &Shared, t: &pb::Task) -> Result<Env, Status> {
     let mut env = Env::new(s.env.clone(), scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
     env.reset_to(episode);
     Ok(env)
+}
+
+/// `action` (one row) put through the one-step shield keeping `margin`, in place, and what the
+/// shield did; without a margin it is left as the policy gave it.
+fn shielded(env: &Env, action: &mut [f32], margin: Option<f64>) -> pb::ShieldVerdict {
+    let Some(margin) = margin else { return pb::ShieldVerdict::Off };
+    let proposed = std::array::from_fn(|i| action[i]);
+    let (safe, verdict) = shield_action(env, proposed, margin);
+    action.copy_from_slice(&safe);
+    match verdict {
+        Verdict::Kept => pb::ShieldVerdict::Kept,
+        Verdict::Replaced => pb::ShieldVerdict::Replaced,
+        Verdict::NoneSafe => pb::ShieldVerdict::NoneSafe,
+    }
 }
 
 #[tonic::async_trait]
@@ -244,17 +259,28 @@ impl pb::learner_server::Learner for LearnerService {
         self.tokens.check(req.metadata(), Role::Reader, "Act")?;
         let _slot = self.queries.take("Act")?;
         let s = &self.shared;
-        let (obs, rows) = match req.into_inner().input {
+        let r = req.into_inner();
+        let margin = validate::shield_margin(r.shield_margin)?;
+        let (obs, rows, env) = match r.input {
+            Some(pb::act_request::Input::Observations(_)) if margin.is_some() => {
+                return Err(Status::invalid_argument(
+                    "the shield previews the next step from the robot's state: send a task, not observations",
+                ))
+            }
             Some(pb::act_request::Input::Observations(o)) => {
                 let rows = validate::observations(&o, s.obs_dim)?;
-                (o.values, rows)
+                (o.values, rows, None)
             }
-            Some(pb::act_request::Input::Task(t)) => (task_env(s, &t)?.observation(), 1),
+            Some(pb::act_request::Input::Task(t)) => {
+                let env = task_env(s, &t)?;
+                (env.observation(), 1, Some(env))
+            }
             None => return Err(Status::invalid_argument("give either observations or a task")),
         };
         let p = s.current();
-        let actions = p.actor.act(&obs, rows).map_err(Status::internal)?;
-        Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions }))
+        let mut actions = p.actor.act(&obs, rows).map_err(Status::internal)?;
+        let shield = env.map_or(pb::ShieldVerdict::Off, |env| shielded(&env, &mut actions, margin));
+        Ok(Response::new(pb::ActResponse { version: p.version, rows: rows as u32, actions, shield: shield as i32 }))
     }
 
     async fn get_policy(&self, req: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
@@ -311,16 +337,25 @@ impl pb::learner_server::Learner for LearnerService {
         let s = &self.shared;
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
+        let margin = validate::shield_margin(r.shield_margin)?;
         let mut env = task_env(s, &task)?;
         let cap = if r.max_steps == 0 { s.env.max_steps } else { r.max_steps.min(s.env.max_steps) };
         let p = s.current();
         let mut steps = Vec::new();
         let mut status = EpStatus::Running;
         for _ in 0..cap {
-            let a = p.actor.act(&env.observation(), 1).map_err(Status::internal)?;
+            let mut a = p.actor.act(&env.observation(), 1).map_err(Status::internal)?;
+            let shield = shielded(&env, &mut a, margin);
             let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
             let tip = env.tip();
-            steps.push(pb::RolloutStep { curvatures: env.q().to_vec(), tip_x: tip[0], tip_y: tip[1], action: a, error: env.error() });
+            steps.push(pb::RolloutStep {
+                curvatures: env.q().to_vec(),
+                tip_x: tip[0],
+                tip_y: tip[1],
+                action: a,
+                error: env.error(),
+                shield: shield as i32,
+            });
             status = out.status;
             if out.status.done() {
                 break;

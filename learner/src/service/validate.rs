@@ -129,6 +129,14 @@ pub fn observations(o: &pb::Observations, obs_dim: usize) -> Result<usize, Statu
     Ok(rows)
 }
 
+/// A request's shield margin, when it asks for one: a finite number of metres, 0 or more.
+pub fn shield_margin(margin: Option<f64>) -> Result<Option<f64>, Status> {
+    match margin.map(crl_shared::shield::check_margin) {
+        Some(Err(why)) => Err(bad(format!("shield_margin: {why}"))),
+        _ => Ok(margin),
+    }
+}
+
 /// Turns a task into the episode it describes, checking it against the robot and scenario.
 pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episode, Status> {
     if t.curvatures.len() != SECTIONS {
@@ -147,8 +155,25 @@ pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episod
     if t.obstacles.len() != n {
         return Err(bad(format!("scenario {:?} has {n} obstacles; the task gives {}", scenario.name, t.obstacles.len())));
     }
-    if let Some(i) = t.obstacles.iter().position(|o| !(o.x.is_finite() && o.y.is_finite())) {
-        return Err(bad(format!("obstacles[{i}] must be finite")));
+    if let Some(i) = t.obstacles.iter().position(|o| ![o.x, o.y, o.vx, o.vy].iter().all(|v| v.is_finite())) {
+        return Err(bad(format!("obstacles[{i}] must be finite (position and velocity)")));
+    }
+    let moving = t.obstacles.iter().any(|o| o.vx != 0.0 || o.vy != 0.0);
+    if moving {
+        let Some(motion) = &scenario.motion else {
+            return Err(bad(format!(
+                "scenario {:?} has still obstacles; give velocities only for a moving scenario (such as \"{}-moving\")",
+                scenario.name, scenario.name
+            )));
+        };
+        // Outside the box the reflection at its walls would not bring the obstacle back.
+        if let Some(i) = t.obstacles.iter().position(|o| !motion.holds(&[o.x, o.y])) {
+            let o = &t.obstacles[i];
+            return Err(bad(format!(
+                "obstacles[{i}] at ({}, {}) lies outside the motion box {:?} that moving obstacles bounce in",
+                o.x, o.y, motion.bounds
+            )));
+        }
     }
     let q0 = [t.curvatures[0], t.curvatures[1], t.curvatures[2]];
     Ok(Episode {
@@ -158,9 +183,18 @@ pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episod
         goal_q: q0,
         goal: [t.goal_x, t.goal_y],
         obstacles: t.obstacles.iter().map(|o| [o.x, o.y]).collect(),
-        // A task's obstacles stay where it puts them, even in a scenario with motion.
-        velocities: Vec::new(),
+        // Without velocities a task's obstacles stay where it puts them, even in a scenario with
+        // motion.
+        velocities: if moving { t.obstacles.iter().map(|o| [o.vx, o.vy]).collect() } else { Vec::new() },
     })
+}
+
+/// The task that starts `e` (the inverse of [`task`], for clients that draw their episodes by
+/// seed): its curvatures, goal and obstacles, with their velocities where they move.
+pub fn task_message(e: &Episode) -> pb::Task {
+    let velocity = |i: usize| e.velocities.get(i).copied().unwrap_or_default();
+    let obstacles = e.obstacles.iter().enumerate().map(|(i, o)| pb::Obstacle { x: o[0], y: o[1], vx: velocity(i)[0], vy: velocity(i)[1] });
+    pb::Task { curvatures: e.q0.to_vec(), goal_x: e.goal[0], goal_y: e.goal[1], obstacles: obstacles.collect() }
 }
 
 #[cfg(test)]
@@ -226,17 +260,42 @@ mod tests {
     fn tasks_are_checked_against_robot_and_scenario() {
         let env = EnvConfig::default();
         let easy = crl_shared::ScenarioRegistry::default().get("easy").unwrap().clone();
-        let ok = pb::Task { curvatures: vec![1.0, 2.0, 3.0], goal_x: 0.1, goal_y: 0.2, obstacles: vec![pb::Obstacle { x: 0.1, y: 0.1 }] };
+        let ok = pb::Task {
+            curvatures: vec![1.0, 2.0, 3.0],
+            goal_x: 0.1,
+            goal_y: 0.2,
+            obstacles: vec![pb::Obstacle { x: 0.1, y: 0.1, ..Default::default() }],
+        };
         assert_eq!(task(&ok, &env, &easy).unwrap().obstacles.len(), 1);
         let mut far = ok.clone();
         far.curvatures[1] = 40.0;
         assert!(task(&far, &env, &easy).unwrap_err().message().contains("curvatures[1] is 40"));
         let mut two = ok.clone();
-        two.obstacles.push(pb::Obstacle { x: 0.0, y: 0.0 });
+        two.obstacles.push(pb::Obstacle::default());
         assert!(task(&two, &env, &easy).unwrap_err().message().contains("has 1 obstacles"));
-        let mut nan = ok;
+        let mut nan = ok.clone();
         nan.goal_x = f64::NAN;
         assert!(task(&nan, &env, &easy).unwrap_err().message().contains("finite"));
+        // Velocities: only in a moving scenario, finite, from inside its motion box.
+        let reg = crl_shared::ScenarioRegistry::default();
+        let easy_moving = reg.get("easy-moving").unwrap();
+        let mut moving = ok.clone();
+        moving.obstacles[0].vx = 0.004;
+        assert!(task(&moving, &env, &easy).unwrap_err().message().contains("still obstacles"));
+        assert_eq!(task(&moving, &env, easy_moving).unwrap().velocities, vec![[0.004, 0.0]]);
+        assert!(task(&ok, &env, easy_moving).unwrap().velocities.is_empty(), "no velocity: the obstacles stay put");
+        let mut outside = moving.clone();
+        outside.obstacles[0].x = 1.0;
+        assert!(task(&outside, &env, easy_moving).unwrap_err().message().contains("outside the motion box"));
+        moving.obstacles[0].vy = f64::INFINITY;
+        assert!(task(&moving, &env, easy_moving).unwrap_err().message().contains("obstacles[0] must be finite"));
+        // A drawn episode survives the trip through its task, still or moving.
+        for name in ["hard", "medium-moving"] {
+            let scenario = reg.get(name).unwrap();
+            let e = crl_shared::episode::generate(scenario, &env, 17).unwrap();
+            let back = task(&task_message(&e), &env, scenario).unwrap();
+            assert_eq!(Episode { seed: e.seed, goal_q: e.goal_q, ..back }, e, "{name}");
+        }
         let o = pb::Observations { rows: 2, values: vec![0.0; 9] };
         assert!(observations(&o, 5).unwrap_err().message().contains("need 10"));
     }

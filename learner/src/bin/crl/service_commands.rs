@@ -14,7 +14,9 @@ use crate::train_commands::{load_actor, start_run, FreshRun, TrainArgs};
 use crl_learner::checkpoint::LEARNER_STEM;
 use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::RunDir;
+use crl_learner::service::validate::task_message;
 use crl_learner::service::{Access, Limits};
+use crl_shared::export::ExportedActor;
 
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -283,6 +285,20 @@ enum Query {
         #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
         obs: Vec<f32>,
     },
+    /// One episode of the served policy, as JSON: its end, its length and what the shield did.
+    /// The episode is drawn here from its seed, for the policy's own robot and scenario.
+    Rollout {
+        /// Episode seed (those of `crl eval --seed`; 1000000 and up are the held-out ones).
+        #[arg(long)]
+        seed: u64,
+        /// Scenario to draw it from (default: the one the policy was trained on).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Put a one-step safety shield in front of the policy that keeps this many metres
+        /// beyond the collision distance (`crl_shared::shield`).
+        #[arg(long, value_name = "METRES", allow_negative_numbers = true)]
+        shield: Option<f64>,
+    },
     /// Save the current policy as a safetensors file.
     Policy {
         #[arg(long)]
@@ -363,9 +379,36 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 )?;
             }
             Query::Act { obs } => {
-                let req = pb::ActRequest { input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: obs })) };
+                let req = pb::ActRequest {
+                    input: Some(pb::act_request::Input::Observations(pb::Observations { rows: 1, values: obs })),
+                    shield_margin: None,
+                };
                 let r = c.act(authed(req, &token)).await.map_err(fail)?.into_inner();
                 outln!("{}", serde_json::json!({"version": r.version, "action": r.actions}))?;
+            }
+            Query::Rollout { seed, scenario, shield } => {
+                let p = c.get_policy(authed(pb::GetPolicyRequest {}, &token)).await.map_err(fail)?.into_inner();
+                let actor = ExportedActor::from_bytes(&p.safetensors).map_err(anyhow::Error::msg).context("the served policy")?;
+                let reg = crl_shared::ScenarioRegistry::default();
+                let chosen = scenario.is_some();
+                let name = scenario.unwrap_or(p.scenario);
+                let from = reg.get(&name).map_err(anyhow::Error::from).with_context(|| match chosen {
+                    true => format!("--scenario {name}"),
+                    false => format!("the policy was trained on {name:?}; pass --scenario to name one scenario to draw from"),
+                })?;
+                let episode = crl_shared::episode::generate(from, &actor.env, seed)?;
+                let req = pb::RolloutRequest { task: Some(task_message(&episode)), max_steps: 0, shield_margin: shield };
+                let r = c.rollout(authed(req, &token)).await.map_err(fail)?.into_inner();
+                let count = |v: pb::ShieldVerdict| r.steps.iter().filter(|s| s.shield == v as i32).count();
+                let shield = shield.map(|margin| {
+                    use pb::ShieldVerdict::*;
+                    serde_json::json!({"margin": margin, "kept": count(Kept), "replaced": count(Replaced), "none_safe": count(NoneSafe)})
+                });
+                outln!(
+                    "{}",
+                    serde_json::json!({"version": r.version, "scenario": name, "seed": seed, "status": r.status,
+                    "steps": r.steps.len(), "final_error": r.steps.last().map(|s| s.error), "shield": shield})
+                )?;
             }
             Query::Policy { out } => {
                 let p = c.get_policy(authed(pb::GetPolicyRequest {}, &token)).await.map_err(fail)?.into_inner();
