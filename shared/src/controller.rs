@@ -14,6 +14,36 @@ pub trait Controller {
     fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]);
 }
 
+/// The mean action of several controllers on the same observations (an ensemble of policies
+/// trained alike, `crl eval --policy A B`): where their errors differ, the mean errs less.
+pub struct MeanAction<'a> {
+    members: Vec<&'a mut dyn Controller>,
+    scratch: Vec<f32>,
+}
+
+impl<'a> MeanAction<'a> {
+    /// The mean of `members`; at least one.
+    pub fn new(members: Vec<&'a mut dyn Controller>) -> Result<Self, String> {
+        match members.is_empty() {
+            true => Err("an ensemble needs at least one member".into()),
+            false => Ok(Self { members, scratch: Vec::new() }),
+        }
+    }
+}
+
+impl Controller for MeanAction<'_> {
+    fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]) {
+        actions.fill(0.0);
+        self.scratch.resize(actions.len(), 0.0);
+        for m in self.members.iter_mut() {
+            m.act_batch(envs, obs, &mut self.scratch);
+            actions.iter_mut().zip(&self.scratch).for_each(|(a, s)| *a += s);
+        }
+        let n = self.members.len() as f32;
+        actions.iter_mut().for_each(|a| *a /= n);
+    }
+}
+
 /// Parameters of [`JacobianBaseline`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -97,6 +127,30 @@ mod tests {
     use crate::config::EnvConfig;
     use crate::env::Status;
     use crate::scenario::ScenarioRegistry;
+
+    /// A controller that answers every row with the same action.
+    struct Constant([f32; SECTIONS]);
+    impl Controller for Constant {
+        fn act_batch(&mut self, _: &[&Env], _: &[f32], actions: &mut [f32]) {
+            actions.chunks_exact_mut(SECTIONS).for_each(|row| row.copy_from_slice(&self.0));
+        }
+    }
+
+    /// The ensemble's action is the members' mean, row by row; one member is itself; none is
+    /// refused.
+    #[test]
+    fn an_ensemble_acts_with_its_members_mean_action() {
+        let env = Env::new(EnvConfig::default(), ScenarioRegistry::default().get("easy").unwrap().clone(), 3).unwrap();
+        let envs = [&env, &env];
+        let obs = [env.observation(), env.observation()].concat();
+        let (mut a, mut b, mut c) = (Constant([1.0, -0.5, 0.0]), Constant([0.0, 0.5, 0.25]), Constant([-0.4, 0.2, 0.6]));
+        let mut actions = [9.0; 2 * SECTIONS];
+        MeanAction::new(vec![&mut a, &mut b]).unwrap().act_batch(&envs, &obs, &mut actions);
+        assert_eq!(actions, [0.5, 0.0, 0.125, 0.5, 0.0, 0.125]);
+        MeanAction::new(vec![&mut c]).unwrap().act_batch(&envs, &obs, &mut actions);
+        assert_eq!(actions, [-0.4, 0.2, 0.6, -0.4, 0.2, 0.6]);
+        assert!(MeanAction::new(vec![]).is_err());
+    }
 
     /// The worker uses the baseline's actions as labels without a clamp of its own.
     #[test]

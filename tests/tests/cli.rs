@@ -69,6 +69,27 @@ fn bad_input_gets_a_clear_error_and_exit_code_2() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `crl eval --policy A B` evaluates the mean of their actions: a policy with itself acts as it
+/// does alone, record for record. Members trained with other environment configurations (the
+/// tip-only and the whole-body easy policies) are refused with both files named.
+#[test]
+fn an_ensemble_of_policies_is_evaluated_and_mismatched_members_are_refused() {
+    let policy = |name: &str| format!("{}/../policies/{name}.safetensors", env!("CARGO_MANIFEST_DIR"));
+    let eval = |members: &[&str]| {
+        let files: Vec<String> = members.iter().map(|m| policy(m)).collect();
+        let mut args = vec!["eval", "--episodes", "5", "--json", "--policy"];
+        args.extend(files.iter().map(String::as_str));
+        crl(&args)
+    };
+    let alone = json(&eval(&["easy-body"]));
+    assert_eq!(alone["episodes"].as_array().map(Vec::len), Some(5));
+    assert_eq!(json(&eval(&["easy-body", "easy-body"]))["episodes"], alone["episodes"]);
+    let refused = eval(&["easy-body", "easy"]);
+    assert_eq!(refused.status.code(), Some(2));
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(said.contains("easy.safetensors was trained with another environment configuration than"), "{said}");
+}
+
 #[test]
 fn a_scenario_file_adds_a_usable_scenario() {
     let dir = std::env::temp_dir().join(format!("crl-cli-scen-{}", std::process::id()));

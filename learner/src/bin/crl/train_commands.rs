@@ -11,6 +11,7 @@ use crl_learner::checkpoint_store::CheckpointStore;
 use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
+use crl_shared::controller::{Controller, MeanAction};
 use crl_shared::evaluation::{evaluate_mix, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
@@ -344,9 +345,11 @@ pub fn curves(a: CurvesArgs) -> Result<()> {
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// Exported actor (`actor.safetensors` of a run, or a file under policies/).
-    #[arg(long, value_name = "FILE")]
-    policy: PathBuf,
+    /// Exported actor (`actor.safetensors` of a run, or a file under policies/). Several
+    /// (`--policy A B`), trained with one environment configuration, act as an ensemble: the
+    /// mean of their actions.
+    #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+    policy: Vec<PathBuf>,
     /// Scenario; defaults to the one the actor was trained on (each of a mix, with one summary).
     #[arg(long)]
     scenario: Option<String>,
@@ -380,18 +383,30 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let actor = load_actor(&a.policy)?;
+    let members = a.policy.iter().map(|p| load_actor(p)).collect::<Result<Vec<_>>>()?;
+    let actor = &members[0];
+    if let Some(i) = members.iter().position(|m| m.env != actor.env) {
+        bail!(
+            "{} was trained with another environment configuration than {}; an ensemble averages policies that read the same observations",
+            a.policy[i].display(),
+            a.policy[0].display()
+        );
+    }
     let mut reg = ScenarioRegistry::default();
     if let Some(p) = &a.scenarios {
         reg.load_toml_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)?;
     }
     // Without --scenario, a policy trained on a mix is evaluated on every scenario of it.
     let scenarios = reg.get_mix(a.scenario.as_deref().unwrap_or(&actor.scenario))?;
-    for s in &scenarios {
-        actor.check_fits(s).map_err(anyhow::Error::msg)?;
+    for (m, path) in members.iter().zip(&a.policy) {
+        for s in &scenarios {
+            m.check_fits(s).map_err(anyhow::Error::msg).with_context(|| format!("policy {}", path.display()))?;
+        }
     }
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
-    let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+    let mut actors =
+        members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?;
+    let mut policy = MeanAction::new(actors.iter_mut().map(|p| p as &mut dyn Controller).collect()).map_err(anyhow::Error::msg)?;
     let (summary, records, shield) = match a.shield {
         None => {
             let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
