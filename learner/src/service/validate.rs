@@ -174,6 +174,16 @@ pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episod
                 o.x, o.y, motion.bounds
             )));
         }
+        // One reflection per step brings an obstacle back only if a step crosses the box at most.
+        let dt = env.robot.dt;
+        let width = |k: usize| motion.bounds[k][1] - motion.bounds[k][0];
+        if let Some(i) = t.obstacles.iter().position(|o| [o.vx, o.vy].iter().enumerate().any(|(k, v)| v.abs() * dt > width(k))) {
+            let o = &t.obstacles[i];
+            return Err(bad(format!(
+                "obstacles[{i}] at ({}, {}) m/s would cross the motion box {:?} in less than one control period ({dt} s); give a speed of at most {} m/s across x and {} m/s across y",
+                o.vx, o.vy, motion.bounds, width(0) / dt, width(1) / dt
+            )));
+        }
     }
     let q0 = [t.curvatures[0], t.curvatures[1], t.curvatures[2]];
     Ok(Episode {
@@ -287,6 +297,9 @@ mod tests {
         let mut outside = moving.clone();
         outside.obstacles[0].x = 1.0;
         assert!(task(&outside, &env, easy_moving).unwrap_err().message().contains("outside the motion box"));
+        let mut fast = moving.clone();
+        fast.obstacles[0].vx = 1e6;
+        assert!(task(&fast, &env, easy_moving).unwrap_err().message().contains("less than one control period"));
         moving.obstacles[0].vy = f64::INFINITY;
         assert!(task(&moving, &env, easy_moving).unwrap_err().message().contains("obstacles[0] must be finite"));
         // A drawn episode survives the trip through its task, still or moving.
