@@ -84,10 +84,9 @@ fn policy_message(p: &super::state::Published) -> pb::LearnerMessage {
 }
 
 /// An environment standing at the start of the episode `t` describes (validated first), in the
-/// scenario of the mix with the task's obstacle count (the first, whose count the error gives,
-/// when none has it).
+/// scenario of the mix that fits it (`validate::task_scenario`).
 fn task_env(s: &Shared, t: &pb::Task) -> Result<Env, Status> {
-    let scenario = s.mix.iter().find(|m| m.obstacle_count() == t.obstacles.len()).unwrap_or(&s.scenario);
+    let scenario = validate::task_scenario(&s.mix, t);
     let episode = validate::task(t, &s.env, scenario)?;
     let mut env = Env::new(s.env.clone(), scenario.clone(), 0).map_err(|e| Status::internal(e.to_string()))?;
     env.reset_to(episode);

@@ -137,6 +137,16 @@ pub fn shield_margin(margin: Option<f64>) -> Result<Option<f64>, Status> {
     }
 }
 
+/// The scenario of the served `mix` a task is checked against and run in: one with the task's
+/// obstacle count, and among those one whose obstacles move exactly when the task gives
+/// velocities; the first of the mix (whose count the error then gives) when none has the count.
+pub fn task_scenario<'a>(mix: &'a [Scenario], t: &pb::Task) -> &'a Scenario {
+    let moving = t.obstacles.iter().any(|o| o.vx != 0.0 || o.vy != 0.0);
+    let mut fits = mix.iter().filter(|m| m.obstacle_count() == t.obstacles.len());
+    let first_fit = fits.clone().next();
+    fits.find(|m| m.motion.is_some() == moving).or(first_fit).unwrap_or(&mix[0])
+}
+
 /// Turns a task into the episode it describes, checking it against the robot and scenario.
 pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episode, Status> {
     if t.curvatures.len() != SECTIONS {
@@ -162,8 +172,9 @@ pub fn task(t: &pb::Task, env: &EnvConfig, scenario: &Scenario) -> Result<Episod
     if moving {
         let Some(motion) = &scenario.motion else {
             return Err(bad(format!(
-                "scenario {:?} has still obstacles; give velocities only for a moving scenario (such as \"{}-moving\")",
-                scenario.name, scenario.name
+                "scenario {:?}, the one served for {} obstacles, has still obstacles: send no velocities, or serve a scenario whose obstacles move",
+                scenario.name,
+                t.obstacles.len()
             )));
         };
         // Outside the box the reflection at its walls would not bring the obstacle back.
@@ -309,6 +320,20 @@ mod tests {
             let back = task(&task_message(&e), &env, scenario).unwrap();
             assert_eq!(Episode { seed: e.seed, goal_q: e.goal_q, ..back }, e, "{name}");
         }
+        // In a mix of a still scenario and its moving twin, a task with velocities runs in the
+        // moving one and a still task in the still one, whichever comes first.
+        let twins = [reg.get("easy-moving").unwrap().clone(), easy.clone()];
+        assert_eq!(task_scenario(&twins, &ok).name, "easy");
+        let mut moving_task = ok.clone();
+        moving_task.obstacles[0].vy = -0.003;
+        assert_eq!(task_scenario(&twins, &moving_task).name, "easy-moving");
+        assert_eq!(task_scenario(&[easy.clone(), easy_moving.clone()], &moving_task).name, "easy-moving");
+        assert_eq!(task_scenario(&twins[1..], &moving_task).name, "easy", "no moving scenario: refused by task()");
+        let medium_too = [easy.clone(), reg.get("medium").unwrap().clone()];
+        assert_eq!(task_scenario(&medium_too, &two).name, "medium");
+        let mut three = two.clone();
+        three.obstacles.push(pb::Obstacle::default());
+        assert_eq!(task_scenario(&medium_too, &three).name, "easy", "no count fits: the first, whose count the error gives");
         let o = pb::Observations { rows: 2, values: vec![0.0; 9] };
         assert!(observations(&o, 5).unwrap_err().message().contains("need 10"));
     }

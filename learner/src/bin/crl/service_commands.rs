@@ -394,7 +394,9 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 let name = scenario.unwrap_or(p.scenario);
                 let from = reg.get(&name).map_err(anyhow::Error::from).with_context(|| match chosen {
                     true => format!("--scenario {name}"),
-                    false => format!("the policy was trained on {name:?}; pass --scenario to name one scenario to draw from"),
+                    false => format!(
+                        "the policy was trained on {name:?}, a mix or not a built-in scenario; pass --scenario to name a built-in one to draw from"
+                    ),
                 })?;
                 let episode = crl_shared::episode::generate(from, &actor.env, seed)?;
                 let req = pb::RolloutRequest { task: Some(task_message(&episode)), max_steps: 0, shield_margin: shield };
