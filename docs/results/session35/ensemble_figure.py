@@ -24,7 +24,7 @@ def find(scenario, members, shield):
 
 
 arms = [(s, m) for s in ["easy", "medium", "hard"] for m in dict.fromkeys(r["members"] for r in rows if r["scenario"] == s)]
-fig, ax = plt.subplots(figsize=(9, 4.4))
+fig, ax = plt.subplots(figsize=(12, 4.6))
 colours = [("success", "#2a7ab8"), ("collision", "#c8553d"), ("timeout", "#c9ced6")]
 xs = []
 group, x = None, -1.0
