@@ -32,6 +32,7 @@ pub mod export;
 pub mod geometry;
 pub mod inference;
 pub mod kinematics;
+pub mod lookahead;
 pub mod network;
 pub mod observation;
 pub mod oracle;

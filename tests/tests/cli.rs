@@ -90,6 +90,35 @@ fn an_ensemble_of_policies_is_evaluated_and_mismatched_members_are_refused() {
     assert!(said.contains("easy.safetensors was trained with another environment configuration than"), "{said}");
 }
 
+/// `crl eval --lookahead N`: on hard episodes 4-7 (seeds 1000004-1000007) the committed body
+/// policy alone reaches the goal once, and planning with 32 rollouts of it reaches it in all
+/// four. A look-ahead that cannot run, or one asked for with the shield, is refused.
+#[test]
+fn the_lookahead_reaches_goals_its_policy_alone_misses() {
+    let policy = format!("{}/../policies/hard-body.safetensors", env!("CARGO_MANIFEST_DIR"));
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--scenario", "hard", "--episodes", "4", "--seed", "1000004", "--json", "--policy", &policy];
+        args.extend(extra);
+        crl(&args)
+    };
+    let successes = |v: &Value| v["summary"]["success"]["count"].as_u64().unwrap();
+    let alone = json(&eval(&[]));
+    assert_eq!(successes(&alone), 1, "{}", alone["summary"]);
+    let planned = json(&eval(&["--lookahead", "32"]));
+    assert_eq!(successes(&planned), 4, "{}", planned["summary"]);
+    assert_eq!(planned["lookahead"]["config"]["rollouts"], 32);
+    assert!(planned["lookahead"]["counts"]["rescued"].as_u64().unwrap() >= 3, "{}", planned["lookahead"]);
+    for (extra, said) in [
+        (&["--lookahead", "0"][..], "--lookahead: look-ahead rollouts must be 1 to 4096, got 0"),
+        (&["--lookahead", "8", "--shield", "0.001"][..], "cannot be used with"),
+    ] {
+        let refused = eval(extra);
+        assert_eq!(refused.status.code(), Some(2), "{extra:?}");
+        let stderr = String::from_utf8_lossy(&refused.stderr);
+        assert!(stderr.contains(said), "{extra:?}: {stderr}");
+    }
+}
+
 #[test]
 fn a_scenario_file_adds_a_usable_scenario() {
     let dir = std::env::temp_dir().join(format!("crl-cli-scen-{}", std::process::id()));

@@ -75,7 +75,7 @@ async fn a_learner_and_two_workers_train_over_grpc_and_survive_worker_loss_and_b
         obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3, ..Default::default() }],
     };
     let r = client
-        .rollout(pb::RolloutRequest { task: Some(task), max_steps: 20, shield_margin: None })
+        .rollout(pb::RolloutRequest { task: Some(task), max_steps: 20, shield_margin: None, lookahead_rollouts: None })
         .await
         .expect("rollout answers")
         .into_inner();
@@ -150,11 +150,16 @@ async fn one_learner_trains_a_mix_with_workers_per_scenario() {
         obstacles: vec![pb::Obstacle { x: 0.3, y: 0.3, ..Default::default() }; n],
     };
     for n in [0, 1] {
-        let r =
-            c.rollout(pb::RolloutRequest { task: Some(task(n)), max_steps: 5, shield_margin: None }).await.expect("a task of the mix runs");
+        let r = c
+            .rollout(pb::RolloutRequest { task: Some(task(n)), max_steps: 5, shield_margin: None, lookahead_rollouts: None })
+            .await
+            .expect("a task of the mix runs");
         assert!(!r.into_inner().steps.is_empty());
     }
-    let err = c.rollout(pb::RolloutRequest { task: Some(task(2)), max_steps: 5, shield_margin: None }).await.unwrap_err();
+    let err = c
+        .rollout(pb::RolloutRequest { task: Some(task(2)), max_steps: 5, shield_margin: None, lookahead_rollouts: None })
+        .await
+        .unwrap_err();
     assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err:?}");
     let p = c.get_policy(pb::GetPolicyRequest {}).await.unwrap().into_inner();
     assert_eq!(p.scenario, "free+easy");
@@ -322,7 +327,7 @@ async fn a_served_policy_rolls_out_behind_the_shield_without_collisions() {
     let verdicts = |r: &pb::RolloutResponse, v: pb::ShieldVerdict| r.steps.iter().filter(|s| s.shield == v as i32).count();
     let (mut alone, mut shielded, mut replaced) = (0, 0, 0);
     for seed in SHIELD_TASK_SEEDS {
-        let rollout = |margin| pb::RolloutRequest { task: Some(task(seed)), max_steps: 0, shield_margin: margin };
+        let rollout = |margin| pb::RolloutRequest { task: Some(task(seed)), max_steps: 0, shield_margin: margin, lookahead_rollouts: None };
         let r = c.rollout(rollout(None)).await.expect("a rollout answers").into_inner();
         assert_eq!(verdicts(&r, pb::ShieldVerdict::Off), r.steps.len(), "seed {seed}: no shield was asked for");
         alone += usize::from(r.status == "collision");
@@ -358,6 +363,46 @@ async fn a_served_policy_rolls_out_behind_the_shield_without_collisions() {
         let err = c.act(req).await.expect_err(what);
         assert_eq!(err.code(), tonic::Code::InvalidArgument, "{what}: {err:?}");
         assert!(err.message().contains(why), "{what}: {}", err.message());
+    }
+}
+
+/// `crl serve` plans before it acts where a Rollout asks (`lookahead_rollouts`): on hard tasks
+/// 1000004-1000007 the committed whole-body policy alone reaches one goal, and planning with 32
+/// rollouts of it reaches more (`crl query rollout --lookahead` too). A look-ahead with no
+/// rollouts, with more than the server allows, or together with the shield is refused.
+#[tokio::test(flavor = "current_thread")]
+async fn a_served_policy_plans_with_rollouts_of_itself_where_asked() {
+    use crl_learner::service::validate::task_message;
+    let policy = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/hard-body.safetensors");
+    let actor = crl_shared::export::ExportedActor::from_bytes(&std::fs::read(&policy).unwrap()).unwrap();
+    let hard = crl_shared::ScenarioRegistry::default().get("hard").unwrap().clone();
+    let listen = format!("127.0.0.1:{}", free_port());
+    let _server = server(&["--policy", policy.to_str().unwrap(), "--listen", &listen]);
+    let mut c = connect(&format!("http://{listen}")).await;
+    let rollout = |seed, lookahead, margin| pb::RolloutRequest {
+        task: Some(task_message(&crl_shared::episode::generate(&hard, &actor.env, seed).unwrap())),
+        max_steps: 0,
+        shield_margin: margin,
+        lookahead_rollouts: lookahead,
+    };
+    let (mut alone, mut planned) = (0, 0);
+    for seed in 1_000_004..1_000_008 {
+        let r = c.rollout(rollout(seed, None, None)).await.expect("a rollout answers").into_inner();
+        alone += usize::from(r.status == "success");
+        let r = c.rollout(rollout(seed, Some(32), None)).await.expect("a planned rollout answers").into_inner();
+        assert!(r.steps.iter().all(|s| s.shield == pb::ShieldVerdict::Off as i32), "seed {seed}: no shield was asked for");
+        planned += usize::from(r.status == "success");
+    }
+    assert_eq!(alone, 1, "the policy alone should reach one of the four goals");
+    assert!(planned >= 3, "planning reached {planned} of the four goals");
+    let out = crl(&["query", "--learner", &format!("http://{listen}"), "rollout", "--seed", "1000004", "--lookahead", "32"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+    assert_eq!((&v["status"], &v["lookahead"]), (&"success".into(), &32.into()), "{v}");
+    for (lookahead, margin, why) in [(0, None, "1 to 256, got 0"), (257, None, "1 to 256, got 257"), (8, Some(0.001), "shield_margin")] {
+        let err = c.rollout(rollout(1_000_004, Some(lookahead), margin)).await.expect_err("refused");
+        assert_eq!(err.code(), tonic::Code::InvalidArgument, "{lookahead}: {err:?}");
+        assert!(err.message().contains(why), "{lookahead}: {}", err.message());
     }
 }
 
@@ -469,7 +514,7 @@ async fn every_kind_of_bad_input_gets_its_status_code_and_training_goes_on() {
         let err = c.act(req).await.expect_err(what);
         assert_eq!(err.code(), code, "{what}: {err:?}");
     }
-    let err = c.rollout(pb::RolloutRequest { task: None, max_steps: 5, shield_margin: None }).await.unwrap_err();
+    let err = c.rollout(pb::RolloutRequest { task: None, max_steps: 5, shield_margin: None, lookahead_rollouts: None }).await.unwrap_err();
     assert_eq!(err.code(), Code::InvalidArgument, "rollout without a task: {err:?}");
     // Bytes that are no protobuf message at all: tonic's decoder refuses them (INTERNAL,
     // "failed to decode Protobuf message") before any handler runs.

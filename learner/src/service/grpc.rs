@@ -8,6 +8,10 @@ use std::time::{Duration, Instant};
 use crl_proto::v1 as pb;
 use crl_rollout_worker::client::{status_from_name, status_name};
 use crl_rollout_worker::EpisodeSummary;
+use crl_shared::controller::Controller;
+use crl_shared::inference::{ActorPolicy, MlpInference};
+use crl_shared::kinematics::SECTIONS;
+use crl_shared::lookahead::{Lookahead, LookaheadConfig};
 use crl_shared::shield::{shield_action, Verdict};
 use crl_shared::{Env, Status as EpStatus};
 use pb::learner_message::Kind as Down;
@@ -105,6 +109,50 @@ fn shielded(env: &Env, action: &mut [f32], margin: Option<f64>) -> pb::ShieldVer
         Verdict::Replaced => pb::ShieldVerdict::Replaced,
         Verdict::NoneSafe => pb::ShieldVerdict::NoneSafe,
     }
+}
+
+/// One episode of `actor` from `env`'s state, at most `cap` steps: behind the shield where a
+/// margin is given, or planned by a look-ahead where its configuration is.
+fn roll_out(
+    env: &mut Env,
+    cap: u32,
+    actor: &MlpInference,
+    margin: Option<f64>,
+    lookahead: Option<LookaheadConfig>,
+) -> Result<(Vec<pb::RolloutStep>, EpStatus), Status> {
+    let mut policy = ActorPolicy::new(actor.clone());
+    let mut planner = lookahead.map(|c| Lookahead::new(&mut policy, c)).transpose().map_err(Status::invalid_argument)?;
+    let mut steps = Vec::new();
+    let mut status = EpStatus::Running;
+    for _ in 0..cap {
+        let (a, shield) = match planner.as_mut() {
+            Some(planner) => {
+                let mut a = vec![0.0; SECTIONS];
+                planner.act_batch(&[&*env], &[], &mut a);
+                (a, pb::ShieldVerdict::Off)
+            }
+            None => {
+                let mut a = actor.act(&env.observation(), 1).map_err(Status::internal)?;
+                let shield = shielded(env, &mut a, margin);
+                (a, shield)
+            }
+        };
+        let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
+        let tip = env.tip();
+        steps.push(pb::RolloutStep {
+            curvatures: env.q().to_vec(),
+            tip_x: tip[0],
+            tip_y: tip[1],
+            action: a,
+            error: env.error(),
+            shield: shield as i32,
+        });
+        status = out.status;
+        if out.status.done() {
+            break;
+        }
+    }
+    Ok((steps, status))
 }
 
 #[tonic::async_trait]
@@ -337,30 +385,17 @@ impl pb::learner_server::Learner for LearnerService {
         let r = req.into_inner();
         let task = r.task.ok_or_else(|| Status::invalid_argument("a rollout needs a task"))?;
         let margin = validate::shield_margin(r.shield_margin)?;
+        let lookahead = validate::lookahead(r.lookahead_rollouts, margin)?;
         let mut env = task_env(s, &task)?;
         let cap = if r.max_steps == 0 { s.env.max_steps } else { r.max_steps.min(s.env.max_steps) };
         let p = s.current();
-        let mut steps = Vec::new();
-        let mut status = EpStatus::Running;
-        for _ in 0..cap {
-            let mut a = p.actor.act(&env.observation(), 1).map_err(Status::internal)?;
-            let shield = shielded(&env, &mut a, margin);
-            let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
-            let tip = env.tip();
-            steps.push(pb::RolloutStep {
-                curvatures: env.q().to_vec(),
-                tip_x: tip[0],
-                tip_y: tip[1],
-                action: a,
-                error: env.error(),
-                shield: shield as i32,
-            });
-            status = out.status;
-            if out.status.done() {
-                break;
-            }
-        }
-        Ok(Response::new(pb::RolloutResponse { version: p.version, status: status_name(status).into(), steps }))
+        let version = p.version;
+        // An episode (and a look-ahead's planning, many episodes) is CPU work: off the runtime's
+        // threads, so other calls keep being answered.
+        let (steps, status) = tokio::task::spawn_blocking(move || roll_out(&mut env, cap, &p.actor, margin, lookahead))
+            .await
+            .map_err(|e| Status::internal(format!("the rollout stopped: {e}")))??;
+        Ok(Response::new(pb::RolloutResponse { version, status: status_name(status).into(), steps }))
     }
 
     async fn status(&self, req: Request<pb::StatusRequest>) -> Result<Response<pb::StatusResponse>, Status> {

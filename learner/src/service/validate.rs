@@ -7,6 +7,7 @@ use crl_rollout_worker::client::status_from_name;
 use crl_rollout_worker::TransitionBlock;
 use crl_shared::episode::Episode;
 use crl_shared::kinematics::{forward, SECTIONS};
+use crl_shared::lookahead::LookaheadConfig;
 use crl_shared::{EnvConfig, Scenario};
 use tonic::Status;
 
@@ -135,6 +136,23 @@ pub fn shield_margin(margin: Option<f64>) -> Result<Option<f64>, Status> {
         Some(Err(why)) => Err(bad(format!("shield_margin: {why}"))),
         _ => Ok(margin),
     }
+}
+
+/// The most rollouts a served look-ahead plans with: each plan costs this many episodes of the
+/// policy, and one Rollout holds a query slot while it plans.
+pub const MAX_SERVED_ROLLOUTS: u32 = 256;
+
+/// A Rollout's look-ahead: none, or `rollouts` (1 to [`MAX_SERVED_ROLLOUTS`]) with the default
+/// perturbations; not together with a shield (a rollout's detour would step past it).
+pub fn lookahead(rollouts: Option<u32>, margin: Option<f64>) -> Result<Option<LookaheadConfig>, Status> {
+    let Some(rollouts) = rollouts else { return Ok(None) };
+    if margin.is_some() {
+        return Err(bad("lookahead_rollouts cannot be used with shield_margin; ask for one of them".into()));
+    }
+    if !(1..=MAX_SERVED_ROLLOUTS).contains(&rollouts) {
+        return Err(bad(format!("lookahead_rollouts must be 1 to {MAX_SERVED_ROLLOUTS}, got {rollouts}")));
+    }
+    Ok(Some(LookaheadConfig { rollouts: rollouts as usize, ..LookaheadConfig::default() }))
 }
 
 /// The scenario of the served `mix` a task is checked against and run in: one with the task's

@@ -298,6 +298,10 @@ enum Query {
         /// beyond the collision distance (`crl_shared::shield`).
         #[arg(long, value_name = "METRES", allow_negative_numbers = true)]
         shield: Option<f64>,
+        /// Let the server plan with this many rollouts of the policy before acting
+        /// (`crl_shared::lookahead`).
+        #[arg(long, value_name = "ROLLOUTS")]
+        lookahead: Option<u32>,
     },
     /// Save the current policy as a safetensors file.
     Policy {
@@ -386,7 +390,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 let r = c.act(authed(req, &token)).await.map_err(fail)?.into_inner();
                 outln!("{}", serde_json::json!({"version": r.version, "action": r.actions}))?;
             }
-            Query::Rollout { seed, scenario, shield } => {
+            Query::Rollout { seed, scenario, shield, lookahead } => {
                 let p = c.get_policy(authed(pb::GetPolicyRequest {}, &token)).await.map_err(fail)?.into_inner();
                 let actor = ExportedActor::from_bytes(&p.safetensors).map_err(anyhow::Error::msg).context("the served policy")?;
                 let reg = crl_shared::ScenarioRegistry::default();
@@ -399,7 +403,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
                     ),
                 })?;
                 let episode = crl_shared::episode::generate(from, &actor.env, seed)?;
-                let req = pb::RolloutRequest { task: Some(task_message(&episode)), max_steps: 0, shield_margin: shield };
+                let req = pb::RolloutRequest { task: Some(task_message(&episode)), max_steps: 0, shield_margin: shield, lookahead_rollouts: lookahead };
                 let r = c.rollout(authed(req, &token)).await.map_err(fail)?.into_inner();
                 let count = |v: pb::ShieldVerdict| r.steps.iter().filter(|s| s.shield == v as i32).count();
                 let shield = shield.map(|margin| {
@@ -409,7 +413,7 @@ pub fn query(a: QueryArgs) -> Result<()> {
                 outln!(
                     "{}",
                     serde_json::json!({"version": r.version, "scenario": name, "seed": seed, "status": r.status,
-                    "steps": r.steps.len(), "final_error": r.steps.last().map(|s| s.error), "shield": shield})
+                    "steps": r.steps.len(), "final_error": r.steps.last().map(|s| s.error), "shield": shield, "lookahead": lookahead})
                 )?;
             }
             Query::Policy { out } => {

@@ -1,6 +1,7 @@
 //! `crl train` and `crl eval`.
 
 use std::io::IsTerminal;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -12,12 +13,13 @@ use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
 use crl_shared::controller::{Controller, MeanAction};
-use crl_shared::evaluation::{evaluate_mix, Summary};
+use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
+use crl_shared::lookahead::{Lookahead, LookaheadConfig};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::shield::Shield;
-use crl_shared::{ScenarioRegistry, Status};
+use crl_shared::{EnvConfig, Scenario, ScenarioRegistry, Status};
 use serde_json::json;
 
 use crate::sim_commands::EnvSource;
@@ -369,6 +371,38 @@ pub struct EvalArgs {
     /// the collision distance (`crl_shared::shield`); reported as a shielded policy.
     #[arg(long, value_name = "METRES")]
     shield: Option<f64>,
+    /// Plan with this many rollouts of the policy on copies of the env before acting
+    /// (`crl_shared::lookahead`, the policy's own among them); reported as a look-ahead. Not
+    /// with `--shield`: a rollout's detour would step past the shield.
+    #[arg(long, value_name = "ROLLOUTS", conflicts_with = "shield")]
+    lookahead: Option<usize>,
+    /// Largest constant action offset of a look-ahead rollout's detour, per component.
+    #[arg(long, default_value_t = LookaheadConfig::default().detour_size, requires = "lookahead")]
+    detour_size: f32,
+    /// Longest detour of a look-ahead rollout, steps.
+    #[arg(long, default_value_t = LookaheadConfig::default().detour_steps, requires = "lookahead")]
+    detour_steps: u32,
+    /// Steps of a look-ahead plan that misses the goal taken before planning again.
+    #[arg(long, default_value_t = LookaheadConfig::default().replan_every, requires = "lookahead")]
+    replan_every: u32,
+}
+
+/// [`evaluate_mix`] of `acting`, or, with a look-ahead configuration, of a look-ahead planning
+/// with it; the look-ahead's configuration and counts as JSON.
+fn evaluate_planned(
+    env: &EnvConfig,
+    scenarios: &[Scenario],
+    acting: &mut dyn Controller,
+    lookahead: Option<LookaheadConfig>,
+    seeds: Range<u64>,
+) -> Result<(Summary, Vec<EpisodeRecord>, Option<serde_json::Value>)> {
+    let Some(cfg) = lookahead else {
+        let (summary, records) = evaluate_mix(env, scenarios, acting, seeds)?;
+        return Ok((summary, records, None));
+    };
+    let mut planner = Lookahead::new(acting, cfg).map_err(|e| anyhow::anyhow!("--lookahead: {e}"))?;
+    let (summary, records) = evaluate_mix(env, scenarios, &mut planner, seeds)?;
+    Ok((summary, records, Some(json!({ "config": cfg, "counts": planner.counts() }))))
 }
 
 /// Loads an exported actor file with a message that names it.
@@ -407,15 +441,22 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let mut actors =
         members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?;
     let mut policy = MeanAction::new(actors.iter_mut().map(|p| p as &mut dyn Controller).collect()).map_err(anyhow::Error::msg)?;
-    let (summary, records, shield) = match a.shield {
+    let lookahead = a.lookahead.map(|rollouts| LookaheadConfig {
+        rollouts,
+        detour_size: a.detour_size,
+        detour_steps: a.detour_steps,
+        replan_every: a.replan_every,
+    });
+    let (summary, records, shield, lookahead) = match a.shield {
         None => {
-            let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut policy, seeds)?;
-            (summary, records, None)
+            let (summary, records, lookahead) = evaluate_planned(&actor.env, &scenarios, &mut policy, lookahead, seeds)?;
+            (summary, records, None, lookahead)
         }
         Some(margin) => {
             let mut shield = Shield::new(&mut policy, margin).map_err(|e| anyhow::anyhow!("--shield: {e}"))?;
+            // `--lookahead` conflicts with `--shield`, so here there is none.
             let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut shield, seeds)?;
-            (summary, records, Some(json!({ "margin": margin, "counts": shield.counts() })))
+            (summary, records, Some(json!({ "margin": margin, "counts": shield.counts() })), None)
         }
     };
     if a.json {
@@ -423,11 +464,17 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         if let Some(shield) = shield {
             out["shield"] = shield;
         }
+        if let Some(lookahead) = lookahead {
+            out["lookahead"] = lookahead;
+        }
         outln!("{}", serde_json::to_string_pretty(&out)?)?;
     } else {
         out!("{}", summary.table())?;
         if let Some(shield) = shield {
             outln!("shield: {shield}")?;
+        }
+        if let Some(lookahead) = lookahead {
+            outln!("lookahead: {lookahead}")?;
         }
     }
     Ok(())

@@ -1,0 +1,317 @@
+//! Policy-guided look-ahead: a controller that plans by rolling a policy out on copies of the
+//! env before it acts (in the spirit of the rollout algorithms of Bertsekas, and of search
+//! guided by a learned policy). From the robot's state it runs the policy itself and
+//! `rollouts - 1` perturbed versions of it (each starts with a constant detour of random
+//! direction and length, then follows the policy) to the step cap, all batched through the
+//! policy. Where one reaches the goal it follows the fewest-steps one to the end; the env is
+//! deterministic, so the episode repeats the rollout state for state. Where none does, it takes
+//! `replan_every` steps of the best (no collision, then the least final error) and plans again.
+//!
+//! Like the shield, it reads the env's state and steps copies of it (the env's own rules, moving
+//! obstacles included): it is a model-based addition at run time, reported as such beside the
+//! policy alone. It never does worse than the policy at the start: the unperturbed rollout is the
+//! policy's own episode, so an episode the policy reaches the goal in is one it reaches too.
+
+use std::collections::HashMap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::controller::Controller;
+use crate::env::{Env, Status};
+use crate::kinematics::{Curvatures, SECTIONS};
+
+/// How [`Lookahead`] searches.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct LookaheadConfig {
+    /// Rollouts per plan, the policy's own among them (1 or more).
+    pub rollouts: usize,
+    /// Largest size of a detour's constant action offset, per component (0 or more).
+    pub detour_size: f32,
+    /// Longest detour, steps (1 or more); each rollout draws its length up to this.
+    pub detour_steps: u32,
+    /// Steps of a plan that does not reach the goal taken before planning again (1 or more).
+    pub replan_every: u32,
+}
+
+impl Default for LookaheadConfig {
+    fn default() -> Self {
+        Self { rollouts: 32, detour_size: 1.0, detour_steps: 60, replan_every: 25 }
+    }
+}
+
+impl LookaheadConfig {
+    /// Refuses a search that cannot run: no rollouts, no detour steps, a non-finite or negative
+    /// detour, or a plan never left.
+    pub fn check(&self) -> Result<(), String> {
+        const MAX_ROLLOUTS: usize = 4096;
+        if !(1..=MAX_ROLLOUTS).contains(&self.rollouts) {
+            return Err(format!("look-ahead rollouts must be 1 to {MAX_ROLLOUTS}, got {}", self.rollouts));
+        }
+        if !(self.detour_size.is_finite() && self.detour_size >= 0.0) {
+            return Err(format!("the look-ahead detour size must be 0 or more, got {}", self.detour_size));
+        }
+        if self.detour_steps == 0 || self.replan_every == 0 {
+            return Err("look-ahead detour steps and replan interval must be 1 or more".into());
+        }
+        Ok(())
+    }
+}
+
+/// What the look-ahead did over the episodes it saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LookaheadCounts {
+    /// Plans made.
+    pub plans: u64,
+    /// Plans with a rollout that reached the goal.
+    pub plans_to_goal: u64,
+    /// Of those, plans where the policy's own rollout did not, a perturbed one did.
+    pub rescued: u64,
+    /// Env steps simulated by the rollouts.
+    pub simulated_steps: u64,
+}
+
+/// A rollout's actions from the state where its plan began, and the curvatures before each.
+struct Plan {
+    /// Env step at which `actions[0]` is taken.
+    first_step: u32,
+    actions: Vec<[f32; SECTIONS]>,
+    /// The robot's curvatures before each action: the check that the env follows the plan.
+    before: Vec<Curvatures>,
+    /// Actions of it to take before planning again (all of them where it reaches the goal).
+    keep: usize,
+}
+
+impl Plan {
+    /// The plan's action for `env`'s state, where the env is still on it.
+    fn action_for(&self, env: &Env) -> Option<[f32; SECTIONS]> {
+        let i = env.steps().checked_sub(self.first_step)? as usize;
+        (i < self.keep && self.before[i] == *env.q()).then(|| self.actions[i])
+    }
+}
+
+/// A rollout's end, ordered for choosing: a success (fewer steps first), then an episode that did
+/// not collide (less final error first), then a collision (later first).
+#[derive(Debug, Clone, Copy)]
+struct RolloutEnd {
+    status: Status,
+    steps: u32,
+    error: f64,
+}
+
+impl RolloutEnd {
+    fn rank(&self) -> (u8, f64) {
+        match self.status {
+            Status::Success => (0, f64::from(self.steps)),
+            Status::Collision => (2, -f64::from(self.steps)),
+            _ => (1, self.error),
+        }
+    }
+}
+
+/// A controller that plans with rollouts of `inner` before each stretch it acts.
+pub struct Lookahead<'a> {
+    inner: &'a mut dyn Controller,
+    cfg: LookaheadConfig,
+    /// The plan each running episode follows, by scenario and episode seed.
+    plans: HashMap<(String, u64), Plan>,
+    counts: LookaheadCounts,
+}
+
+impl<'a> Lookahead<'a> {
+    /// `inner` guided by a search of `cfg`.
+    pub fn new(inner: &'a mut dyn Controller, cfg: LookaheadConfig) -> Result<Self, String> {
+        cfg.check()?;
+        Ok(Self { inner, cfg, plans: HashMap::new(), counts: LookaheadCounts::default() })
+    }
+
+    /// What it has done so far.
+    pub fn counts(&self) -> LookaheadCounts {
+        self.counts
+    }
+
+    /// The action for `env`: its plan's next one, planning first where it has none to follow.
+    fn action(&mut self, env: &Env) -> [f32; SECTIONS] {
+        let key = (env.scenario().name.clone(), env.episode().seed);
+        let plan = match self.plans.remove(&key) {
+            Some(p) if p.action_for(env).is_some() => p,
+            _ => self.plan(env),
+        };
+        let i = (env.steps() - plan.first_step) as usize;
+        let action = plan.actions[i];
+        // A plan stays while steps of it are left; after its last, the next step plans again.
+        if i + 1 < plan.keep {
+            self.plans.insert(key, plan);
+        }
+        action
+    }
+
+    /// Rolls the policy and its perturbed versions out from `env`'s state and keeps the best.
+    fn plan(&mut self, env: &Env) -> Plan {
+        let n = self.cfg.rollouts;
+        let detours: Vec<Detour> = (0..n).map(|i| self.detour(env, i)).collect();
+        let mut sims: Vec<Env> = vec![env.clone(); n];
+        let mut actions: Vec<Vec<[f32; SECTIONS]>> = vec![Vec::new(); n];
+        let mut before: Vec<Vec<Curvatures>> = vec![Vec::new(); n];
+        let mut ends: Vec<Option<RolloutEnd>> = vec![None; n];
+        let mut running: Vec<usize> = (0..n).collect();
+        let dim = env.obs_dim();
+        let (mut obs, mut out) = (Vec::new(), Vec::new());
+        while !running.is_empty() {
+            obs.resize(running.len() * dim, 0.0);
+            out.resize(running.len() * SECTIONS, 0.0);
+            for (row, &i) in running.iter().enumerate() {
+                sims[i].observe(&mut obs[row * dim..(row + 1) * dim]);
+            }
+            let batch: Vec<&Env> = running.iter().map(|&i| &sims[i]).collect();
+            self.inner.act_batch(&batch, &obs, &mut out);
+            let mut still = Vec::with_capacity(running.len());
+            for (row, &i) in running.iter().enumerate() {
+                let d = &detours[i];
+                let t = actions[i].len() as u32;
+                let a: [f32; SECTIONS] = std::array::from_fn(|k| {
+                    let offset = if t < d.steps { d.offset[k] } else { 0.0 };
+                    (out[row * SECTIONS + k] + offset).clamp(-1.0, 1.0)
+                });
+                before[i].push(*sims[i].q());
+                actions[i].push(a);
+                self.counts.simulated_steps += 1;
+                // A policy that proposes NaN ends its rollout as a failure, and is never chosen.
+                let status = sims[i].step(&a).map_or(Status::Collision, |o| o.status);
+                match status.done() {
+                    true => ends[i] = Some(RolloutEnd { status, steps: sims[i].steps(), error: sims[i].error() }),
+                    false => still.push(i),
+                }
+            }
+            running = still;
+        }
+        let ends: Vec<RolloutEnd> = ends.into_iter().map(|e| e.expect("every rollout ended")).collect();
+        let best = (0..n).min_by(|&a, &b| ends[a].rank().partial_cmp(&ends[b].rank()).expect("finite ranks")).expect("one rollout");
+        self.counts.plans += 1;
+        let reaches_goal = ends[best].status == Status::Success;
+        self.counts.plans_to_goal += u64::from(reaches_goal);
+        self.counts.rescued += u64::from(reaches_goal && ends[0].status != Status::Success);
+        let len = actions[best].len();
+        let keep = if reaches_goal { len } else { len.min(self.cfg.replan_every as usize) };
+        Plan { first_step: env.steps(), actions: std::mem::take(&mut actions[best]), before: std::mem::take(&mut before[best]), keep }
+    }
+
+    /// Rollout `i`'s perturbation from `env`'s state: none for the policy's own rollout (`i = 0`),
+    /// else drawn from a stream of the episode, step and rollout, so a plan is the same whatever
+    /// batch it is made in.
+    fn detour(&self, env: &Env, i: usize) -> Detour {
+        if i == 0 {
+            return Detour { offset: [0.0; SECTIONS], steps: 0 };
+        }
+        let stream = (u64::from(env.steps()) << 32) | i as u64;
+        let mut rng = ChaCha8Rng::seed_from_u64(env.episode().seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let size = self.cfg.detour_size;
+        let offset = std::array::from_fn(|_| rng.random_range(-1.0f32..=1.0) * size);
+        Detour { offset, steps: rng.random_range(1..=self.cfg.detour_steps) }
+    }
+}
+
+/// How one rollout departs from the policy: `offset` added to its action for the first `steps`.
+struct Detour {
+    offset: [f32; SECTIONS],
+    steps: u32,
+}
+
+impl Controller for Lookahead<'_> {
+    fn act_batch(&mut self, envs: &[&Env], _obs: &[f32], actions: &mut [f32]) {
+        for (env, out) in envs.iter().zip(actions.chunks_exact_mut(SECTIONS)) {
+            out.copy_from_slice(&self.action(env));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{CollisionMode, EnvConfig};
+    use crate::controller::{BaselineConfig, JacobianBaseline};
+    use crate::evaluation::evaluate;
+    use crate::scenario::ScenarioRegistry;
+
+    fn hard_body() -> (EnvConfig, crate::scenario::Scenario) {
+        let cfg = EnvConfig { collision: CollisionMode::Body, ..EnvConfig::default() };
+        (cfg, ScenarioRegistry::default().get("hard").unwrap().clone())
+    }
+
+    fn small() -> LookaheadConfig {
+        LookaheadConfig { rollouts: 8, ..LookaheadConfig::default() }
+    }
+
+    /// The promise: every episode the controller reaches the goal in, the look-ahead reaches it
+    /// in too (its own rollout is among the plan's), in no more steps; and as it ranks
+    /// collisions last, it collides less. (With the classical baseline as the rollout policy it
+    /// gains no success on these episodes; `cli::the_lookahead_reaches_goals_its_policy_alone_misses`
+    /// shows the gain with a trained policy.)
+    #[test]
+    fn the_lookahead_keeps_every_success_of_its_controller_and_collides_less() {
+        let (cfg, scenario) = hard_body();
+        let mut bare = JacobianBaseline::new(BaselineConfig::default());
+        let (bare_summary, bare_records) = evaluate(&cfg, &scenario, &mut bare, 0..30).unwrap();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let mut lookahead = Lookahead::new(&mut inner, small()).unwrap();
+        let (summary, records) = evaluate(&cfg, &scenario, &mut lookahead, 0..30).unwrap();
+        assert!(bare_summary.success.count > 0, "{bare_summary:?}");
+        for (b, l) in bare_records.iter().zip(&records) {
+            if b.status == Status::Success {
+                assert_eq!(l.status, Status::Success, "seed {}", b.seed);
+                assert!(l.steps <= b.steps, "seed {}: the fewest-steps success is taken", b.seed);
+            }
+        }
+        assert!(
+            2 * summary.collision.count <= bare_summary.collision.count + 1,
+            "look-ahead {summary:?} against the bare baseline {bare_summary:?}"
+        );
+        let counts = lookahead.counts();
+        assert!(counts.plans > 30 && counts.plans_to_goal >= bare_summary.success.count as u64, "{counts:?}");
+    }
+
+    /// With one rollout a plan is the controller's own continuation, so the look-ahead follows it
+    /// step for step: the episodes come out as the controller's alone.
+    #[test]
+    fn a_lookahead_of_one_rollout_is_its_controller() {
+        let (cfg, scenario) = hard_body();
+        let mut bare = JacobianBaseline::new(BaselineConfig::default());
+        let (_, expected) = evaluate(&cfg, &scenario, &mut bare, 0..12).unwrap();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let mut lookahead = Lookahead::new(&mut inner, LookaheadConfig { rollouts: 1, ..small() }).unwrap();
+        let (_, records) = evaluate(&cfg, &scenario, &mut lookahead, 0..12).unwrap();
+        assert_eq!(records, expected);
+        assert_eq!(lookahead.counts().rescued, 0);
+    }
+
+    /// A plan is a pure function of the episode's state: one episode at a time or all in one
+    /// batch, the episodes come out the same.
+    #[test]
+    fn the_lookahead_plans_the_same_whatever_batch_it_runs_in() {
+        let (cfg, scenario) = hard_body();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let mut together = Lookahead::new(&mut inner, small()).unwrap();
+        let (_, batched) = evaluate(&cfg, &scenario, &mut together, 40..46).unwrap();
+        for (seed, expected) in (40..46).zip(&batched) {
+            let mut inner = JacobianBaseline::new(BaselineConfig::default());
+            let mut alone = Lookahead::new(&mut inner, small()).unwrap();
+            let (_, one) = evaluate(&cfg, &scenario, &mut alone, seed..seed + 1).unwrap();
+            assert_eq!(&one[0], expected, "seed {seed}");
+        }
+    }
+
+    #[test]
+    fn a_search_that_cannot_run_is_refused() {
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        for (cfg, word) in [
+            (LookaheadConfig { rollouts: 0, ..small() }, "rollouts"),
+            (LookaheadConfig { detour_size: f32::NAN, ..small() }, "detour size"),
+            (LookaheadConfig { detour_size: -0.5, ..small() }, "detour size"),
+            (LookaheadConfig { replan_every: 0, ..small() }, "replan"),
+            (LookaheadConfig { detour_steps: 0, ..small() }, "detour steps"),
+        ] {
+            let err = Lookahead::new(&mut inner, cfg).err().unwrap_or_default();
+            assert!(err.contains(word), "{cfg:?}: {err}");
+        }
+    }
+}
