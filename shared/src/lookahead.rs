@@ -242,6 +242,20 @@ mod tests {
         LookaheadConfig { rollouts: 8, ..LookaheadConfig::default() }
     }
 
+    type Evaluation = (crate::evaluation::Summary, Vec<crate::evaluation::EpisodeRecord>);
+
+    /// The classical baseline on hard episodes `seeds` with whole-body collision, alone and
+    /// planned with `cfg`, and what the look-ahead did.
+    fn alone_and_planned(cfg: LookaheadConfig, seeds: std::ops::Range<u64>) -> (Evaluation, Evaluation, LookaheadCounts) {
+        let (env, scenario) = hard_body();
+        let mut bare = JacobianBaseline::new(BaselineConfig::default());
+        let alone = evaluate(&env, &scenario, &mut bare, seeds.clone()).unwrap();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let mut lookahead = Lookahead::new(&mut inner, cfg).unwrap();
+        let planned = evaluate(&env, &scenario, &mut lookahead, seeds).unwrap();
+        (alone, planned, lookahead.counts())
+    }
+
     /// The promise: every episode the controller reaches the goal in, the look-ahead reaches it
     /// in too (its own rollout is among the plan's), in no more steps; and as it ranks
     /// collisions last, it collides less. (With the classical baseline as the rollout policy it
@@ -249,12 +263,7 @@ mod tests {
     /// shows the gain with a trained policy.)
     #[test]
     fn the_lookahead_keeps_every_success_of_its_controller_and_collides_less() {
-        let (cfg, scenario) = hard_body();
-        let mut bare = JacobianBaseline::new(BaselineConfig::default());
-        let (bare_summary, bare_records) = evaluate(&cfg, &scenario, &mut bare, 0..30).unwrap();
-        let mut inner = JacobianBaseline::new(BaselineConfig::default());
-        let mut lookahead = Lookahead::new(&mut inner, small()).unwrap();
-        let (summary, records) = evaluate(&cfg, &scenario, &mut lookahead, 0..30).unwrap();
+        let ((bare_summary, bare_records), (summary, records), counts) = alone_and_planned(small(), 0..30);
         assert!(bare_summary.success.count > 0, "{bare_summary:?}");
         for (b, l) in bare_records.iter().zip(&records) {
             if b.status == Status::Success {
@@ -266,7 +275,6 @@ mod tests {
             2 * summary.collision.count <= bare_summary.collision.count + 1,
             "look-ahead {summary:?} against the bare baseline {bare_summary:?}"
         );
-        let counts = lookahead.counts();
         assert!(counts.plans > 30 && counts.plans_to_goal >= bare_summary.success.count as u64, "{counts:?}");
     }
 
@@ -274,14 +282,9 @@ mod tests {
     /// step for step: the episodes come out as the controller's alone.
     #[test]
     fn a_lookahead_of_one_rollout_is_its_controller() {
-        let (cfg, scenario) = hard_body();
-        let mut bare = JacobianBaseline::new(BaselineConfig::default());
-        let (_, expected) = evaluate(&cfg, &scenario, &mut bare, 0..12).unwrap();
-        let mut inner = JacobianBaseline::new(BaselineConfig::default());
-        let mut lookahead = Lookahead::new(&mut inner, LookaheadConfig { rollouts: 1, ..small() }).unwrap();
-        let (_, records) = evaluate(&cfg, &scenario, &mut lookahead, 0..12).unwrap();
+        let ((_, expected), (_, records), counts) = alone_and_planned(LookaheadConfig { rollouts: 1, ..small() }, 0..12);
         assert_eq!(records, expected);
-        assert_eq!(lookahead.counts().rescued, 0);
+        assert_eq!(counts.rescued, 0);
     }
 
     /// A plan is a pure function of the episode's state: one episode at a time or all in one

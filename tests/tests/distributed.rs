@@ -315,15 +315,10 @@ async fn a_learner_with_tokens_answers_only_the_right_role() {
 /// observations instead of a task, or a negative margin, is refused.
 #[tokio::test(flavor = "current_thread")]
 async fn a_served_policy_rolls_out_behind_the_shield_without_collisions() {
-    use crl_learner::service::validate::task_message;
-    use crl_shared::episode::generate;
-    let policy = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/hard-body.safetensors");
-    let actor = crl_shared::export::ExportedActor::from_bytes(&std::fs::read(&policy).unwrap()).unwrap();
-    let hard = crl_shared::ScenarioRegistry::default().get("hard").unwrap().clone();
-    let listen = format!("127.0.0.1:{}", free_port());
-    let _server = server(&["--policy", policy.to_str().unwrap(), "--listen", &listen]);
+    let served = ServedHardBody::start();
+    let (listen, actor) = (&served.listen, &served.actor);
     let mut c = connect(&format!("http://{listen}")).await;
-    let task = |seed| task_message(&generate(&hard, &actor.env, seed).unwrap());
+    let task = |seed| served.task(seed);
     let verdicts = |r: &pb::RolloutResponse, v: pb::ShieldVerdict| r.steps.iter().filter(|s| s.shield == v as i32).count();
     let (mut alone, mut shielded, mut replaced) = (0, 0, 0);
     for seed in SHIELD_TASK_SEEDS {
@@ -372,15 +367,11 @@ async fn a_served_policy_rolls_out_behind_the_shield_without_collisions() {
 /// rollouts, with more than the server allows, or together with the shield is refused.
 #[tokio::test(flavor = "current_thread")]
 async fn a_served_policy_plans_with_rollouts_of_itself_where_asked() {
-    use crl_learner::service::validate::task_message;
-    let policy = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/hard-body.safetensors");
-    let actor = crl_shared::export::ExportedActor::from_bytes(&std::fs::read(&policy).unwrap()).unwrap();
-    let hard = crl_shared::ScenarioRegistry::default().get("hard").unwrap().clone();
-    let listen = format!("127.0.0.1:{}", free_port());
-    let _server = server(&["--policy", policy.to_str().unwrap(), "--listen", &listen]);
+    let served = ServedHardBody::start();
+    let listen = &served.listen;
     let mut c = connect(&format!("http://{listen}")).await;
     let rollout = |seed, lookahead, margin| pb::RolloutRequest {
-        task: Some(task_message(&crl_shared::episode::generate(&hard, &actor.env, seed).unwrap())),
+        task: Some(served.task(seed)),
         max_steps: 0,
         shield_margin: margin,
         lookahead_rollouts: lookahead,
@@ -403,6 +394,31 @@ async fn a_served_policy_plans_with_rollouts_of_itself_where_asked() {
         let err = c.rollout(rollout(1_000_004, Some(lookahead), margin)).await.expect_err("refused");
         assert_eq!(err.code(), tonic::Code::InvalidArgument, "{lookahead}: {err:?}");
         assert!(err.message().contains(why), "{lookahead}: {}", err.message());
+    }
+}
+
+/// `crl serve` of the committed whole-body hard policy on a free port, and the tasks of its
+/// held-out hard episodes.
+struct ServedHardBody {
+    actor: crl_shared::export::ExportedActor,
+    hard: crl_shared::Scenario,
+    listen: String,
+    _server: Proc,
+}
+
+impl ServedHardBody {
+    fn start() -> Self {
+        let policy = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../policies/hard-body.safetensors");
+        let actor = crl_shared::export::ExportedActor::from_bytes(&std::fs::read(&policy).unwrap()).unwrap();
+        let hard = crl_shared::ScenarioRegistry::default().get("hard").unwrap().clone();
+        let listen = format!("127.0.0.1:{}", free_port());
+        let _server = server(&["--policy", policy.to_str().unwrap(), "--listen", &listen]);
+        Self { actor, hard, listen, _server }
+    }
+
+    /// The task of hard episode `seed`, drawn for the served policy's robot.
+    fn task(&self, seed: u64) -> pb::Task {
+        crl_learner::service::validate::task_message(&crl_shared::episode::generate(&self.hard, &self.actor.env, seed).unwrap())
     }
 }
 
