@@ -120,8 +120,12 @@ fn roll_out(
     margin: Option<f64>,
     lookahead: Option<LookaheadConfig>,
 ) -> Result<(Vec<pb::RolloutStep>, EpStatus), Status> {
-    let mut policy = ActorPolicy::new(actor.clone());
-    let mut planner = lookahead.map(|c| Lookahead::new(&mut policy, c)).transpose().map_err(Status::invalid_argument)?;
+    // Only a look-ahead needs the actor as a controller of its own (a copy of its weights).
+    let mut policy = lookahead.map(|_| ActorPolicy::new(actor.clone()));
+    let mut planner = match (policy.as_mut(), lookahead) {
+        (Some(policy), Some(cfg)) => Some(Lookahead::new(policy, cfg).map_err(Status::invalid_argument)?),
+        _ => None,
+    };
     let mut steps = Vec::new();
     let mut status = EpStatus::Running;
     for _ in 0..cap {
