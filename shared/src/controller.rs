@@ -14,6 +14,37 @@ pub trait Controller {
     fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]);
 }
 
+/// Steps each of `envs` with `ctrl` until it ends, with one `act_batch` per step over the envs
+/// still running: the lockstep loop that evaluation and the look-ahead's rollouts share.
+/// `step(i, env, action)` takes env `i`'s step with the controller's action and says whether the
+/// env ended; its error stops the loop.
+pub fn run_until_done<E>(
+    envs: &mut [Env],
+    ctrl: &mut dyn Controller,
+    mut step: impl FnMut(usize, &mut Env, &[f32]) -> Result<bool, E>,
+) -> Result<(), E> {
+    let dim = envs.first().map_or(0, Env::obs_dim);
+    let mut running: Vec<usize> = (0..envs.len()).collect();
+    let (mut obs, mut actions) = (Vec::new(), Vec::new());
+    while !running.is_empty() {
+        obs.resize(running.len() * dim, 0.0);
+        actions.resize(running.len() * SECTIONS, 0.0);
+        for (row, &i) in running.iter().enumerate() {
+            envs[i].observe(&mut obs[row * dim..(row + 1) * dim]);
+        }
+        let batch: Vec<&Env> = running.iter().map(|&i| &envs[i]).collect();
+        ctrl.act_batch(&batch, &obs, &mut actions);
+        let mut still = Vec::with_capacity(running.len());
+        for (row, &i) in running.iter().enumerate() {
+            if !step(i, &mut envs[i], &actions[row * SECTIONS..(row + 1) * SECTIONS])? {
+                still.push(i);
+            }
+        }
+        running = still;
+    }
+    Ok(())
+}
+
 /// The mean action of several controllers on the same observations (an ensemble of policies
 /// trained alike, `crl eval --policy A B`): where their errors differ, the mean errs less.
 pub struct MeanAction<'a> {

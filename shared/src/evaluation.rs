@@ -8,7 +8,7 @@ use std::ops::Range;
 use serde::{Deserialize, Serialize};
 
 use crate::config::EnvConfig;
-use crate::controller::Controller;
+use crate::controller::{run_until_done, Controller};
 use crate::env::{Env, Status};
 use crate::error::EnvError;
 use crate::geometry::distance;
@@ -271,28 +271,14 @@ pub fn evaluate(
     }
     let mut trackers: Vec<Option<EpisodeTracker>> = envs.iter().map(|e| Some(EpisodeTracker::start(e))).collect();
     let mut records: Vec<Option<EpisodeRecord>> = vec![None; envs.len()];
-    let dim = envs.first().map_or(0, Env::obs_dim);
-    let mut running: Vec<usize> = (0..envs.len()).collect();
-    let (mut obs, mut actions) = (Vec::new(), Vec::new());
-    while !running.is_empty() {
-        obs.resize(running.len() * dim, 0.0);
-        actions.resize(running.len() * 3, 0.0);
-        for (row, &i) in running.iter().enumerate() {
-            envs[i].observe(&mut obs[row * dim..(row + 1) * dim]);
+    run_until_done(&mut envs, ctrl, |i, env, action| {
+        let tracker = trackers[i].as_mut().expect("running episodes have trackers");
+        let done = tracker.step(env, action)?.done();
+        if done {
+            records[i] = trackers[i].take().map(EpisodeTracker::finish);
         }
-        let batch: Vec<&Env> = running.iter().map(|&i| &envs[i]).collect();
-        ctrl.act_batch(&batch, &obs, &mut actions);
-        let mut still = Vec::with_capacity(running.len());
-        for (row, &i) in running.iter().enumerate() {
-            let tracker = trackers[i].as_mut().expect("running episodes have trackers");
-            if tracker.step(&mut envs[i], &actions[row * 3..row * 3 + 3])?.done() {
-                records[i] = trackers[i].take().map(EpisodeTracker::finish);
-            } else {
-                still.push(i);
-            }
-        }
-        running = still;
-    }
+        Ok::<_, EnvError>(done)
+    })?;
     let records: Vec<EpisodeRecord> = records.into_iter().map(|r| r.expect("every episode finished")).collect();
     Ok((Summary::of(&scenario.name, &records, cfg.max_steps), records))
 }

@@ -1,9 +1,9 @@
 //! Policy-guided look-ahead: a controller that plans by rolling a policy out on copies of the
 //! env before it acts (in the spirit of the rollout algorithms of Bertsekas, and of search
 //! guided by a learned policy). From the robot's state it runs the policy itself and
-//! `rollouts - 1` perturbed versions of it (each starts with a constant detour of random
-//! direction and length, then follows the policy) to the step cap, all batched through the
-//! policy. Where one reaches the goal it follows the fewest-steps one to the end; the env is
+//! `rollouts - 1` perturbed versions of it (each starts with a detour of one to a few legs, each
+//! a constant offset of random direction and length, then follows the policy) to the step cap,
+//! all batched through the policy. Where one reaches the goal it follows the fewest-steps one to the end; the env is
 //! deterministic, so the episode repeats the rollout state for state. Where none does, it takes
 //! `replan_every` steps of the best (no collision, then the least final error) and plans again.
 //!
@@ -17,7 +17,7 @@ use std::collections::HashMap;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::controller::Controller;
+use crate::controller::{run_until_done, Controller};
 use crate::env::{Env, Status};
 use crate::kinematics::{Curvatures, SECTIONS};
 
@@ -30,13 +30,18 @@ pub struct LookaheadConfig {
     pub detour_size: f32,
     /// Longest detour, steps (1 or more); each rollout draws its length up to this.
     pub detour_steps: u32,
+    /// Most legs of a detour (1 or more): a rollout draws 1 to this many, each a constant offset
+    /// of its own for a length of its own, one after another (a way round that turns).
+    pub detour_legs: u32,
     /// Steps of a plan that does not reach the goal taken before planning again (1 or more).
     pub replan_every: u32,
 }
 
 impl Default for LookaheadConfig {
+    /// Detours of up to three legs of up to 300 steps each: over 500 body episodes per scenario
+    /// they reached 1.2 to 3.6 points more goals than one leg of up to 60 (`docs/body-collision.md`).
     fn default() -> Self {
-        Self { rollouts: 32, detour_size: 1.0, detour_steps: 60, replan_every: 25 }
+        Self { rollouts: 32, detour_size: 1.0, detour_steps: 300, detour_legs: 3, replan_every: 25 }
     }
 }
 
@@ -45,6 +50,7 @@ impl LookaheadConfig {
     /// detour, or a plan never left.
     pub fn check(&self) -> Result<(), String> {
         const MAX_ROLLOUTS: usize = 4096;
+        const MAX_LEGS: u32 = 16;
         if !(1..=MAX_ROLLOUTS).contains(&self.rollouts) {
             return Err(format!("look-ahead rollouts must be 1 to {MAX_ROLLOUTS}, got {}", self.rollouts));
         }
@@ -53,6 +59,9 @@ impl LookaheadConfig {
         }
         if self.detour_steps == 0 || self.replan_every == 0 {
             return Err("look-ahead detour steps and replan interval must be 1 or more".into());
+        }
+        if !(1..=MAX_LEGS).contains(&self.detour_legs) {
+            return Err(format!("look-ahead detour legs must be 1 to {MAX_LEGS}, got {}", self.detour_legs));
         }
         Ok(())
     }
@@ -73,6 +82,8 @@ pub struct LookaheadCounts {
 
 /// A rollout's actions from the state where its plan began, and the curvatures before each.
 struct Plan {
+    /// The scenario it was made in: episodes of one seed in two scenarios follow their own.
+    scenario: String,
     /// Env step at which `actions[0]` is taken.
     first_step: u32,
     actions: Vec<[f32; SECTIONS]>,
@@ -86,7 +97,8 @@ impl Plan {
     /// The plan's action for `env`'s state, where the env is still on it.
     fn action_for(&self, env: &Env) -> Option<[f32; SECTIONS]> {
         let i = env.steps().checked_sub(self.first_step)? as usize;
-        (i < self.keep && self.before[i] == *env.q()).then(|| self.actions[i])
+        let on_plan = self.scenario == env.scenario().name && i < self.keep && self.before[i] == *env.q();
+        on_plan.then(|| self.actions[i])
     }
 }
 
@@ -113,8 +125,8 @@ impl RolloutEnd {
 pub struct Lookahead<'a> {
     inner: &'a mut dyn Controller,
     cfg: LookaheadConfig,
-    /// The plan each running episode follows, by scenario and episode seed.
-    plans: HashMap<(String, u64), Plan>,
+    /// The plan each running episode follows, by episode seed (the plan checks the scenario).
+    plans: HashMap<u64, Plan>,
     counts: LookaheadCounts,
 }
 
@@ -132,16 +144,17 @@ impl<'a> Lookahead<'a> {
 
     /// The action for `env`: its plan's next one, planning first where it has none to follow.
     fn action(&mut self, env: &Env) -> [f32; SECTIONS] {
-        let key = (env.scenario().name.clone(), env.episode().seed);
-        let plan = match self.plans.remove(&key) {
-            Some(p) if p.action_for(env).is_some() => p,
-            _ => self.plan(env),
-        };
+        let seed = env.episode().seed;
+        if self.plans.get(&seed).and_then(|p| p.action_for(env)).is_none() {
+            let plan = self.plan(env);
+            self.plans.insert(seed, plan);
+        }
+        let plan = &self.plans[&seed];
         let i = (env.steps() - plan.first_step) as usize;
         let action = plan.actions[i];
         // A plan stays while steps of it are left; after its last, the next step plans again.
-        if i + 1 < plan.keep {
-            self.plans.insert(key, plan);
+        if i + 1 >= plan.keep {
+            self.plans.remove(&seed);
         }
         action
     }
@@ -154,37 +167,21 @@ impl<'a> Lookahead<'a> {
         let mut actions: Vec<Vec<[f32; SECTIONS]>> = vec![Vec::new(); n];
         let mut before: Vec<Vec<Curvatures>> = vec![Vec::new(); n];
         let mut ends: Vec<Option<RolloutEnd>> = vec![None; n];
-        let mut running: Vec<usize> = (0..n).collect();
-        let dim = env.obs_dim();
-        let (mut obs, mut out) = (Vec::new(), Vec::new());
-        while !running.is_empty() {
-            obs.resize(running.len() * dim, 0.0);
-            out.resize(running.len() * SECTIONS, 0.0);
-            for (row, &i) in running.iter().enumerate() {
-                sims[i].observe(&mut obs[row * dim..(row + 1) * dim]);
+        let counts = &mut self.counts;
+        let rolled_out = run_until_done(&mut sims, &mut *self.inner, |i, sim, proposed| {
+            let offset = detours[i].offset_at(actions[i].len() as u32);
+            let a: [f32; SECTIONS] = std::array::from_fn(|k| (proposed[k] + offset[k]).clamp(-1.0, 1.0));
+            before[i].push(*sim.q());
+            actions[i].push(a);
+            counts.simulated_steps += 1;
+            // A policy that proposes NaN ends its rollout as a failure, and is never chosen.
+            let status = sim.step(&a).map_or(Status::Collision, |o| o.status);
+            if status.done() {
+                ends[i] = Some(RolloutEnd { status, steps: sim.steps(), error: sim.error() });
             }
-            let batch: Vec<&Env> = running.iter().map(|&i| &sims[i]).collect();
-            self.inner.act_batch(&batch, &obs, &mut out);
-            let mut still = Vec::with_capacity(running.len());
-            for (row, &i) in running.iter().enumerate() {
-                let d = &detours[i];
-                let t = actions[i].len() as u32;
-                let a: [f32; SECTIONS] = std::array::from_fn(|k| {
-                    let offset = if t < d.steps { d.offset[k] } else { 0.0 };
-                    (out[row * SECTIONS + k] + offset).clamp(-1.0, 1.0)
-                });
-                before[i].push(*sims[i].q());
-                actions[i].push(a);
-                self.counts.simulated_steps += 1;
-                // A policy that proposes NaN ends its rollout as a failure, and is never chosen.
-                let status = sims[i].step(&a).map_or(Status::Collision, |o| o.status);
-                match status.done() {
-                    true => ends[i] = Some(RolloutEnd { status, steps: sims[i].steps(), error: sims[i].error() }),
-                    false => still.push(i),
-                }
-            }
-            running = still;
-        }
+            Ok::<_, std::convert::Infallible>(status.done())
+        });
+        let Ok(()) = rolled_out;
         let ends: Vec<RolloutEnd> = ends.into_iter().map(|e| e.expect("every rollout ended")).collect();
         let best = (0..n).min_by(|&a, &b| ends[a].rank().partial_cmp(&ends[b].rank()).expect("finite ranks")).expect("one rollout");
         self.counts.plans += 1;
@@ -193,7 +190,13 @@ impl<'a> Lookahead<'a> {
         self.counts.rescued += u64::from(reaches_goal && ends[0].status != Status::Success);
         let len = actions[best].len();
         let keep = if reaches_goal { len } else { len.min(self.cfg.replan_every as usize) };
-        Plan { first_step: env.steps(), actions: std::mem::take(&mut actions[best]), before: std::mem::take(&mut before[best]), keep }
+        Plan {
+            scenario: env.scenario().name.clone(),
+            first_step: env.steps(),
+            actions: std::mem::take(&mut actions[best]),
+            before: std::mem::take(&mut before[best]),
+            keep,
+        }
     }
 
     /// Rollout `i`'s perturbation from `env`'s state: none for the policy's own rollout (`i = 0`),
@@ -201,20 +204,41 @@ impl<'a> Lookahead<'a> {
     /// batch it is made in.
     fn detour(&self, env: &Env, i: usize) -> Detour {
         if i == 0 {
-            return Detour { offset: [0.0; SECTIONS], steps: 0 };
+            return Detour { legs: Vec::new() };
         }
         let stream = (u64::from(env.steps()) << 32) | i as u64;
         let mut rng = ChaCha8Rng::seed_from_u64(env.episode().seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let size = self.cfg.detour_size;
-        let offset = std::array::from_fn(|_| rng.random_range(-1.0f32..=1.0) * size);
-        Detour { offset, steps: rng.random_range(1..=self.cfg.detour_steps) }
+        let leg = |rng: &mut ChaCha8Rng| {
+            let offset = std::array::from_fn(|_| rng.random_range(-1.0f32..=1.0) * self.cfg.detour_size);
+            (offset, rng.random_range(1..=self.cfg.detour_steps))
+        };
+        // The first leg is drawn before the leg count, so one-leg detours are those of before legs.
+        let mut legs = vec![leg(&mut rng)];
+        if self.cfg.detour_legs > 1 {
+            let count = rng.random_range(1..=self.cfg.detour_legs);
+            legs.extend((1..count).map(|_| leg(&mut rng)));
+        }
+        Detour { legs }
     }
 }
 
-/// How one rollout departs from the policy: `offset` added to its action for the first `steps`.
+/// How one rollout departs from the policy: each leg's offset added to its action for the leg's
+/// steps, the legs one after another from the plan's start, then none.
 struct Detour {
-    offset: [f32; SECTIONS],
-    steps: u32,
+    legs: Vec<([f32; SECTIONS], u32)>,
+}
+
+impl Detour {
+    /// The offset at step `t` of the rollout.
+    fn offset_at(&self, mut t: u32) -> [f32; SECTIONS] {
+        for &(offset, steps) in &self.legs {
+            if t < steps {
+                return offset;
+            }
+            t -= steps;
+        }
+        [0.0; SECTIONS]
+    }
 }
 
 impl Controller for Lookahead<'_> {
@@ -303,6 +327,36 @@ mod tests {
         }
     }
 
+    /// A detour's legs follow one another, then the policy acts alone.
+    #[test]
+    fn a_detour_offsets_by_each_leg_in_turn() {
+        let detour = Detour { legs: vec![([0.5; SECTIONS], 2), ([-0.25; SECTIONS], 3)] };
+        let offsets: Vec<f32> = (0..7).map(|t| detour.offset_at(t)[0]).collect();
+        assert_eq!(offsets, [0.5, 0.5, -0.25, -0.25, -0.25, 0.0, 0.0]);
+        assert_eq!(Detour { legs: Vec::new() }.offset_at(0), [0.0; SECTIONS]);
+    }
+
+    /// More legs add turns to the detours without moving their first legs, so a search of one
+    /// leg is the one it was before legs; the policy's own rollout stays unperturbed.
+    #[test]
+    fn more_legs_keep_each_detour_first_leg() {
+        let (cfg, scenario) = hard_body();
+        let env = Env::new(cfg, scenario, 7).unwrap();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let one = Lookahead::new(&mut inner, LookaheadConfig { detour_legs: 1, ..small() }).unwrap();
+        let one: Vec<Detour> = (0..8).map(|i| one.detour(&env, i)).collect();
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let three = Lookahead::new(&mut inner, LookaheadConfig { detour_legs: 3, ..small() }).unwrap();
+        let three: Vec<Detour> = (0..8).map(|i| three.detour(&env, i)).collect();
+        assert!(one[0].legs.is_empty() && three[0].legs.is_empty());
+        for (a, b) in one.iter().zip(&three).skip(1) {
+            assert_eq!(a.legs.len(), 1);
+            assert_eq!(a.legs[0], b.legs[0]);
+            assert!((1..=3).contains(&b.legs.len()));
+        }
+        assert!(three.iter().any(|d| d.legs.len() > 1), "some detour of eight turns");
+    }
+
     #[test]
     fn a_search_that_cannot_run_is_refused() {
         let mut inner = JacobianBaseline::new(BaselineConfig::default());
@@ -312,6 +366,8 @@ mod tests {
             (LookaheadConfig { detour_size: -0.5, ..small() }, "detour size"),
             (LookaheadConfig { replan_every: 0, ..small() }, "replan"),
             (LookaheadConfig { detour_steps: 0, ..small() }, "detour steps"),
+            (LookaheadConfig { detour_legs: 0, ..small() }, "legs"),
+            (LookaheadConfig { detour_legs: 17, ..small() }, "legs"),
         ] {
             let err = Lookahead::new(&mut inner, cfg).err().unwrap_or_default();
             assert!(err.contains(word), "{cfg:?}: {err}");

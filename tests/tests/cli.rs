@@ -110,6 +110,7 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
     assert!(planned["lookahead"]["counts"]["rescued"].as_u64().unwrap() >= 3, "{}", planned["lookahead"]);
     for (extra, said) in [
         (&["--lookahead", "0"][..], "--lookahead: look-ahead rollouts must be 1 to 4096, got 0"),
+        (&["--lookahead", "8", "--detour-legs", "0"][..], "--lookahead: look-ahead detour legs must be 1 to 16, got 0"),
         (&["--lookahead", "8", "--shield", "0.001"][..], "cannot be used with"),
     ] {
         let refused = eval(extra);

@@ -382,6 +382,10 @@ pub struct EvalArgs {
     /// Longest detour of a look-ahead rollout, steps.
     #[arg(long, default_value_t = LookaheadConfig::default().detour_steps, requires = "lookahead")]
     detour_steps: u32,
+    /// Most legs of a look-ahead rollout's detour: each rollout draws 1 to this many, each a
+    /// constant offset of its own for a length of its own.
+    #[arg(long, default_value_t = LookaheadConfig::default().detour_legs, requires = "lookahead")]
+    detour_legs: u32,
     /// Steps of a look-ahead plan that misses the goal taken before planning again.
     #[arg(long, default_value_t = LookaheadConfig::default().replan_every, requires = "lookahead")]
     replan_every: u32,
@@ -445,6 +449,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         rollouts,
         detour_size: a.detour_size,
         detour_steps: a.detour_steps,
+        detour_legs: a.detour_legs,
         replan_every: a.replan_every,
     });
     let (summary, records, shield, lookahead) = match a.shield {
