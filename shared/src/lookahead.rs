@@ -3,9 +3,10 @@
 //! guided by a learned policy). From the robot's state it runs the policy itself and
 //! `rollouts - 1` perturbed versions of it (each starts with a detour of one to a few legs, each
 //! a constant offset of random direction and length, then follows the policy) to the step cap,
-//! all batched through the policy. Where one reaches the goal it follows the fewest-steps one to the end; the env is
-//! deterministic, so the episode repeats the rollout state for state. Where none does, it takes
-//! `replan_every` steps of the best (no collision, then the least final error) and plans again.
+//! all batched through the policy. Where one reaches the goal it follows the fewest-steps one to
+//! the end; the env is deterministic, so the episode repeats the rollout state for state. Where
+//! none does, it takes `replan_every` steps of the best (no collision, then the least final
+//! error) and plans again.
 //!
 //! Like the shield, it reads the env's state and steps copies of it (the env's own rules, moving
 //! obstacles included): it is a model-based addition at run time, reported as such beside the

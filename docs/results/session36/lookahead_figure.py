@@ -35,6 +35,7 @@ def teacher_share(scenario, solvable):
 
 
 scenarios = ["easy", "medium", "hard"]
+DEFAULT_37 = "detours of up to 3 legs of up to 300 steps (the default from session 37)"
 values = {a: [] for a in ["student alone", "three-seed ensemble", "behind the shield", "look-ahead, 32 rollouts", "look-ahead, turning detours", "teacher"]}
 for s in scenarios:
     alone, n = solvable_share(ensembles, scenario=s, members="s0", shield=None)
@@ -42,8 +43,7 @@ for s in scenarios:
     values["three-seed ensemble"].append(solvable_share(ensembles, scenario=s, members="s0+s1+s2", shield=None)[0])
     values["behind the shield"].append(solvable_share(ensembles, scenario=s, members="s0", shield=0.0003)[0])
     values["look-ahead, 32 rollouts"].append(solvable_share(lookahead, scenario=s, variant="default (committed)")[0])
-    default37 = "detours of up to 3 legs of up to 300 steps (the default from session 37)"
-    values["look-ahead, turning detours"].append(solvable_share(turning, scenario=s, variant=default37)[0])
+    values["look-ahead, turning detours"].append(solvable_share(turning, scenario=s, variant=DEFAULT_37)[0])
     values["teacher"].append(teacher_share(s, n))
 
 
