@@ -236,20 +236,15 @@ pub fn trace_episode(env: &mut Env, ctrl: &mut dyn Controller) -> Result<Trace, 
     let mut tracker = EpisodeTracker::start(env);
     let mut trace =
         Trace { episode: env.episode().clone(), q: vec![*env.q()], tips: vec![env.tip()], actions: vec![], record: tracker.rec.clone() };
-    let mut obs = vec![0.0; env.obs_dim()];
-    let mut action = [0.0f32; 3];
-    loop {
-        env.observe(&mut obs);
-        ctrl.act_batch(&[&*env], &obs, &mut action);
-        let done = tracker.step(env, &action)?.done();
+    run_until_done(std::slice::from_mut(env), ctrl, |_, env, action| {
+        let done = tracker.step(env, action)?.done();
         trace.q.push(*env.q());
         trace.tips.push(env.tip());
         trace.actions.push(env.last_action());
-        if done {
-            trace.record = tracker.finish();
-            return Ok(trace);
-        }
-    }
+        Ok::<_, EnvError>(done)
+    })?;
+    trace.record = tracker.finish();
+    Ok(trace)
 }
 
 /// Runs the episode `env` is at to its end with `ctrl` and records it.

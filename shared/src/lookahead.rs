@@ -2,11 +2,13 @@
 //! env before it acts (in the spirit of the rollout algorithms of Bertsekas, and of search
 //! guided by a learned policy). From the robot's state it runs the policy itself and
 //! `rollouts - 1` perturbed versions of it (each starts with a detour of one to a few legs, each
-//! a constant offset of random direction and length, then follows the policy) to the step cap,
-//! all batched through the policy. Where one reaches the goal it follows the fewest-steps one to
-//! the end; the env is deterministic, so the episode repeats the rollout state for state. Where
-//! none does, it takes `replan_every` steps of the best (no collision, then the least final
-//! error) and plans again.
+//! a constant offset of random direction and length, then follows the policy, every action
+//! scaled by a gain of its own) to the step cap, all batched through the policy. Where one
+//! reaches the goal it follows the fewest-steps one to the end; the env is deterministic, so the
+//! episode repeats the rollout state for state. Where none does, it takes `replan_every` steps of
+//! the best (no collision, then the least final error) and plans again, and the rest of the plan
+//! before competes with the new rollouts (as in receding-horizon control warm-started with the
+//! last plan), so an episode never ends worse than a plan it had.
 //!
 //! Like the shield, it reads the env's state and steps copies of it (the env's own rules, moving
 //! obstacles included): it is a model-based addition at run time, reported as such beside the
@@ -34,15 +36,24 @@ pub struct LookaheadConfig {
     /// Most legs of a detour (1 or more): a rollout draws 1 to this many, each a constant offset
     /// of its own for a length of its own, one after another (a way round that turns).
     pub detour_legs: u32,
+    /// Largest gain of a perturbed rollout (1 or more; 1, none): each draws one from 1 to this
+    /// and scales its every action by it: a way round travelled faster, for goals the step cap
+    /// leaves too little time to reach at the policy's own pace.
+    pub detour_gain: f32,
     /// Steps of a plan that does not reach the goal taken before planning again (1 or more).
     pub replan_every: u32,
+    /// Whether a new plan competes with the rest of the one before (the incumbent, whose end is
+    /// known without simulating it), so that an episode never ends worse than a plan it had.
+    pub keep_incumbent: bool,
 }
 
 impl Default for LookaheadConfig {
-    /// Detours of up to three legs of up to 300 steps each: over 500 body episodes per scenario
-    /// they reached 1.2 to 3.6 points more goals than one leg of up to 60 (`docs/body-collision.md`).
+    /// Detours of up to three legs of up to 300 steps each, gains up to 4, the incumbent kept:
+    /// over 500 body episodes per scenario, 2.8 to 5.8 points more goals than one leg of up to 60
+    /// from scratch, and 1.6 to 2.2 more than the same legs without gains or incumbent
+    /// (`docs/body-collision.md`).
     fn default() -> Self {
-        Self { rollouts: 32, detour_size: 1.0, detour_steps: 300, detour_legs: 3, replan_every: 25 }
+        Self { rollouts: 32, detour_size: 1.0, detour_steps: 300, detour_legs: 3, detour_gain: 4.0, replan_every: 25, keep_incumbent: true }
     }
 }
 
@@ -52,6 +63,7 @@ impl LookaheadConfig {
     pub fn check(&self) -> Result<(), String> {
         const MAX_ROLLOUTS: usize = 4096;
         const MAX_LEGS: u32 = 16;
+        const MAX_GAIN: f32 = 16.0;
         if !(1..=MAX_ROLLOUTS).contains(&self.rollouts) {
             return Err(format!("look-ahead rollouts must be 1 to {MAX_ROLLOUTS}, got {}", self.rollouts));
         }
@@ -63,6 +75,9 @@ impl LookaheadConfig {
         }
         if !(1..=MAX_LEGS).contains(&self.detour_legs) {
             return Err(format!("look-ahead detour legs must be 1 to {MAX_LEGS}, got {}", self.detour_legs));
+        }
+        if !(self.detour_gain.is_finite() && (1.0..=MAX_GAIN).contains(&self.detour_gain)) {
+            return Err(format!("the look-ahead detour gain must be 1 to {MAX_GAIN}, got {}", self.detour_gain));
         }
         Ok(())
     }
@@ -79,6 +94,8 @@ pub struct LookaheadCounts {
     pub rescued: u64,
     /// Env steps simulated by the rollouts.
     pub simulated_steps: u64,
+    /// Plans that kept the rest of the plan before, no new rollout ending better.
+    pub incumbent_kept: u64,
 }
 
 /// A rollout's actions from the state where its plan began, and the curvatures before each.
@@ -92,6 +109,8 @@ struct Plan {
     before: Vec<Curvatures>,
     /// Actions of it to take before planning again (all of them where it reaches the goal).
     keep: usize,
+    /// How it ends, all of it taken.
+    end: RolloutEnd,
 }
 
 impl Plan {
@@ -100,6 +119,20 @@ impl Plan {
         let i = env.steps().checked_sub(self.first_step)? as usize;
         let on_plan = self.scenario == env.scenario().name && i < self.keep && self.before[i] == *env.q();
         on_plan.then(|| self.actions[i])
+    }
+
+    /// The plan's steps not yet taken, where `env` has taken exactly those it was to keep and is
+    /// still on it: a plan from `env`'s state that ends as this one does.
+    fn remainder(mut self, env: &Env) -> Option<Plan> {
+        let i = env.steps().checked_sub(self.first_step)? as usize;
+        let on_plan = self.scenario == env.scenario().name && i == self.keep && i < self.actions.len() && self.before[i] == *env.q();
+        if !on_plan {
+            return None;
+        }
+        self.actions.drain(..i);
+        self.before.drain(..i);
+        self.first_step = env.steps();
+        Some(self)
     }
 }
 
@@ -147,21 +180,24 @@ impl<'a> Lookahead<'a> {
     fn action(&mut self, env: &Env) -> [f32; SECTIONS] {
         let seed = env.episode().seed;
         if self.plans.get(&seed).and_then(|p| p.action_for(env)).is_none() {
-            let plan = self.plan(env);
+            let incumbent = self.plans.remove(&seed).filter(|_| self.cfg.keep_incumbent).and_then(|p| p.remainder(env));
+            let plan = self.plan(env, incumbent);
             self.plans.insert(seed, plan);
         }
         let plan = &self.plans[&seed];
         let i = (env.steps() - plan.first_step) as usize;
         let action = plan.actions[i];
-        // A plan stays while steps of it are left; after its last, the next step plans again.
-        if i + 1 >= plan.keep {
+        // After its kept steps the next step plans again, against the plan's rest; a plan's last
+        // step ends its episode.
+        if i + 1 >= plan.actions.len() {
             self.plans.remove(&seed);
         }
         action
     }
 
-    /// Rolls the policy and its perturbed versions out from `env`'s state and keeps the best.
-    fn plan(&mut self, env: &Env) -> Plan {
+    /// Rolls the policy and its perturbed versions out from `env`'s state and keeps the best,
+    /// or the `incumbent` (the rest of the plan before) where none ends better.
+    fn plan(&mut self, env: &Env, incumbent: Option<Plan>) -> Plan {
         let n = self.cfg.rollouts;
         let detours: Vec<Detour> = (0..n).map(|i| self.detour(env, i)).collect();
         let mut sims: Vec<Env> = vec![env.clone(); n];
@@ -170,8 +206,8 @@ impl<'a> Lookahead<'a> {
         let mut ends: Vec<Option<RolloutEnd>> = vec![None; n];
         let counts = &mut self.counts;
         let rolled_out = run_until_done(&mut sims, &mut *self.inner, |i, sim, proposed| {
-            let offset = detours[i].offset_at(actions[i].len() as u32);
-            let a: [f32; SECTIONS] = std::array::from_fn(|k| (proposed[k] + offset[k]).clamp(-1.0, 1.0));
+            let (offset, gain) = (detours[i].offset_at(actions[i].len() as u32), detours[i].gain);
+            let a: [f32; SECTIONS] = std::array::from_fn(|k| ((proposed[k] + offset[k]) * gain).clamp(-1.0, 1.0));
             before[i].push(*sim.q());
             actions[i].push(a);
             counts.simulated_steps += 1;
@@ -185,19 +221,27 @@ impl<'a> Lookahead<'a> {
         let Ok(()) = rolled_out;
         let ends: Vec<RolloutEnd> = ends.into_iter().map(|e| e.expect("every rollout ended")).collect();
         let best = (0..n).min_by(|&a, &b| ends[a].rank().partial_cmp(&ends[b].rank()).expect("finite ranks")).expect("one rollout");
+        let mut plan = match incumbent {
+            Some(incumbent) if incumbent.end.rank() <= ends[best].rank() => {
+                self.counts.incumbent_kept += 1;
+                incumbent
+            }
+            _ => Plan {
+                scenario: env.scenario().name.clone(),
+                first_step: env.steps(),
+                actions: std::mem::take(&mut actions[best]),
+                before: std::mem::take(&mut before[best]),
+                keep: 0,
+                end: ends[best],
+            },
+        };
         self.counts.plans += 1;
-        let reaches_goal = ends[best].status == Status::Success;
+        let reaches_goal = plan.end.status == Status::Success;
         self.counts.plans_to_goal += u64::from(reaches_goal);
         self.counts.rescued += u64::from(reaches_goal && ends[0].status != Status::Success);
-        let len = actions[best].len();
-        let keep = if reaches_goal { len } else { len.min(self.cfg.replan_every as usize) };
-        Plan {
-            scenario: env.scenario().name.clone(),
-            first_step: env.steps(),
-            actions: std::mem::take(&mut actions[best]),
-            before: std::mem::take(&mut before[best]),
-            keep,
-        }
+        let len = plan.actions.len();
+        plan.keep = if reaches_goal { len } else { len.min(self.cfg.replan_every as usize) };
+        plan
     }
 
     /// Rollout `i`'s perturbation from `env`'s state: none for the policy's own rollout (`i = 0`),
@@ -205,7 +249,7 @@ impl<'a> Lookahead<'a> {
     /// batch it is made in.
     fn detour(&self, env: &Env, i: usize) -> Detour {
         if i == 0 {
-            return Detour { legs: Vec::new() };
+            return Detour::NONE;
         }
         let stream = (u64::from(env.steps()) << 32) | i as u64;
         let mut rng = ChaCha8Rng::seed_from_u64(env.episode().seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15));
@@ -219,17 +263,27 @@ impl<'a> Lookahead<'a> {
             let count = rng.random_range(1..=self.cfg.detour_legs);
             legs.extend((1..count).map(|_| leg(&mut rng)));
         }
-        Detour { legs }
+        // Drawn last, and only where asked for, so searches without it are those of before gains.
+        let gain = match self.cfg.detour_gain > 1.0 {
+            true => rng.random_range(1.0..=self.cfg.detour_gain),
+            false => 1.0,
+        };
+        Detour { legs, gain }
     }
 }
 
 /// How one rollout departs from the policy: each leg's offset added to its action for the leg's
-/// steps, the legs one after another from the plan's start, then none.
+/// steps, the legs one after another from the plan's start, then none; every action of it scaled
+/// by its gain.
 struct Detour {
     legs: Vec<([f32; SECTIONS], u32)>,
+    gain: f32,
 }
 
 impl Detour {
+    /// The policy's own rollout.
+    const NONE: Detour = Detour { legs: Vec::new(), gain: 1.0 };
+
     /// The offset at step `t` of the rollout.
     fn offset_at(&self, mut t: u32) -> [f32; SECTIONS] {
         for &(offset, steps) in &self.legs {
@@ -331,10 +385,10 @@ mod tests {
     /// A detour's legs follow one another, then the policy acts alone.
     #[test]
     fn a_detour_offsets_by_each_leg_in_turn() {
-        let detour = Detour { legs: vec![([0.5; SECTIONS], 2), ([-0.25; SECTIONS], 3)] };
+        let detour = Detour { legs: vec![([0.5; SECTIONS], 2), ([-0.25; SECTIONS], 3)], gain: 1.0 };
         let offsets: Vec<f32> = (0..7).map(|t| detour.offset_at(t)[0]).collect();
         assert_eq!(offsets, [0.5, 0.5, -0.25, -0.25, -0.25, 0.0, 0.0]);
-        assert_eq!(Detour { legs: Vec::new() }.offset_at(0), [0.0; SECTIONS]);
+        assert_eq!(Detour::NONE.offset_at(0), [0.0; SECTIONS]);
     }
 
     /// More legs add turns to the detours without moving their first legs, so a search of one
@@ -358,6 +412,76 @@ mod tests {
         assert!(three.iter().any(|d| d.legs.len() > 1), "some detour of eight turns");
     }
 
+    /// A gain scales a perturbed rollout's actions and leaves its legs as they were drawn without
+    /// one; the policy's own rollout keeps gain 1.
+    #[test]
+    fn a_gain_leaves_each_detours_legs_as_drawn_without_one() {
+        let (cfg, scenario) = hard_body();
+        let env = Env::new(cfg, scenario, 7).unwrap();
+        let detours = |gain: f32| {
+            let mut inner = JacobianBaseline::new(BaselineConfig::default());
+            let lookahead = Lookahead::new(&mut inner, LookaheadConfig { detour_gain: gain, ..small() }).unwrap();
+            (0..8).map(|i| lookahead.detour(&env, i)).collect::<Vec<Detour>>()
+        };
+        let (plain, gained) = (detours(1.0), detours(4.0));
+        assert!(plain.iter().all(|d| d.gain == 1.0));
+        assert_eq!(gained[0].gain, 1.0);
+        for (a, b) in plain.iter().zip(&gained) {
+            assert_eq!(a.legs, b.legs);
+            assert!((1.0..=4.0).contains(&b.gain), "{}", b.gain);
+        }
+        assert!(gained.iter().any(|d| d.gain > 2.0), "some rollout of eight speeds up");
+    }
+
+    /// The rest of a plan is a plan from where its kept steps end, and only from there.
+    #[test]
+    fn a_plans_remainder_starts_where_its_kept_steps_end() {
+        let (cfg, scenario) = hard_body();
+        let mut env = Env::new(cfg, scenario, 3).unwrap();
+        let end = RolloutEnd { status: Status::Truncated, steps: 500, error: 0.1 };
+        let (mut actions, mut before) = (Vec::new(), Vec::new());
+        let mut sim = env.clone();
+        for t in 0..6 {
+            let a = [0.1 * t as f32, -0.2, 0.3];
+            before.push(*sim.q());
+            actions.push(a);
+            sim.step(&a).unwrap();
+        }
+        let name = env.scenario().name.clone();
+        let plan = || Plan { scenario: name.clone(), first_step: 0, actions: actions.clone(), before: before.clone(), keep: 4, end };
+        assert!(plan().remainder(&env).is_none(), "at the plan's start, its kept steps are still to take");
+        for a in &actions[..4] {
+            env.step(a).unwrap();
+        }
+        let rest = plan().remainder(&env).expect("on the plan after its kept steps");
+        assert_eq!((rest.first_step, &rest.actions[..], &rest.before[..]), (4, &actions[4..], &before[4..]));
+        let mut off = env.clone();
+        off.step(&[1.0, 1.0, 1.0]).unwrap();
+        let mut late = env.clone();
+        late.step(&actions[4]).unwrap();
+        assert!(Plan { keep: 5, ..plan() }.remainder(&off).is_none(), "off the plan");
+        assert!(plan().remainder(&late).is_none(), "past the kept steps");
+    }
+
+    /// With the incumbent kept, no episode ends worse than its first plan's chosen rollout
+    /// (ranked as plans are): each plan is the best of the new rollouts and the rest of the last.
+    #[test]
+    fn with_the_incumbent_an_episode_never_ends_worse_than_its_first_plan() {
+        let (cfg, scenario) = hard_body();
+        // Planning from scratch ends worse on seeds 12 and 14: a collision 93 steps before the
+        // first plan's, and a collision after a first plan that did not collide.
+        for seed in 10..16 {
+            let env = Env::new(cfg.clone(), scenario.clone(), seed).unwrap();
+            let mut inner = JacobianBaseline::new(BaselineConfig::default());
+            let mut lookahead = Lookahead::new(&mut inner, LookaheadConfig { detour_gain: 4.0, ..small() }).unwrap();
+            let first = lookahead.plan(&env, None).end;
+            let (_, records) = evaluate(&cfg, &scenario, &mut lookahead, seed..seed + 1).unwrap();
+            let r = &records[0];
+            let ended = RolloutEnd { status: r.status, steps: r.steps, error: r.final_error };
+            assert!(ended.rank() <= first.rank(), "seed {seed}: ended {ended:?}, first plan {first:?}");
+        }
+    }
+
     #[test]
     fn a_search_that_cannot_run_is_refused() {
         let mut inner = JacobianBaseline::new(BaselineConfig::default());
@@ -369,6 +493,8 @@ mod tests {
             (LookaheadConfig { detour_steps: 0, ..small() }, "detour steps"),
             (LookaheadConfig { detour_legs: 0, ..small() }, "legs"),
             (LookaheadConfig { detour_legs: 17, ..small() }, "legs"),
+            (LookaheadConfig { detour_gain: 0.5, ..small() }, "gain"),
+            (LookaheadConfig { detour_gain: f32::INFINITY, ..small() }, "gain"),
         ] {
             let err = Lookahead::new(&mut inner, cfg).err().unwrap_or_default();
             assert!(err.contains(word), "{cfg:?}: {err}");

@@ -2,10 +2,11 @@
 reaches, with whole-body collision: the committed student alone, the three-seed ensemble, the
 student behind the one-step shield, the student planning with 32 rollouts of itself
 (`crl eval --lookahead 32`) and the DAgger teacher, against the 98% target. It reads the counts
-beside this script and those of sessions 31, 35 and 37; session 37's picture adds the look-ahead
-with detours of up to three legs.
+beside this script and those of sessions 31, 35, 37 and 38; session 37's picture adds the
+look-ahead with detours of up to three legs, session 38's its gains and kept incumbent, with 32
+and 64 rollouts.
 
-    python3 docs/results/session36/lookahead_figure.py   # writes docs/img/lookahead_session3{6,7}.png
+    python3 docs/results/session36/lookahead_figure.py   # writes docs/img/lookahead_session3{6,7,8}.png
 """
 import json
 import pathlib
@@ -19,6 +20,7 @@ results = pathlib.Path(__file__).parent.parent
 ensembles = json.loads((results / "session35" / "ensemble-evals.json").read_text())
 lookahead = json.loads((results / "session36" / "lookahead-evals.json").read_text())
 turning = json.loads((results / "session37" / "lookahead-evals.json").read_text())
+incumbent = json.loads((results / "session38" / "lookahead-evals.json").read_text())
 
 
 def solvable_share(rows, **match):
@@ -36,7 +38,11 @@ def teacher_share(scenario, solvable):
 
 scenarios = ["easy", "medium", "hard"]
 DEFAULT_37 = "detours of up to 3 legs of up to 300 steps (the default from session 37)"
-values = {a: [] for a in ["student alone", "three-seed ensemble", "behind the shield", "look-ahead, 32 rollouts", "look-ahead, turning detours", "teacher"]}
+DEFAULT_38 = "gain up to 4 and the incumbent kept (the default from session 38)"
+WIDE_38 = "the session 38 default with 64 rollouts"
+arms = ["student alone", "three-seed ensemble", "behind the shield", "look-ahead, 32 rollouts", "look-ahead, turning detours"]
+arms += ["look-ahead, gains and incumbent", "the same, 64 rollouts", "teacher"]
+values = {a: [] for a in arms}
 for s in scenarios:
     alone, n = solvable_share(ensembles, scenario=s, members="s0", shield=None)
     values["student alone"].append(alone)
@@ -44,15 +50,17 @@ for s in scenarios:
     values["behind the shield"].append(solvable_share(ensembles, scenario=s, members="s0", shield=0.0003)[0])
     values["look-ahead, 32 rollouts"].append(solvable_share(lookahead, scenario=s, variant="default (committed)")[0])
     values["look-ahead, turning detours"].append(solvable_share(turning, scenario=s, variant=DEFAULT_37)[0])
+    values["look-ahead, gains and incumbent"].append(solvable_share(incumbent, scenario=s, variant=DEFAULT_38)[0])
+    values["the same, 64 rollouts"].append(solvable_share(incumbent, scenario=s, variant=WIDE_38)[0])
     values["teacher"].append(teacher_share(s, n))
 
 
-def draw(arms, colours, title, name):
+def draw(arms, colours, title, name, labels=None):
     fig, ax = plt.subplots(figsize=(9, 4.8))
     width = 0.8 / len(arms)
-    for i, (arm, colour) in enumerate(zip(arms, colours)):
+    for i, (arm, colour, label) in enumerate(zip(arms, colours, labels or arms)):
         xs = [g + (i - (len(arms) - 1) / 2) * width for g in range(len(scenarios))]
-        bars = ax.bar(xs, values[arm], width * 0.92, color=colour, label=arm)
+        bars = ax.bar(xs, values[arm], width * 0.92, color=colour, label=label)
         for b, v in zip(bars, values[arm]):
             ax.text(b.get_x() + b.get_width() / 2, v + 0.8, f"{v:.0f}", ha="center", va="bottom", fontsize=8)
     ax.axhline(98, color="#c8553d", linestyle="--", linewidth=1)
@@ -77,4 +85,11 @@ draw(
     colours36[:4] + ["#0b4f86", "#555555"],
     "Whole-body collision: detours that turn reach the teacher on medium and pass it on hard",
     "lookahead_session37.png",
+)
+draw(
+    ["student alone", "look-ahead, 32 rollouts", "look-ahead, turning detours", "look-ahead, gains and incumbent", "the same, 64 rollouts", "teacher"],
+    ["#9db4c8", "#2a7ab8", "#0b4f86", "#3c8d5a", "#1f5e36", "#555555"],
+    "Whole-body collision: faster detours and the kept plan pass the teacher on medium and hard",
+    "lookahead_session38.png",
+    ["student alone", "look-ahead (session 36)", "turning detours (session 37)", "gains, incumbent (session 38)", "the same, 64 rollouts", "teacher"],
 )

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use crl_proto::v1 as pb;
 use crl_rollout_worker::client::{status_from_name, status_name};
 use crl_rollout_worker::EpisodeSummary;
-use crl_shared::controller::Controller;
+use crl_shared::controller::{run_until_done, Controller};
 use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::lookahead::{Lookahead, LookaheadConfig};
@@ -112,7 +112,7 @@ fn shielded(env: &Env, action: &mut [f32], margin: Option<f64>) -> pb::ShieldVer
 }
 
 /// One episode of `actor` from `env`'s state, at most `cap` steps: behind the shield where a
-/// margin is given, or planned by a look-ahead where its configuration is.
+/// margin is given, or planned by a look-ahead where its configuration is (never both).
 fn roll_out(
     env: &mut Env,
     cap: u32,
@@ -120,27 +120,20 @@ fn roll_out(
     margin: Option<f64>,
     lookahead: Option<LookaheadConfig>,
 ) -> Result<(Vec<pb::RolloutStep>, EpStatus), Status> {
-    // Only a look-ahead needs the actor as a controller of its own (a copy of its weights).
-    let mut policy = lookahead.map(|_| ActorPolicy::new(actor.clone()));
-    let mut planner = match (policy.as_mut(), lookahead) {
-        (Some(policy), Some(cfg)) => Some(Lookahead::new(policy, cfg).map_err(Status::invalid_argument)?),
-        _ => None,
+    let mut policy = ActorPolicy::new(actor.clone());
+    let mut planner;
+    let ctrl: &mut dyn Controller = match lookahead {
+        Some(cfg) => {
+            planner = Lookahead::new(&mut policy, cfg).map_err(Status::invalid_argument)?;
+            &mut planner
+        }
+        None => &mut policy,
     };
     let mut steps = Vec::new();
     let mut status = EpStatus::Running;
-    for _ in 0..cap {
-        let (a, shield) = match planner.as_mut() {
-            Some(planner) => {
-                let mut a = vec![0.0; SECTIONS];
-                planner.act_batch(&[&*env], &[], &mut a);
-                (a, pb::ShieldVerdict::Off)
-            }
-            None => {
-                let mut a = actor.act(&env.observation(), 1).map_err(Status::internal)?;
-                let shield = shielded(env, &mut a, margin);
-                (a, shield)
-            }
-        };
+    run_until_done(std::slice::from_mut(env), ctrl, |_, env, proposed| {
+        let mut a = proposed.to_vec();
+        let shield = shielded(env, &mut a, margin);
         let out = env.step(&a).map_err(|e| Status::internal(e.to_string()))?;
         let tip = env.tip();
         steps.push(pb::RolloutStep {
@@ -152,10 +145,8 @@ fn roll_out(
             shield: shield as i32,
         });
         status = out.status;
-        if out.status.done() {
-            break;
-        }
-    }
+        Ok::<_, Status>(out.status.done() || steps.len() >= cap as usize)
+    })?;
     Ok((steps, status))
 }
 
@@ -212,7 +203,7 @@ impl pb::learner_server::Learner for LearnerService {
             worker_json: serde_json::to_string(&shared.worker_cfg).unwrap_or_default(),
             run_seed: shared.run_seed ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15),
             obs_dim: shared.obs_dim as u32,
-            act_dim: crl_shared::kinematics::SECTIONS as u32,
+            act_dim: SECTIONS as u32,
             observation_layout: shared.layout.clone(),
             rows_per_message: num_envs * steps_per_message,
         };
@@ -343,7 +334,7 @@ impl pb::learner_server::Learner for LearnerService {
             version: p.version,
             safetensors: p.bytes.as_ref().clone(),
             obs_dim: s.obs_dim as u32,
-            act_dim: crl_shared::kinematics::SECTIONS as u32,
+            act_dim: SECTIONS as u32,
             observation_layout: s.layout.clone(),
             scenario: s.trained.clone(),
         }))

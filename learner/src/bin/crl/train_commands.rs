@@ -386,9 +386,16 @@ pub struct EvalArgs {
     /// constant offset of its own for a length of its own.
     #[arg(long, default_value_t = LookaheadConfig::default().detour_legs, requires = "lookahead")]
     detour_legs: u32,
+    /// Largest gain of a look-ahead rollout: each perturbed one scales its actions by a gain
+    /// drawn from 1 to this (1: none).
+    #[arg(long, default_value_t = LookaheadConfig::default().detour_gain, requires = "lookahead")]
+    detour_gain: f32,
     /// Steps of a look-ahead plan that misses the goal taken before planning again.
     #[arg(long, default_value_t = LookaheadConfig::default().replan_every, requires = "lookahead")]
     replan_every: u32,
+    /// Plan again from scratch, not against the rest of the plan before (as before session 38).
+    #[arg(long, requires = "lookahead")]
+    replan_from_scratch: bool,
 }
 
 /// [`evaluate_mix`] of `acting`, or, with a look-ahead configuration, of a look-ahead planning
@@ -450,7 +457,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         detour_size: a.detour_size,
         detour_steps: a.detour_steps,
         detour_legs: a.detour_legs,
+        detour_gain: a.detour_gain,
         replan_every: a.replan_every,
+        keep_incumbent: !a.replan_from_scratch,
     });
     let (summary, records, shield, lookahead) = match a.shield {
         None => {
