@@ -114,21 +114,23 @@ struct Plan {
 }
 
 impl Plan {
-    /// The plan's action for `env`'s state, where the env is still on it.
-    fn action_for(&self, env: &Env) -> Option<[f32; SECTIONS]> {
+    /// The index of the plan's next action, where `env` is still on the plan: in its scenario, at
+    /// one of its steps, with the curvatures the plan had there.
+    fn step_on_plan(&self, env: &Env) -> Option<usize> {
         let i = env.steps().checked_sub(self.first_step)? as usize;
-        let on_plan = self.scenario == env.scenario().name && i < self.keep && self.before[i] == *env.q();
-        on_plan.then(|| self.actions[i])
+        let on_plan = self.scenario == env.scenario().name && i < self.actions.len() && self.before[i] == *env.q();
+        on_plan.then_some(i)
+    }
+
+    /// The plan's action for `env`'s state, where the env is still on it and within its kept steps.
+    fn action_for(&self, env: &Env) -> Option<[f32; SECTIONS]> {
+        self.step_on_plan(env).filter(|&i| i < self.keep).map(|i| self.actions[i])
     }
 
     /// The plan's steps not yet taken, where `env` has taken exactly those it was to keep and is
     /// still on it: a plan from `env`'s state that ends as this one does.
     fn remainder(mut self, env: &Env) -> Option<Plan> {
-        let i = env.steps().checked_sub(self.first_step)? as usize;
-        let on_plan = self.scenario == env.scenario().name && i == self.keep && i < self.actions.len() && self.before[i] == *env.q();
-        if !on_plan {
-            return None;
-        }
+        let i = self.step_on_plan(env).filter(|&i| i == self.keep)?;
         self.actions.drain(..i);
         self.before.drain(..i);
         self.first_step = env.steps();
@@ -321,6 +323,13 @@ mod tests {
         LookaheadConfig { rollouts: 8, ..LookaheadConfig::default() }
     }
 
+    /// The detours of the eight rollouts of a plan from `env`'s state under `cfg`.
+    fn detours_of(cfg: LookaheadConfig, env: &Env) -> Vec<Detour> {
+        let mut inner = JacobianBaseline::new(BaselineConfig::default());
+        let lookahead = Lookahead::new(&mut inner, cfg).unwrap();
+        (0..8).map(|i| lookahead.detour(env, i)).collect()
+    }
+
     type Evaluation = (crate::evaluation::Summary, Vec<crate::evaluation::EpisodeRecord>);
 
     /// The classical baseline on hard episodes `seeds` with whole-body collision, alone and
@@ -397,12 +406,8 @@ mod tests {
     fn more_legs_keep_each_detour_first_leg() {
         let (cfg, scenario) = hard_body();
         let env = Env::new(cfg, scenario, 7).unwrap();
-        let mut inner = JacobianBaseline::new(BaselineConfig::default());
-        let one = Lookahead::new(&mut inner, LookaheadConfig { detour_legs: 1, ..small() }).unwrap();
-        let one: Vec<Detour> = (0..8).map(|i| one.detour(&env, i)).collect();
-        let mut inner = JacobianBaseline::new(BaselineConfig::default());
-        let three = Lookahead::new(&mut inner, LookaheadConfig { detour_legs: 3, ..small() }).unwrap();
-        let three: Vec<Detour> = (0..8).map(|i| three.detour(&env, i)).collect();
+        let one = detours_of(LookaheadConfig { detour_legs: 1, ..small() }, &env);
+        let three = detours_of(LookaheadConfig { detour_legs: 3, ..small() }, &env);
         assert!(one[0].legs.is_empty() && three[0].legs.is_empty());
         for (a, b) in one.iter().zip(&three).skip(1) {
             assert_eq!(a.legs.len(), 1);
@@ -418,12 +423,8 @@ mod tests {
     fn a_gain_leaves_each_detours_legs_as_drawn_without_one() {
         let (cfg, scenario) = hard_body();
         let env = Env::new(cfg, scenario, 7).unwrap();
-        let detours = |gain: f32| {
-            let mut inner = JacobianBaseline::new(BaselineConfig::default());
-            let lookahead = Lookahead::new(&mut inner, LookaheadConfig { detour_gain: gain, ..small() }).unwrap();
-            (0..8).map(|i| lookahead.detour(&env, i)).collect::<Vec<Detour>>()
-        };
-        let (plain, gained) = (detours(1.0), detours(4.0));
+        let plain = detours_of(LookaheadConfig { detour_gain: 1.0, ..small() }, &env);
+        let gained = detours_of(LookaheadConfig { detour_gain: 4.0, ..small() }, &env);
         assert!(plain.iter().all(|d| d.gain == 1.0));
         assert_eq!(gained[0].gain, 1.0);
         for (a, b) in plain.iter().zip(&gained) {
