@@ -112,6 +112,7 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
         (&["--lookahead", "0"][..], "--lookahead: look-ahead rollouts must be 1 to 4096, got 0"),
         (&["--lookahead", "8", "--detour-legs", "0"][..], "--lookahead: look-ahead detour legs must be 1 to 16, got 0"),
         (&["--lookahead", "8", "--detour-gain", "0.5"][..], "--lookahead: the look-ahead detour gain must be 1 to 16, got 0.5"),
+        (&["--lookahead", "8", "--waypoint-share", "1.5"][..], "--lookahead: the look-ahead waypoint share must be 0 to 1, got 1.5"),
         (&["--lookahead", "8", "--shield", "0.001"][..], "cannot be used with"),
     ] {
         let refused = eval(extra);

@@ -390,6 +390,14 @@ pub struct EvalArgs {
     /// drawn from 1 to this (1: none).
     #[arg(long, default_value_t = LookaheadConfig::default().detour_gain, requires = "lookahead")]
     detour_gain: f32,
+    /// Share of the perturbed look-ahead rollouts, 0 to 1, that detour by a waypoint (a random
+    /// reachable point the policy heads for first) in place of legs.
+    #[arg(long, default_value_t = LookaheadConfig::default().waypoint_share, requires = "lookahead")]
+    waypoint_share: f32,
+    /// Shortcut rollouts per look-ahead plan that misses the goal: each replays the chosen plan
+    /// with a stretch of it replaced by the straight line in curvature space.
+    #[arg(long, default_value_t = LookaheadConfig::default().shortcuts, requires = "lookahead")]
+    shortcuts: usize,
     /// Steps of a look-ahead plan that misses the goal taken before planning again.
     #[arg(long, default_value_t = LookaheadConfig::default().replan_every, requires = "lookahead")]
     replan_every: u32,
@@ -458,6 +466,8 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         detour_steps: a.detour_steps,
         detour_legs: a.detour_legs,
         detour_gain: a.detour_gain,
+        waypoint_share: a.waypoint_share,
+        shortcuts: a.shortcuts,
         replan_every: a.replan_every,
         keep_incumbent: !a.replan_from_scratch,
     });
