@@ -21,17 +21,6 @@ pub trait Controller {
 pub fn run_until_done<E>(
     envs: &mut [Env],
     ctrl: &mut dyn Controller,
-    step: impl FnMut(usize, &mut Env, &[f32]) -> Result<bool, E>,
-) -> Result<(), E> {
-    run_until_done_observing(envs, ctrl, |_, env, out| env.observe(out), step)
-}
-
-/// [`run_until_done`] with env `i`'s observation written by `observe(i, env, out)`: a caller
-/// may show the controller another goal than the env's own.
-pub fn run_until_done_observing<E>(
-    envs: &mut [Env],
-    ctrl: &mut dyn Controller,
-    mut observe: impl FnMut(usize, &Env, &mut [f32]),
     mut step: impl FnMut(usize, &mut Env, &[f32]) -> Result<bool, E>,
 ) -> Result<(), E> {
     let dim = envs.first().map_or(0, Env::obs_dim);
@@ -41,7 +30,7 @@ pub fn run_until_done_observing<E>(
         obs.resize(running.len() * dim, 0.0);
         actions.resize(running.len() * SECTIONS, 0.0);
         for (row, &i) in running.iter().enumerate() {
-            observe(i, &envs[i], &mut obs[row * dim..(row + 1) * dim]);
+            envs[i].observe(&mut obs[row * dim..(row + 1) * dim]);
         }
         let batch: Vec<&Env> = running.iter().map(|&i| &envs[i]).collect();
         ctrl.act_batch(&batch, &obs, &mut actions);

@@ -334,16 +334,10 @@ impl Env {
 
     /// Writes the current observation into `out` (length [`Self::obs_dim`]).
     pub fn observe(&self, out: &mut [f32]) {
-        self.observe_toward(self.episode.goal, out);
-    }
-
-    /// The current observation as it would be were the goal at `goal`: what a goal-conditioned
-    /// policy reads to head for a waypoint (the look-ahead's waypoint detours).
-    pub fn observe_toward(&self, goal: Point, out: &mut [f32]) {
         self.layout.write(
             &ObservationInputs {
                 tip: self.tip,
-                goal,
+                goal: self.episode.goal,
                 q: &self.q,
                 obstacles: &self.obstacles,
                 velocities: &self.velocities,

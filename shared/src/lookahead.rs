@@ -14,20 +14,19 @@
 //! obstacles included): it is a model-based addition at run time, reported as such beside the
 //! policy alone. It never does worse than the policy at the start: the unperturbed rollout is the
 //! policy's own episode, so an episode the policy reaches the goal in is one it reaches too.
+//!
+//! [`Lookahead::over`] searches several controllers' rollouts at once, and
+//! [`Lookahead::best_of_each`] runs one whole episode of each of several controllers (look-aheads
+//! of students trained alike, `crl eval --lookahead-each`) and follows the best.
 
 use std::collections::HashMap;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::controller::{run_until_done, run_until_done_observing, Controller};
+use crate::controller::{run_until_done, Controller};
 use crate::env::{Env, Status};
-use crate::geometry::{distance, Point};
-use crate::kinematics::{forward, Curvatures, SECTIONS};
-
-/// A waypoint counts as reached within this many goal tolerances of it: near enough to have
-/// gone that way, without spending the step cap on a point that is not the goal.
-const WAYPOINT_REACHED_TOLERANCES: f64 = 4.0;
+use crate::kinematics::{Curvatures, SECTIONS};
 
 /// How [`Lookahead`] searches.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -45,18 +44,6 @@ pub struct LookaheadConfig {
     /// and scales its every action by it: a way round travelled faster, for goals the step cap
     /// leaves too little time to reach at the policy's own pace.
     pub detour_gain: f32,
-    /// Share of the perturbed rollouts (0 to 1; 0, none) whose detour is a waypoint in place of
-    /// legs: the policy is shown a goal of its own, a random reachable point, until its tip comes
-    /// near it or the detour's steps run out, then the real goal. A way round chosen by where it
-    /// passes, driven by the policy's own obstacle avoidance.
-    pub waypoint_share: f32,
-    /// Shortcut rollouts per plan that misses the goal (0: none). Each replays the chosen plan
-    /// with a stretch of it, from one of its configurations to a later one, replaced by the
-    /// straight line between them in curvature space at the most rate the line allows, then the
-    /// plan's later actions and, once they run out, the policy; the best that ends better than
-    /// the plan replaces it. Path shortcutting, as motion planners smooth a found path: where the
-    /// search found a way in too slow for the step cap, the same way with its loops cut out.
-    pub shortcuts: usize,
     /// Steps of a plan that does not reach the goal taken before planning again (1 or more).
     pub replan_every: u32,
     /// Whether a new plan competes with the rest of the one before (the incumbent, whose end is
@@ -70,17 +57,7 @@ impl Default for LookaheadConfig {
     /// from scratch, and 1.6 to 2.2 more than the same legs without gains or incumbent
     /// (`docs/body-collision.md`).
     fn default() -> Self {
-        Self {
-            rollouts: 32,
-            detour_size: 1.0,
-            detour_steps: 300,
-            detour_legs: 3,
-            detour_gain: 4.0,
-            waypoint_share: 0.0,
-            shortcuts: 0,
-            replan_every: 25,
-            keep_incumbent: true,
-        }
+        Self { rollouts: 32, detour_size: 1.0, detour_steps: 300, detour_legs: 3, detour_gain: 4.0, replan_every: 25, keep_incumbent: true }
     }
 }
 
@@ -106,12 +83,6 @@ impl LookaheadConfig {
         if !(self.detour_gain.is_finite() && (1.0..=MAX_GAIN).contains(&self.detour_gain)) {
             return Err(format!("the look-ahead detour gain must be 1 to {MAX_GAIN}, got {}", self.detour_gain));
         }
-        if self.shortcuts > MAX_ROLLOUTS {
-            return Err(format!("look-ahead shortcuts must be 0 to {MAX_ROLLOUTS}, got {}", self.shortcuts));
-        }
-        if !(0.0..=1.0).contains(&self.waypoint_share) {
-            return Err(format!("the look-ahead waypoint share must be 0 to 1, got {}", self.waypoint_share));
-        }
         Ok(())
     }
 }
@@ -123,14 +94,27 @@ pub struct LookaheadCounts {
     pub plans: u64,
     /// Plans with a rollout that reached the goal.
     pub plans_to_goal: u64,
-    /// Of those, plans where the policy's own rollout did not, a perturbed one did.
+    /// Of those, plans where no member's own rollout did, a perturbed one did.
     pub rescued: u64,
     /// Env steps simulated by the rollouts.
     pub simulated_steps: u64,
     /// Plans that kept the rest of the plan before, no new rollout ending better.
     pub incumbent_kept: u64,
-    /// Plans whose chosen rollout a shortcut of it replaced.
-    pub shortcut: u64,
+}
+
+impl std::ops::Add for LookaheadCounts {
+    type Output = Self;
+
+    /// The counts of two look-aheads together.
+    fn add(self, o: Self) -> Self {
+        Self {
+            plans: self.plans + o.plans,
+            plans_to_goal: self.plans_to_goal + o.plans_to_goal,
+            rescued: self.rescued + o.rescued,
+            simulated_steps: self.simulated_steps + o.simulated_steps,
+            incumbent_kept: self.incumbent_kept + o.incumbent_kept,
+        }
+    }
 }
 
 /// A rollout's actions from the state where its plan began, and the curvatures before each.
@@ -192,9 +176,11 @@ impl RolloutEnd {
     }
 }
 
-/// A controller that plans with rollouts of `inner` before each stretch it acts.
+/// A controller that plans with rollouts of one controller, or of each of several, before each
+/// stretch it acts.
 pub struct Lookahead<'a> {
-    inner: &'a mut dyn Controller,
+    /// The controllers rolled out, each with `cfg.rollouts` of its own (its own unperturbed first).
+    members: Vec<&'a mut dyn Controller>,
     cfg: LookaheadConfig,
     /// The plan each running episode follows, by episode seed (the plan checks the scenario).
     plans: HashMap<u64, Plan>,
@@ -204,8 +190,26 @@ pub struct Lookahead<'a> {
 impl<'a> Lookahead<'a> {
     /// `inner` guided by a search of `cfg`.
     pub fn new(inner: &'a mut dyn Controller, cfg: LookaheadConfig) -> Result<Self, String> {
+        Self::over(vec![inner], cfg)
+    }
+
+    /// A search of `cfg` over each of `members` (one or more): every plan rolls each out, itself
+    /// and `cfg.rollouts - 1` perturbed versions of it, and keeps the best of them all.
+    pub fn over(members: Vec<&'a mut dyn Controller>, cfg: LookaheadConfig) -> Result<Self, String> {
         cfg.check()?;
-        Ok(Self { inner, cfg, plans: HashMap::new(), counts: LookaheadCounts::default() })
+        if members.is_empty() {
+            return Err("a look-ahead needs at least one controller to roll out".into());
+        }
+        Ok(Self { members, cfg, plans: HashMap::new(), counts: LookaheadCounts::default() })
+    }
+
+    /// One episode of each of `members` (one or more) on a copy of the env from its start, and
+    /// the episode follows the best: never worse than any of them alone. Over look-aheads of
+    /// policies trained alike (`crl eval --lookahead-each`), whose failures differ, it reaches
+    /// the goal wherever one of them does.
+    pub fn best_of_each(members: Vec<&'a mut dyn Controller>) -> Result<Self, String> {
+        let whole_episodes = LookaheadConfig { rollouts: 1, replan_every: u32::MAX, ..LookaheadConfig::default() };
+        Self::over(members, whole_episodes)
     }
 
     /// What it has done so far.
@@ -235,39 +239,33 @@ impl<'a> Lookahead<'a> {
     /// Rolls the policy and its perturbed versions out from `env`'s state and keeps the best,
     /// or the `incumbent` (the rest of the plan before) where none ends better.
     fn plan(&mut self, env: &Env, incumbent: Option<Plan>) -> Plan {
-        let n = self.cfg.rollouts;
+        let per_member = self.cfg.rollouts;
+        let n = per_member * self.members.len();
         let detours: Vec<Detour> = (0..n).map(|i| self.detour(env, i)).collect();
         let mut sims: Vec<Env> = vec![env.clone(); n];
         let mut actions: Vec<Vec<[f32; SECTIONS]>> = vec![Vec::new(); n];
         let mut before: Vec<Vec<Curvatures>> = vec![Vec::new(); n];
         let mut ends: Vec<Option<RolloutEnd>> = vec![None; n];
         let counts = &mut self.counts;
-        // A waypoint, once reached or timed out, is left for good.
-        let mut heading_for_waypoint: Vec<bool> = detours.iter().map(|d| d.waypoint.is_some()).collect();
-        let (start, reached) = (env.steps(), WAYPOINT_REACHED_TOLERANCES * env.config().goal_tolerance);
-        let observe = |i: usize, sim: &Env, out: &mut [f32]| {
-            if let (true, Some(w)) = (heading_for_waypoint[i], detours[i].waypoint) {
-                heading_for_waypoint[i] = sim.steps() - start < w.steps && distance(&sim.tip(), &w.point) > reached;
-                if heading_for_waypoint[i] {
-                    return sim.observe_toward(w.point, out);
+        // Member `m` rolls out rollouts `m * per_member..`, in one batch through it.
+        let spans = sims.chunks_mut(per_member).zip(actions.chunks_mut(per_member)).zip(before.chunks_mut(per_member));
+        let spans = spans.zip(ends.chunks_mut(per_member)).zip(detours.chunks(per_member));
+        for (member, ((((sims, actions), before), ends), detours)) in self.members.iter_mut().zip(spans) {
+            let rolled_out = run_until_done(sims, &mut **member, |i, sim, proposed| {
+                let (offset, gain) = (detours[i].offset_at(actions[i].len() as u32), detours[i].gain);
+                let a: [f32; SECTIONS] = std::array::from_fn(|k| ((proposed[k] + offset[k]) * gain).clamp(-1.0, 1.0));
+                before[i].push(*sim.q());
+                actions[i].push(a);
+                counts.simulated_steps += 1;
+                // A policy that proposes NaN ends its rollout as a failure, and is never chosen.
+                let status = sim.step(&a).map_or(Status::Collision, |o| o.status);
+                if status.done() {
+                    ends[i] = Some(RolloutEnd { status, steps: sim.steps(), error: sim.error() });
                 }
-            }
-            sim.observe(out)
-        };
-        let rolled_out = run_until_done_observing(&mut sims, &mut *self.inner, observe, |i, sim, proposed| {
-            let (offset, gain) = (detours[i].offset_at(actions[i].len() as u32), detours[i].gain);
-            let a: [f32; SECTIONS] = std::array::from_fn(|k| ((proposed[k] + offset[k]) * gain).clamp(-1.0, 1.0));
-            before[i].push(*sim.q());
-            actions[i].push(a);
-            counts.simulated_steps += 1;
-            // A policy that proposes NaN ends its rollout as a failure, and is never chosen.
-            let status = sim.step(&a).map_or(Status::Collision, |o| o.status);
-            if status.done() {
-                ends[i] = Some(RolloutEnd { status, steps: sim.steps(), error: sim.error() });
-            }
-            Ok::<_, std::convert::Infallible>(status.done())
-        });
-        let Ok(()) = rolled_out;
+                Ok::<_, std::convert::Infallible>(status.done())
+            });
+            let Ok(()) = rolled_out;
+        }
         let ends: Vec<RolloutEnd> = ends.into_iter().map(|e| e.expect("every rollout ended")).collect();
         let best = (0..n).min_by(|&a, &b| ends[a].rank().partial_cmp(&ends[b].rank()).expect("finite ranks")).expect("one rollout");
         let mut plan = match incumbent {
@@ -284,95 +282,21 @@ impl<'a> Lookahead<'a> {
                 end: ends[best],
             },
         };
-        if plan.end.status != Status::Success {
-            if let Some(shorter) = self.shortcut(env, &plan) {
-                self.counts.shortcut += 1;
-                plan = shorter;
-            }
-        }
         self.counts.plans += 1;
         let reaches_goal = plan.end.status == Status::Success;
         self.counts.plans_to_goal += u64::from(reaches_goal);
-        self.counts.rescued += u64::from(reaches_goal && ends[0].status != Status::Success);
+        let own_reach_goal = ends.iter().step_by(per_member).any(|e| e.status == Status::Success);
+        self.counts.rescued += u64::from(reaches_goal && !own_reach_goal);
         let len = plan.actions.len();
         plan.keep = if reaches_goal { len } else { len.min(self.cfg.replan_every as usize) };
         plan
     }
 
-    /// The best of `cfg.shortcuts` shortcuts of `plan` (made from `env`'s state), where one ends
-    /// better than it.
-    fn shortcut(&mut self, env: &Env, plan: &Plan) -> Option<Plan> {
-        let cuts = self.shortcuts_of(env, plan);
-        if cuts.is_empty() {
-            return None;
-        }
-        let n = cuts.len();
-        let mut sims: Vec<Env> = vec![env.clone(); n];
-        let mut actions: Vec<Vec<[f32; SECTIONS]>> = vec![Vec::new(); n];
-        let mut before: Vec<Vec<Curvatures>> = vec![Vec::new(); n];
-        let mut ends: Vec<Option<RolloutEnd>> = vec![None; n];
-        let counts = &mut self.counts;
-        let rolled_out = run_until_done(&mut sims, &mut *self.inner, |i, sim, proposed| {
-            let t = actions[i].len();
-            let a = cuts[i].action_at(t, &plan.actions).unwrap_or_else(|| std::array::from_fn(|k| proposed[k].clamp(-1.0, 1.0)));
-            before[i].push(*sim.q());
-            actions[i].push(a);
-            counts.simulated_steps += 1;
-            let status = sim.step(&a).map_or(Status::Collision, |o| o.status);
-            if status.done() {
-                ends[i] = Some(RolloutEnd { status, steps: sim.steps(), error: sim.error() });
-            }
-            Ok::<_, std::convert::Infallible>(status.done())
-        });
-        let Ok(()) = rolled_out;
-        let ends: Vec<RolloutEnd> = ends.into_iter().map(|e| e.expect("every rollout ended")).collect();
-        let best = (0..n).min_by(|&a, &b| ends[a].rank().partial_cmp(&ends[b].rank()).expect("finite ranks")).expect("one shortcut");
-        (ends[best].rank() < plan.end.rank()).then(|| Plan {
-            scenario: env.scenario().name.clone(),
-            first_step: env.steps(),
-            actions: std::mem::take(&mut actions[best]),
-            before: std::mem::take(&mut before[best]),
-            keep: 0,
-            end: ends[best],
-        })
-    }
-
-    /// Up to `cfg.shortcuts` shortcuts of `plan`, each between two of its configurations where the
-    /// straight line takes fewer steps than the plan did, drawn from a stream of the episode and
-    /// step (apart from the detours').
-    fn shortcuts_of(&self, env: &Env, plan: &Plan) -> Vec<Shortcut> {
-        let len = plan.before.len();
-        if self.cfg.shortcuts == 0 || len < 3 {
-            return Vec::new();
-        }
-        let robot = &env.config().robot;
-        let max_step = robot.kdot_max * robot.dt;
-        let stream = (u64::from(env.steps()) << 32) | 0xFFFF_FFFF;
-        let mut rng = ChaCha8Rng::seed_from_u64(env.episode().seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let mut cuts = Vec::with_capacity(self.cfg.shortcuts);
-        // A few draws per shortcut wanted: a pair on a straight stretch saves nothing.
-        for _ in 0..4 * self.cfg.shortcuts {
-            if cuts.len() == self.cfg.shortcuts {
-                break;
-            }
-            let from = rng.random_range(0..len - 1);
-            let to = rng.random_range(from + 1..len);
-            let (a, b) = (plan.before[from], plan.before[to]);
-            let widest = (0..SECTIONS).map(|k| (b[k] - a[k]).abs()).fold(0.0, f64::max);
-            let steps = ((widest / max_step).ceil() as usize).max(1);
-            if steps < to - from {
-                let line = std::array::from_fn(|k| ((b[k] - a[k]) / (steps as f64 * max_step)) as f32);
-                cuts.push(Shortcut { from, line, steps, to });
-            }
-        }
-        cuts
-    }
-
-    /// Rollout `i`'s perturbation from `env`'s state: none for the policy's own rollout (`i = 0`),
-    /// else drawn from a stream of the episode, step and rollout, so a plan is the same whatever
-    /// batch it is made in.
+    /// Rollout `i`'s perturbation from `env`'s state: none for a member's own rollout (the first
+    /// of its `cfg.rollouts`), else drawn from a stream of the episode, step and rollout, so a plan
+    /// is the same whatever batch it is made in.
     fn detour(&self, env: &Env, i: usize) -> Detour {
-        if i == 0 {
+        if i.is_multiple_of(self.cfg.rollouts) {
             return Detour::NONE;
         }
         let stream = (u64::from(env.steps()) << 32) | i as u64;
@@ -392,39 +316,21 @@ impl<'a> Lookahead<'a> {
             true => rng.random_range(1.0..=self.cfg.detour_gain),
             false => 1.0,
         };
-        // Drawn after the gain, likewise; a waypoint, reachable as goals are (`episode`), takes
-        // the place of the legs.
-        if self.cfg.waypoint_share > 0.0 && rng.random::<f32>() < self.cfg.waypoint_share {
-            let robot = &env.config().robot;
-            let q: Curvatures = std::array::from_fn(|_| rng.random_range(robot.k_min..=robot.k_max));
-            let point = forward(&q, &robot.section_lengths).point();
-            let waypoint = Waypoint { point, steps: rng.random_range(1..=self.cfg.detour_steps) };
-            return Detour { legs: Vec::new(), gain, waypoint: Some(waypoint) };
-        }
-        Detour { legs, gain, waypoint: None }
+        Detour { legs, gain }
     }
 }
 
 /// How one rollout departs from the policy: each leg's offset added to its action for the leg's
-/// steps, the legs one after another from the plan's start, then none; or, with a waypoint, the
-/// policy heading for it first; every action of it scaled by its gain.
+/// steps, the legs one after another from the plan's start, then none; every action of it scaled
+/// by its gain.
 struct Detour {
     legs: Vec<([f32; SECTIONS], u32)>,
     gain: f32,
-    waypoint: Option<Waypoint>,
-}
-
-/// A goal a rollout's policy is shown before the real one.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Waypoint {
-    point: Point,
-    /// Most steps spent heading for it.
-    steps: u32,
 }
 
 impl Detour {
     /// The policy's own rollout.
-    const NONE: Detour = Detour { legs: Vec::new(), gain: 1.0, waypoint: None };
+    const NONE: Detour = Detour { legs: Vec::new(), gain: 1.0 };
 
     /// The offset at step `t` of the rollout.
     fn offset_at(&self, mut t: u32) -> [f32; SECTIONS] {
@@ -435,30 +341,6 @@ impl Detour {
             t -= steps;
         }
         [0.0; SECTIONS]
-    }
-}
-
-/// A plan replayed with its steps `from..to` replaced by `steps` steps of the constant action
-/// `line`, the straight way in curvature space between the configurations before each.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Shortcut {
-    from: usize,
-    line: [f32; SECTIONS],
-    steps: usize,
-    to: usize,
-}
-
-impl Shortcut {
-    /// The action at step `t` of the replay of a plan of `actions`; none once the plan's actions
-    /// run out (the policy's turn).
-    fn action_at(&self, t: usize, actions: &[[f32; SECTIONS]]) -> Option<[f32; SECTIONS]> {
-        if t < self.from {
-            return Some(actions[t]);
-        }
-        if t < self.from + self.steps {
-            return Some(self.line);
-        }
-        actions.get(self.to + (t - self.from - self.steps)).copied()
     }
 }
 
@@ -558,7 +440,7 @@ mod tests {
     /// A detour's legs follow one another, then the policy acts alone.
     #[test]
     fn a_detour_offsets_by_each_leg_in_turn() {
-        let detour = Detour { legs: vec![([0.5; SECTIONS], 2), ([-0.25; SECTIONS], 3)], gain: 1.0, waypoint: None };
+        let detour = Detour { legs: vec![([0.5; SECTIONS], 2), ([-0.25; SECTIONS], 3)], gain: 1.0 };
         let offsets: Vec<f32> = (0..7).map(|t| detour.offset_at(t)[0]).collect();
         assert_eq!(offsets, [0.5, 0.5, -0.25, -0.25, -0.25, 0.0, 0.0]);
         assert_eq!(Detour::NONE.offset_at(0), [0.0; SECTIONS]);
@@ -596,113 +478,6 @@ mod tests {
             assert!((1.0..=4.0).contains(&b.gain), "{}", b.gain);
         }
         assert!(gained.iter().any(|d| d.gain > 2.0), "some rollout of eight speeds up");
-    }
-
-    /// A waypoint takes the place of a detour's legs and leaves its gain, and the detours
-    /// without one, as they were drawn without waypoints; each waypoint is a reachable point.
-    #[test]
-    fn a_waypoint_replaces_a_detours_legs_and_leaves_the_rest_as_drawn() {
-        let (cfg, scenario) = hard_body();
-        let env = Env::new(cfg, scenario, 7).unwrap();
-        let plain = detours_of(small(), &env);
-        let some = detours_of(LookaheadConfig { waypoint_share: 0.5, ..small() }, &env);
-        let all = detours_of(LookaheadConfig { waypoint_share: 1.0, ..small() }, &env);
-        assert!(plain.iter().all(|d| d.waypoint.is_none()));
-        assert!(some[0].waypoint.is_none() && all[0].waypoint.is_none(), "the policy's own rollout stays as it is");
-        let length: f64 = env.config().robot.section_lengths.iter().sum();
-        for (p, (s, a)) in plain.iter().zip(some.iter().zip(&all)).skip(1) {
-            let w = a.waypoint.expect("a share of 1 gives every perturbed rollout a waypoint");
-            assert!(a.legs.is_empty() && a.gain == p.gain);
-            assert!(distance(&w.point, &[0.0, 0.0]) <= length && (1..=small().detour_steps).contains(&w.steps), "{w:?}");
-            match s.waypoint {
-                Some(_) => assert!(s.legs.is_empty()),
-                None => assert_eq!(s.legs, p.legs),
-            }
-            assert_eq!(s.gain, p.gain);
-        }
-        assert!(
-            some.iter().any(|d| d.waypoint.is_some()) && some.iter().skip(1).any(|d| d.waypoint.is_none()),
-            "a share of one half mixes"
-        );
-    }
-
-    /// Records, per step, how many of the rollouts it acts for were shown another goal than their
-    /// env's own.
-    struct GoalWatcher {
-        inner: JacobianBaseline,
-        shown_another_goal: Vec<usize>,
-    }
-
-    impl Controller for GoalWatcher {
-        fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]) {
-            let dim = obs.len() / envs.len();
-            let other = envs.iter().zip(obs.chunks_exact(dim)).filter(|(e, o)| e.observation() != *o).count();
-            self.shown_another_goal.push(other);
-            self.inner.act_batch(envs, obs, actions);
-        }
-    }
-
-    /// A waypoint rollout's policy is shown the waypoint from the plan's start, for at most the
-    /// waypoint's steps, then the real goal for good; the policy's own rollout sees only that.
-    #[test]
-    fn a_waypoint_rollout_heads_for_its_waypoint_then_the_goal() {
-        let (cfg, scenario) = hard_body();
-        let env = Env::new(cfg, scenario, 7).unwrap();
-        let mut watcher = GoalWatcher { inner: JacobianBaseline::new(BaselineConfig::default()), shown_another_goal: Vec::new() };
-        let mut lookahead = Lookahead::new(&mut watcher, LookaheadConfig { rollouts: 2, waypoint_share: 1.0, ..small() }).unwrap();
-        let w = lookahead.detour(&env, 1).waypoint.unwrap();
-        lookahead.plan(&env, None);
-        let shown = std::mem::take(&mut watcher.shown_another_goal);
-        assert_eq!(shown[0], 1, "{shown:?}");
-        let heading = shown.iter().take_while(|&&n| n == 1).count();
-        assert!(heading <= w.steps as usize && shown[heading..].iter().all(|&n| n == 0), "{w:?}: {shown:?}");
-    }
-
-    /// A shortcut replays the plan up to its start, takes its line, then the plan's actions from
-    /// its end, then leaves the policy to act.
-    #[test]
-    fn a_shortcut_replays_the_plan_round_its_line() {
-        let actions: Vec<[f32; SECTIONS]> = (0..6).map(|t| [t as f32 / 10.0; SECTIONS]).collect();
-        let cut = Shortcut { from: 1, line: [0.9; SECTIONS], steps: 2, to: 4 };
-        let taken: Vec<Option<f32>> = (0..6).map(|t| cut.action_at(t, &actions).map(|a| a[0])).collect();
-        assert_eq!(taken, [Some(0.0), Some(0.9), Some(0.9), Some(0.4), Some(0.5), None]);
-    }
-
-    /// A plan that wanders out and back before it heads in: its shortcuts cut the loop, each
-    /// saving steps, and the best of them reaches the goal sooner by most of the loop's length.
-    #[test]
-    fn a_shortcut_cuts_a_loop_out_of_a_plan() {
-        let (cfg, scenario) = hard_body();
-        let mut baseline = JacobianBaseline::new(BaselineConfig::default());
-        let (_, records) = evaluate(&cfg, &scenario, &mut baseline, 0..30).unwrap();
-        let seed = records.iter().find(|r| r.status == Status::Success && r.steps < 400).expect("a baseline success").seed;
-        let env = Env::new(cfg, scenario, seed).unwrap();
-        // Twenty steps out along the first curvature and twenty back, then the baseline.
-        let (mut sim, mut actions, mut before) = (env.clone(), Vec::new(), Vec::new());
-        let out_and_back = (0..40).map(|t| if t < 20 { [0.5, 0.0, 0.0] } else { [-0.5, 0.0, 0.0] });
-        for a in out_and_back {
-            before.push(*sim.q());
-            actions.push(a);
-            assert!(!sim.step(&a).unwrap().status.done());
-        }
-        while !sim.status().done() {
-            let a = baseline.act(&sim);
-            before.push(*sim.q());
-            actions.push(a);
-            sim.step(&a).unwrap();
-        }
-        assert_eq!(sim.status(), Status::Success, "the loop leaves the baseline's way in as it was");
-        let end = RolloutEnd { status: sim.status(), steps: sim.steps(), error: sim.error() };
-        let plan = Plan { scenario: env.scenario().name.clone(), first_step: 0, actions, before, keep: 0, end };
-        let mut inner = JacobianBaseline::new(BaselineConfig::default());
-        let mut lookahead = Lookahead::new(&mut inner, LookaheadConfig { shortcuts: 32, ..small() }).unwrap();
-        let cuts = lookahead.shortcuts_of(&env, &plan);
-        assert_eq!(cuts.len(), 32);
-        assert!(cuts.iter().all(|c| c.steps < c.to - c.from && c.line.iter().all(|a| a.abs() <= 1.0)), "{cuts:?}");
-        let shorter = lookahead.shortcut(&env, &plan).expect("a shortcut that ends better");
-        assert_eq!(shorter.end.status, Status::Success);
-        assert!(shorter.end.steps + 25 <= end.steps, "{} steps against {}", shorter.end.steps, end.steps);
-        assert_eq!(shorter.actions.len(), shorter.end.steps as usize);
     }
 
     /// The rest of a plan is a plan from where its kept steps end, and only from there.
@@ -754,6 +529,28 @@ mod tests {
         }
     }
 
+    /// The best of each ends every episode as the best-ranked of its members' episodes alone
+    /// (the first on a tie), record for record.
+    #[test]
+    fn the_best_of_each_ends_every_episode_as_its_best_member_would() {
+        let (cfg, scenario) = hard_body();
+        let configs = [BaselineConfig::default(), BaselineConfig { swirl: -1.0, ..BaselineConfig::default() }];
+        let alone: Vec<Vec<_>> =
+            configs.iter().map(|c| evaluate(&cfg, &scenario, &mut JacobianBaseline::new(c.clone()), 0..24).unwrap().1).collect();
+        let mut members: Vec<JacobianBaseline> = configs.iter().cloned().map(JacobianBaseline::new).collect();
+        let mut best = Lookahead::best_of_each(members.iter_mut().map(|m| m as &mut dyn Controller).collect()).unwrap();
+        let (_, records) = evaluate(&cfg, &scenario, &mut best, 0..24).unwrap();
+        let end = |r: &crate::evaluation::EpisodeRecord| RolloutEnd { status: r.status, steps: r.steps, error: r.final_error }.rank();
+        let mut second_better = 0;
+        for ((a, b), r) in alone[0].iter().zip(&alone[1]).zip(&records) {
+            let expected = if end(b) < end(a) { b } else { a };
+            second_better += usize::from(end(b) < end(a));
+            assert_eq!(r, expected, "seed {}", a.seed);
+        }
+        assert!(second_better > 0 && second_better < records.len(), "each member is best somewhere: {second_better}");
+        assert!(Lookahead::best_of_each(Vec::new()).is_err(), "no members");
+    }
+
     #[test]
     fn a_search_that_cannot_run_is_refused() {
         let mut inner = JacobianBaseline::new(BaselineConfig::default());
@@ -767,9 +564,6 @@ mod tests {
             (LookaheadConfig { detour_legs: 17, ..small() }, "legs"),
             (LookaheadConfig { detour_gain: 0.5, ..small() }, "gain"),
             (LookaheadConfig { detour_gain: f32::INFINITY, ..small() }, "gain"),
-            (LookaheadConfig { shortcuts: 5000, ..small() }, "shortcuts"),
-            (LookaheadConfig { waypoint_share: 1.5, ..small() }, "waypoint share"),
-            (LookaheadConfig { waypoint_share: f32::NAN, ..small() }, "waypoint share"),
         ] {
             let err = Lookahead::new(&mut inner, cfg).err().unwrap_or_default();
             assert!(err.contains(word), "{cfg:?}: {err}");

@@ -90,6 +90,36 @@ fn an_ensemble_of_policies_is_evaluated_and_mismatched_members_are_refused() {
     assert!(said.contains("easy.safetensors was trained with another environment configuration than"), "{said}");
 }
 
+/// `crl eval --policy A B --lookahead N --lookahead-each`: each policy's look-ahead runs the
+/// episode as it would alone, and the episode is the better of the two: it reaches the goal
+/// wherever either does, and the search is the two searches' sum. On hard episode 10 (seed
+/// 1000010) the seed-1 student's look-ahead reaches the goal and the seed-0 one's does not.
+#[test]
+fn a_lookahead_of_each_policy_ends_as_the_better_of_the_two() {
+    let policy = |name: &str| format!("{}/../policies/{name}.safetensors", env!("CARGO_MANIFEST_DIR"));
+    let eval = |policies: &[String], extra: &[&str]| {
+        let mut args =
+            vec!["eval", "--scenario", "hard", "--episodes", "4", "--seed", "1000008", "--json", "--lookahead", "32", "--policy"];
+        args.extend(policies.iter().map(String::as_str));
+        args.extend(extra);
+        json(&crl(&args))
+    };
+    let (a, b) = (policy("hard-body"), policy("hard-body-seed1"));
+    let (alone_a, alone_b) = (eval(std::slice::from_ref(&a), &[]), eval(std::slice::from_ref(&b), &[]));
+    let each = eval(&[a, b], &["--lookahead-each"]);
+    assert_eq!(each["lookahead"]["members"], 2);
+    let steps = |v: &Value| v["lookahead"]["counts"]["simulated_steps"].as_u64().unwrap();
+    assert_eq!(steps(&each), steps(&alone_a) + steps(&alone_b));
+    let episodes = |v: &Value| v["episodes"].as_array().unwrap().clone();
+    let won = |e: &Value| e["status"] == "success";
+    let mut rescued = 0;
+    for ((x, y), e) in episodes(&alone_a).iter().zip(&episodes(&alone_b)).zip(&episodes(&each)) {
+        assert_eq!(won(e), won(x) || won(y), "{x} / {y} -> {e}");
+        rescued += usize::from(won(y) && !won(x));
+    }
+    assert!(rescued > 0, "the second policy reaches a goal the first misses: {} / {}", alone_a["summary"], alone_b["summary"]);
+}
+
 /// `crl eval --lookahead N`: on hard episodes 4-7 (seeds 1000004-1000007) the committed body
 /// policy alone reaches the goal once, and planning with 32 rollouts of it reaches it in all
 /// four. A look-ahead that cannot run, or one asked for with the shield, is refused.
@@ -112,7 +142,6 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
         (&["--lookahead", "0"][..], "--lookahead: look-ahead rollouts must be 1 to 4096, got 0"),
         (&["--lookahead", "8", "--detour-legs", "0"][..], "--lookahead: look-ahead detour legs must be 1 to 16, got 0"),
         (&["--lookahead", "8", "--detour-gain", "0.5"][..], "--lookahead: the look-ahead detour gain must be 1 to 16, got 0.5"),
-        (&["--lookahead", "8", "--waypoint-share", "1.5"][..], "--lookahead: the look-ahead waypoint share must be 0 to 1, got 1.5"),
         (&["--lookahead", "8", "--shield", "0.001"][..], "cannot be used with"),
     ] {
         let refused = eval(extra);

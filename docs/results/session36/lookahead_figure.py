@@ -4,9 +4,9 @@ student behind the one-step shield, the student planning with 32 rollouts of its
 (`crl eval --lookahead 32`) and the DAgger teacher, against the 98% target. It reads the counts
 beside this script and those of sessions 31, 35, 37 and 38; session 37's picture adds the
 look-ahead with detours of up to three legs, session 38's its gains and kept incumbent, with 32
-and 64 rollouts.
+and 64 rollouts, session 39's a look-ahead per student of three seeds (the best episode).
 
-    python3 docs/results/session36/lookahead_figure.py   # writes docs/img/lookahead_session3{6,7,8}.png
+    python3 docs/results/session36/lookahead_figure.py   # writes docs/img/lookahead_session3{6,7,8,9}.png
 """
 import json
 import pathlib
@@ -21,6 +21,7 @@ ensembles = json.loads((results / "session35" / "ensemble-evals.json").read_text
 lookahead = json.loads((results / "session36" / "lookahead-evals.json").read_text())
 turning = json.loads((results / "session37" / "lookahead-evals.json").read_text())
 incumbent = json.loads((results / "session38" / "lookahead-evals.json").read_text())
+each = json.loads((results / "session39" / "lookahead-evals.json").read_text())
 
 
 def solvable_share(rows, **match):
@@ -40,8 +41,9 @@ scenarios = ["easy", "medium", "hard"]
 DEFAULT_37 = "detours of up to 3 legs of up to 300 steps (the default from session 37)"
 DEFAULT_38 = "gain up to 4 and the incumbent kept (the default from session 38)"
 WIDE_38 = "the session 38 default with 64 rollouts"
+EACH_39 = "a look-ahead per student of the three seeds, the best episode (--lookahead-each, session 39)"
 arms = ["student alone", "three-seed ensemble", "behind the shield", "look-ahead, 32 rollouts", "look-ahead, turning detours"]
-arms += ["look-ahead, gains and incumbent", "the same, 64 rollouts", "teacher"]
+arms += ["look-ahead, gains and incumbent", "the same, 64 rollouts", "a look-ahead per student", "teacher"]
 values = {a: [] for a in arms}
 for s in scenarios:
     alone, n = solvable_share(ensembles, scenario=s, members="s0", shield=None)
@@ -52,6 +54,7 @@ for s in scenarios:
     values["look-ahead, turning detours"].append(solvable_share(turning, scenario=s, variant=DEFAULT_37)[0])
     values["look-ahead, gains and incumbent"].append(solvable_share(incumbent, scenario=s, variant=DEFAULT_38)[0])
     values["the same, 64 rollouts"].append(solvable_share(incumbent, scenario=s, variant=WIDE_38)[0])
+    values["a look-ahead per student"].append(solvable_share(each, scenario=s, variant=EACH_39)[0])
     values["teacher"].append(teacher_share(s, n))
 
 
@@ -92,4 +95,11 @@ draw(
     "Whole-body collision: faster detours and the kept plan pass the teacher on medium and hard",
     "lookahead_session38.png",
     ["student alone", "look-ahead (session 36)", "turning detours (session 37)", "gains, incumbent (session 38)", "the same, 64 rollouts", "teacher"],
+)
+draw(
+    ["student alone", "look-ahead, gains and incumbent", "the same, 64 rollouts", "a look-ahead per student", "teacher"],
+    ["#9db4c8", "#3c8d5a", "#1f5e36", "#7a3e9d", "#555555"],
+    "Whole-body collision: a look-ahead per student of three seeds reaches 98% on easy and medium",
+    "lookahead_session39.png",
+    ["student alone", "look-ahead (session 38)", "the same, 64 rollouts", "per student, 3 seeds (session 39)", "teacher"],
 )

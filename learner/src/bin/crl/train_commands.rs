@@ -16,7 +16,7 @@ use crl_shared::controller::{Controller, MeanAction};
 use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
-use crl_shared::lookahead::{Lookahead, LookaheadConfig};
+use crl_shared::lookahead::{Lookahead, LookaheadConfig, LookaheadCounts};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::shield::Shield;
 use crl_shared::{EnvConfig, Scenario, ScenarioRegistry, Status};
@@ -390,38 +390,49 @@ pub struct EvalArgs {
     /// drawn from 1 to this (1: none).
     #[arg(long, default_value_t = LookaheadConfig::default().detour_gain, requires = "lookahead")]
     detour_gain: f32,
-    /// Share of the perturbed look-ahead rollouts, 0 to 1, that detour by a waypoint (a random
-    /// reachable point the policy heads for first) in place of legs.
-    #[arg(long, default_value_t = LookaheadConfig::default().waypoint_share, requires = "lookahead")]
-    waypoint_share: f32,
-    /// Shortcut rollouts per look-ahead plan that misses the goal: each replays the chosen plan
-    /// with a stretch of it replaced by the straight line in curvature space.
-    #[arg(long, default_value_t = LookaheadConfig::default().shortcuts, requires = "lookahead")]
-    shortcuts: usize,
     /// Steps of a look-ahead plan that misses the goal taken before planning again.
     #[arg(long, default_value_t = LookaheadConfig::default().replan_every, requires = "lookahead")]
     replan_every: u32,
     /// Plan again from scratch, not against the rest of the plan before (as before session 38).
     #[arg(long, requires = "lookahead")]
     replan_from_scratch: bool,
+    /// With several `--policy`, give each its own look-ahead, not their mean action one: every
+    /// episode is planned by each of them on a copy of the env, and follows the best.
+    #[arg(long, requires = "lookahead")]
+    lookahead_each: bool,
 }
 
-/// [`evaluate_mix`] of `acting`, or, with a look-ahead configuration, of a look-ahead planning
-/// with it; the look-ahead's configuration and counts as JSON.
+/// [`evaluate_mix`] of `acting`'s one controller, or, with a look-ahead configuration, of a
+/// look-ahead of each, the episode following the best of them (`Lookahead::best_of_each`); the
+/// look-ahead's configuration, member count and counts (summed over the members) as JSON.
 fn evaluate_planned(
     env: &EnvConfig,
     scenarios: &[Scenario],
-    acting: &mut dyn Controller,
+    mut acting: Vec<&mut dyn Controller>,
     lookahead: Option<LookaheadConfig>,
     seeds: Range<u64>,
 ) -> Result<(Summary, Vec<EpisodeRecord>, Option<serde_json::Value>)> {
     let Some(cfg) = lookahead else {
-        let (summary, records) = evaluate_mix(env, scenarios, acting, seeds)?;
+        debug_assert_eq!(acting.len(), 1, "several controllers act only in a look-ahead");
+        let (summary, records) = evaluate_mix(env, scenarios, &mut *acting[0], seeds)?;
         return Ok((summary, records, None));
     };
-    let mut planner = Lookahead::new(acting, cfg).map_err(|e| anyhow::anyhow!("--lookahead: {e}"))?;
-    let (summary, records) = evaluate_mix(env, scenarios, &mut planner, seeds)?;
-    Ok((summary, records, Some(json!({ "config": cfg, "counts": planner.counts() }))))
+    let members = acting.len();
+    let mut planners = acting
+        .into_iter()
+        .map(|c| Lookahead::new(c, cfg))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("--lookahead: {e}"))?;
+    let (summary, records) = match planners.as_mut_slice() {
+        [one] => evaluate_mix(env, scenarios, one, seeds)?,
+        each => {
+            let mut best =
+                Lookahead::best_of_each(each.iter_mut().map(|p| p as &mut dyn Controller).collect()).map_err(anyhow::Error::msg)?;
+            evaluate_mix(env, scenarios, &mut best, seeds)?
+        }
+    };
+    let counts = planners.iter().map(Lookahead::counts).fold(LookaheadCounts::default(), |sum, c| sum + c);
+    Ok((summary, records, Some(json!({ "config": cfg, "members": members, "counts": counts }))))
 }
 
 /// Loads an exported actor file with a message that names it.
@@ -459,25 +470,31 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
     let mut actors =
         members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?;
-    let mut policy = MeanAction::new(actors.iter_mut().map(|p| p as &mut dyn Controller).collect()).map_err(anyhow::Error::msg)?;
     let lookahead = a.lookahead.map(|rollouts| LookaheadConfig {
         rollouts,
         detour_size: a.detour_size,
         detour_steps: a.detour_steps,
         detour_legs: a.detour_legs,
         detour_gain: a.detour_gain,
-        waypoint_share: a.waypoint_share,
-        shortcuts: a.shortcuts,
         replan_every: a.replan_every,
         keep_incumbent: !a.replan_from_scratch,
     });
+    let mut mean: MeanAction;
+    let mut acting: Vec<&mut dyn Controller> = actors.iter_mut().map(|p| p as &mut dyn Controller).collect();
+    // Without `--lookahead-each` the policies act as one, by their mean action.
+    if !a.lookahead_each {
+        mean = MeanAction::new(acting).map_err(anyhow::Error::msg)?;
+        acting = vec![&mut mean];
+    }
     let (summary, records, shield, lookahead) = match a.shield {
         None => {
-            let (summary, records, lookahead) = evaluate_planned(&actor.env, &scenarios, &mut policy, lookahead, seeds)?;
+            let (summary, records, lookahead) = evaluate_planned(&actor.env, &scenarios, acting, lookahead, seeds)?;
             (summary, records, None, lookahead)
         }
         Some(margin) => {
-            let mut shield = Shield::new(&mut policy, margin).map_err(|e| anyhow::anyhow!("--shield: {e}"))?;
+            // `--shield` conflicts with `--lookahead`, which `--lookahead-each` requires: the mean.
+            let [policy] = <[_; 1]>::try_from(acting).map_err(|_| anyhow::anyhow!("--shield guards the policies' mean action"))?;
+            let mut shield = Shield::new(policy, margin).map_err(|e| anyhow::anyhow!("--shield: {e}"))?;
             // `--lookahead` conflicts with `--shield`, so here there is none.
             let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut shield, seeds)?;
             (summary, records, Some(json!({ "margin": margin, "counts": shield.counts() })), None)
