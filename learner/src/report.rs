@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
 use crl_shared::config::{CollisionMode, ObservationPreset};
@@ -377,6 +378,9 @@ pub struct OracleVerdicts {
     pub fewest_steps: Vec<Option<u32>>,
 }
 
+/// The solvability oracle's grid spacing, 1/m (`anchors.md`).
+pub const SOLVABILITY_GRID: f64 = 0.1;
+
 /// The oracle for solvability: the environment's own collision test (no extra node margin) and
 /// its goal tolerance, on a `grid_step` grid (0.1 in `anchors.md`).
 pub fn solvability_oracle(grid_step: f64) -> OracleConfig {
@@ -419,11 +423,49 @@ pub fn oracle_verdicts(
     Ok(OracleVerdicts { scenario: scenario.name.clone(), grid_step, first_seed, fewest_steps })
 }
 
+/// The oracle cache's file name for these episodes, grid and collision rule (`-body` for the
+/// whole backbone).
+pub fn oracle_file(env: &EnvConfig, scenario: &str, grid: f64, first_seed: u64, episodes: u64) -> String {
+    let rule = if env.collision == CollisionMode::Body { "-body" } else { "" };
+    format!("oracle-{scenario}{rule}-grid{grid}-seed{first_seed}-n{episodes}.json")
+}
+
+/// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
+pub fn cached_oracle_verdicts(
+    dir: &Path,
+    env: &EnvConfig,
+    scenario: &crl_shared::Scenario,
+    seeds: std::ops::Range<u64>,
+    grid: f64,
+) -> Result<OracleVerdicts> {
+    let n = seeds.end - seeds.start;
+    let cache = dir.join(oracle_file(env, &scenario.name, grid, seeds.start, n));
+    if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
+        return Ok(v);
+    }
+    let t0 = Instant::now();
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let v = oracle_verdicts(env, scenario, seeds, grid, threads)?;
+    let rule = if env.collision == CollisionMode::Body { ", whole-body collision" } else { "" };
+    eprintln!("crl: oracle on {}{rule} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
+    // The cache only saves time; a read-only directory must not stop the caller.
+    if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&cache, serde_json::to_string(&v).unwrap_or_default())) {
+        eprintln!("crl: warning: oracle verdicts not cached in {}: {e}", cache.display());
+    }
+    Ok(v)
+}
+
 impl OracleVerdicts {
     /// Whether the episode of `seed` has a path within `max_steps` (`None`: not searched).
     pub fn is_solvable(&self, seed: u64, max_steps: u32) -> Option<bool> {
         let i = usize::try_from(seed.checked_sub(self.first_seed)?).ok()?;
         self.fewest_steps.get(i).map(|s| s.is_some_and(|n| n <= max_steps))
+    }
+
+    /// Success over those of `records` with a path within `max_steps`.
+    pub fn success_over_solvable<'r>(&self, records: impl IntoIterator<Item = &'r EpisodeRecord>, max_steps: u32) -> Rate {
+        let solvable: Vec<&EpisodeRecord> = records.into_iter().filter(|e| self.is_solvable(e.seed, max_steps) == Some(true)).collect();
+        Rate::wilson(solvable.iter().filter(|e| e.status == Status::Success).count(), solvable.len())
     }
 
     /// Episodes with a path within `max_steps`.
@@ -487,7 +529,20 @@ pub struct Aggregate {
 /// Aggregates `runs` (one variant, one scenario), judging solvability within `max_steps` by
 /// `oracle`.
 pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>, max_steps: u32) -> Aggregate {
-    let per_seed: Vec<f64> = runs.iter().map(|r| r.summary.success.rate).collect();
+    let evals: Vec<(&Summary, &[EpisodeRecord])> = runs.iter().map(|r| (&r.summary, r.records.as_slice())).collect();
+    let n = runs.len().max(1) as f64;
+    Aggregate {
+        wall_s: runs.iter().map(|r| r.wall_s).sum::<f64>() / n,
+        env_steps: runs.iter().map(|r| r.env_steps as f64).sum::<f64>() / n,
+        convergence: runs.iter().map(|r| r.convergence).collect(),
+        ..aggregate_evals(&evals, oracle, max_steps)
+    }
+}
+
+/// Aggregates evaluations of one method over seeds (its summary and episodes per seed), as
+/// [`aggregate`] does, without training times.
+pub fn aggregate_evals(evals: &[(&Summary, &[EpisodeRecord])], oracle: Option<&OracleVerdicts>, max_steps: u32) -> Aggregate {
+    let per_seed: Vec<f64> = evals.iter().map(|(s, _)| s.success.rate).collect();
     let n = per_seed.len();
     let mean = per_seed.iter().sum::<f64>() / n.max(1) as f64;
     let across_seeds = (n > 1).then(|| {
@@ -495,23 +550,18 @@ pub fn aggregate(runs: &[&RunOutcome], oracle: Option<&OracleVerdicts>, max_step
         let half = t95(n - 1) * sd / (n as f64).sqrt();
         ((mean - half).max(0.0), (mean + half).min(1.0))
     });
-    let all: Vec<&EpisodeRecord> = runs.iter().flat_map(|r| &r.records).collect();
-    let successes = |v: &[&EpisodeRecord]| v.iter().filter(|r| r.status == Status::Success).count();
-    let solvable_records: Vec<&EpisodeRecord> = match oracle {
-        Some(o) => all.iter().filter(|e| o.is_solvable(e.seed, max_steps) == Some(true)).copied().collect(),
-        None => all.clone(),
-    };
-    let mean_of = |f: &dyn Fn(&RunOutcome) -> f64| runs.iter().map(|r| f(r)).sum::<f64>() / n.max(1) as f64;
+    let all: Vec<&EpisodeRecord> = evals.iter().flat_map(|(_, r)| r.iter()).collect();
+    let successes = all.iter().filter(|r| r.status == Status::Success).count();
     Aggregate {
         mean,
         across_seeds,
-        pooled: Rate::wilson(successes(&all), all.len()),
-        solvable: Rate::wilson(successes(&solvable_records), solvable_records.len()),
+        pooled: Rate::wilson(successes, all.len()),
+        solvable: oracle.map_or_else(|| Rate::wilson(successes, all.len()), |o| o.success_over_solvable(all.iter().copied(), max_steps)),
         collision: all.iter().filter(|r| r.status == Status::Collision).count() as f64 / all.len().max(1) as f64,
-        effectiveness: mean_of(&|r| r.summary.effectiveness_score),
-        wall_s: mean_of(&|r| r.wall_s),
-        env_steps: mean_of(&|r| r.env_steps as f64),
-        convergence: runs.iter().map(|r| r.convergence).collect(),
+        effectiveness: evals.iter().map(|(s, _)| s.effectiveness_score).sum::<f64>() / n.max(1) as f64,
+        wall_s: 0.0,
+        env_steps: 0.0,
+        convergence: Vec::new(),
         per_seed,
     }
 }
@@ -531,6 +581,34 @@ pub struct Provenance {
     pub machine: String,
     /// How the runs were budgeted, in words.
     pub budget: String,
+}
+
+/// One method row of the committed policies' table: a policy file (or one recipe's seeds, or a
+/// look-ahead over them) the report evaluates without training it.
+#[derive(Debug, Clone)]
+pub struct PolicyEval {
+    /// Scenario evaluated.
+    pub scenario: String,
+    /// What it is, as its row says.
+    pub what: String,
+    /// Per seed: its summary and episodes.
+    pub evals: Vec<(Summary, Vec<EpisodeRecord>)>,
+    /// The collision rule the oracle judges its episodes' solvability by (`None`: not judged, as
+    /// with moving obstacles).
+    pub judged_by: Option<CollisionMode>,
+    /// Env steps a look-ahead simulated per episode, where it planned.
+    pub simulated_per_episode: Option<f64>,
+}
+
+/// The committed policies, evaluated by the report (`crl report --policies DIR`).
+#[derive(Debug, Clone)]
+pub struct CommittedPolicies {
+    /// The folder they were read from.
+    pub dir: String,
+    /// Rollouts of each student's look-ahead (one look-ahead per count).
+    pub lookahead_rollouts: Vec<usize>,
+    /// The rows, scenario by scenario.
+    pub rows: Vec<PolicyEval>,
 }
 
 /// Everything the Markdown is made from.
@@ -559,6 +637,8 @@ pub struct ReportInputs<'a> {
     pub time_to_success: Option<String>,
     /// Episodes of each periodic evaluation of a run.
     pub periodic_episodes: u64,
+    /// The committed policies' evaluations, where the report was asked for them.
+    pub committed: Option<&'a CommittedPolicies>,
 }
 
 fn pct(v: f64) -> String {
@@ -638,6 +718,46 @@ impl ReportInputs<'_> {
                     );
                 }
             }
+        }
+        o.push('\n');
+    }
+
+    /// The committed policies (trained at full budgets, beyond a report's), evaluated here on
+    /// the same episodes: their success against the paper's and the oracle's ceiling.
+    fn committed_section(&self, o: &mut String, c: &CommittedPolicies) {
+        o.push_str(
+            "## Beyond the paper: the committed policies
+
+",
+        );
+        let _ = writeln!(
+            o,
+            "The actors under `{}/`, trained at full budgets (`policies/README.md` gives each one's command), evaluated by this report on the same episodes: each file alone, and with whole-body collision also the three seeds' students each planning with {} rollouts (`crl eval --lookahead {} --lookahead-each`: each plays the episode on a copy of the env and it follows the best; `docs/body-collision.md`). With several seeds, success is their mean with its 95% t-interval and \"over solvable\" pools their episodes, judged by the oracle under the row's collision rule (moving obstacles are not judged: a dash). The last column is the env steps the look-ahead simulated per episode.\n",
+            c.dir,
+            c.lookahead_rollouts.iter().map(usize::to_string).collect::<Vec<_>>().join(" and "),
+            c.lookahead_rollouts.iter().map(usize::to_string).collect::<Vec<_>>().join(" ")
+        );
+        o.push_str("| scenario | policy | success | per seed | over solvable | collision | effectiveness | simulated steps per episode |\n|---|---|---|---|---|---|---|---|\n");
+        for row in &c.rows {
+            let oracle = match row.judged_by {
+                Some(CollisionMode::Body) => self.body_oracle.get(&row.scenario),
+                Some(_) => self.oracle.get(&row.scenario),
+                None => None,
+            };
+            let evals: Vec<(&Summary, &[EpisodeRecord])> = row.evals.iter().map(|(s, r)| (s, r.as_slice())).collect();
+            let a = aggregate_evals(&evals, oracle, self.max_steps);
+            let solvable = oracle.map_or("-".to_string(), |_| a.solvable.to_string());
+            let planned = row.simulated_per_episode.map_or(String::new(), |n| format!("{n:.0}"));
+            let _ = writeln!(
+                o,
+                "| {} | {} | {} | {} | {solvable} | {} | {:.1} | {planned} |",
+                row.scenario,
+                row.what,
+                interval(&a),
+                seeds_list(&a),
+                pct(a.collision),
+                a.effectiveness
+            );
         }
         o.push('\n');
     }
@@ -853,6 +973,9 @@ impl ReportInputs<'_> {
         self.body_section(&mut o);
         self.priority_section(&mut o);
         self.moving_section(&mut o);
+        if let Some(c) = self.committed {
+            self.committed_section(&mut o, c);
+        }
         o.push_str(LONGER_RUNS);
 
         o.push_str("## Time to success\n\n");

@@ -122,7 +122,8 @@ fn a_lookahead_of_each_policy_ends_as_the_better_of_the_two() {
 
 /// `crl eval --lookahead N`: on hard episodes 4-7 (seeds 1000004-1000007) the committed body
 /// policy alone reaches the goal once, and planning with 32 rollouts of it reaches it in all
-/// four. A look-ahead that cannot run, or one asked for with the shield, is refused.
+/// four; with two counts (`--lookahead 1 32`) each plans, and the episode is the better one's. A
+/// look-ahead that cannot run, or one asked for with the shield, is refused.
 #[test]
 fn the_lookahead_reaches_goals_its_policy_alone_misses() {
     let policy = format!("{}/../policies/hard-body.safetensors", env!("CARGO_MANIFEST_DIR"));
@@ -138,6 +139,16 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
     assert_eq!(successes(&planned), 4, "{}", planned["summary"]);
     assert_eq!(planned["lookahead"]["config"]["rollouts"], 32);
     assert!(planned["lookahead"]["counts"]["rescued"].as_u64().unwrap() >= 3, "{}", planned["lookahead"]);
+    // Two counts: a look-ahead with each, the episode the better of the two; with one rollout
+    // (the policy's own) the look-ahead misses what 32 reach.
+    let single = json(&eval(&["--lookahead", "1"]));
+    let both = json(&eval(&["--lookahead", "1", "32"]));
+    assert_eq!((&both["lookahead"]["members"], &both["lookahead"]["rollout_counts"]), (&2.into(), &serde_json::json!([1, 32])));
+    let steps = |v: &Value| v["lookahead"]["counts"]["simulated_steps"].as_u64().unwrap();
+    assert_eq!(steps(&both), steps(&single) + steps(&planned));
+    let won = |v: &Value, i: usize| v["episodes"][i]["status"] == "success";
+    assert!((0..4).all(|i| won(&both, i) == (won(&single, i) || won(&planned, i))), "{}", both["summary"]);
+    assert!(successes(&single) < successes(&both), "{} / {}", single["summary"], both["summary"]);
     for (extra, said) in [
         (&["--lookahead", "0"][..], "--lookahead: look-ahead rollouts must be 1 to 4096, got 0"),
         (&["--lookahead", "8", "--detour-legs", "0"][..], "--lookahead: look-ahead detour legs must be 1 to 16, got 0"),
@@ -149,6 +160,32 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
         let stderr = String::from_utf8_lossy(&refused.stderr);
         assert!(stderr.contains(said), "{extra:?}: {stderr}");
     }
+}
+
+/// `crl eval --solvable`: success over the episodes the solvability oracle solves, by the same
+/// verdicts as `crl report`'s kept ones (`docs/results/runs`), with the solvable episodes missed.
+/// A policy of a mix is judged one scenario at a time.
+#[test]
+fn eval_reports_success_over_the_solvable_episodes() {
+    let root = format!("{}/..", env!("CARGO_MANIFEST_DIR"));
+    let policy = format!("{root}/policies/hard-body.safetensors");
+    let args = ["eval", "--scenario", "hard", "--episodes", "8", "--seed", "1000000", "--json", "--solvable", "--policy", &policy];
+    let v = json(&crl(&args));
+    let kept = std::fs::read(format!("{root}/docs/results/runs/oracle-hard-body-grid0.1-seed1000000-n100.json")).unwrap();
+    let kept: Value = serde_json::from_slice(&kept).unwrap();
+    let solvable: Vec<bool> = (0..8).map(|i| kept["fewest_steps"][i].as_u64().is_some_and(|n| n <= 500)).collect();
+    let won: Vec<bool> = (0..8).map(|i| v["episodes"][i]["status"] == "success").collect();
+    let missed: Vec<u64> = (0..8).filter(|&i| solvable[i] && !won[i]).map(|i| 1_000_000 + i as u64).collect();
+    let success = &v["solvable"]["success"];
+    assert_eq!(success["total"], solvable.iter().filter(|&&s| s).count(), "{}", v["solvable"]);
+    assert_eq!(success["count"], (0..8).filter(|&i| solvable[i] && won[i]).count(), "{}", v["solvable"]);
+    assert_eq!(v["solvable"]["missed"], serde_json::json!(missed));
+    assert!(!missed.is_empty() && solvable.contains(&false), "a case of each kind: {}", v["solvable"]);
+
+    let mix = format!("{root}/policies/all.safetensors");
+    let refused = crl(&["eval", "--episodes", "2", "--solvable", "--policy", &mix]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("--solvable judges one scenario"), "{refused:?}");
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! `crl report` end to end on a tiny budget: every table and figure it promises is written, the
 //! runs it read are kept beside the document without actors or checkpoints, a second report from
-//! those kept runs (`--from-runs`) trains nothing and gives the same tables, and a directory
-//! without the runs is refused with the missing ones named.
+//! those kept runs (`--from-runs`) trains nothing and gives the same tables, one from them with
+//! `--policies` scores the committed actors as `crl eval` does, and a directory without the runs
+//! is refused with the missing ones named.
 
 use std::path::Path;
 
@@ -127,6 +128,44 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     let b = check_report(&second);
     assert!(b.contains("- runs trained by: `crl report --budget-minutes 2"), "the rebuilt report names the training command");
     assert_eq!(tables(&a), tables(&b), "the same runs give the same tables");
+
+    // With `--policies`, the committed actors on the same episodes: a row per file and the
+    // students' look-ahead, each as `crl eval` scores it.
+    let third = dir.join("c/results.md");
+    std::fs::create_dir_all(third.parent().unwrap()).unwrap();
+    let policies = format!("{}/../policies", env!("CARGO_MANIFEST_DIR"));
+    let mut args: Vec<String> = vec!["report".into()];
+    args.extend(common.map(String::from));
+    args.extend(["--from-runs", &s(&kept), "--out", &s(&third), "--policies", &policies, "--policies-lookahead", "1"].map(String::from));
+    ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
+    let c = std::fs::read_to_string(&third).unwrap();
+    let section = c.split("## Beyond the paper: the committed policies").nth(1).and_then(|t| t.split("\n## ").next()).expect("the section");
+    let row = |scenario: &str, what: &str| -> Vec<String> {
+        let line = section
+            .lines()
+            .find(|l| l.starts_with(&format!("| {scenario} | {what}")))
+            .unwrap_or_else(|| panic!("no {what} row for {scenario}:\n{section}"));
+        line.split('|').map(|c| c.trim().to_string()).collect()
+    };
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--episodes", "3", "--seed", "1000000", "--json", "--scenario", "hard"];
+        args.extend(extra);
+        let v: serde_json::Value = serde_json::from_slice(&crl(&args).stdout).expect("crl eval JSON");
+        format!("{:.0}", 100.0 * v["summary"]["success"]["rate"].as_f64().unwrap())
+    };
+    for scenario in ["easy", "medium", "hard"] {
+        for what in [format!("`{scenario}.safetensors`"), "`all.safetensors`".into(), format!("`{scenario}-body.safetensors`")] {
+            row(scenario, &what);
+        }
+    }
+    row("medium-moving", "`medium-moving.safetensors`");
+    let body = |name: &str| format!("{policies}/{name}.safetensors");
+    let students = [body("hard-body"), body("hard-body-seed1"), body("hard-body-seed2")];
+    let per_seed: Vec<String> = students.iter().map(|p| eval(&["--policy", p])).collect();
+    assert_eq!(row("hard", "`hard-body.safetensors`")[4], per_seed.join(", "), "{section}");
+    let mut each = vec!["--lookahead", "1", "--lookahead-each", "--policy"];
+    each.extend(students.iter().map(String::as_str));
+    assert_eq!(row("hard", "the three students, a look-ahead of each (1 rollouts)")[4], eval(&each), "{section}");
 
     let empty = dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();

@@ -4,19 +4,25 @@
 //! core each).
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use crl_learner::report::{self, Job, OracleVerdicts, Provenance, ReportInputs, RunOutcome, Variant};
+use crl_learner::report::{self, CommittedPolicies, Job, PolicyEval, Provenance, ReportInputs, RunOutcome, Variant};
 use crl_learner::run_dir::utc_stamp;
 use crl_learner::TrainConfig;
+use crl_shared::controller::Controller;
 use crl_shared::controller::{BaselineConfig, JacobianBaseline};
-use crl_shared::evaluation::evaluate;
+use crl_shared::evaluation::{evaluate, EpisodeRecord, Summary};
+use crl_shared::inference::ActorPolicy;
+use crl_shared::lookahead::LookaheadConfig;
 use crl_shared::seeds::evaluation_seeds;
-use crl_shared::{CollisionMode, EnvConfig, ScenarioRegistry};
+use crl_shared::{CollisionMode, EnvConfig, Scenario, ScenarioRegistry};
+
+use crate::train_commands::{evaluate_planned, load_actor};
 
 /// Env steps per second of one local training run with one update per env step, measured on the
 /// development machine (2-core Xeon, one run per core): what the plan's time estimate assumes.
@@ -59,11 +65,108 @@ pub struct ReportArgs {
     #[arg(long, default_value = "docs/results.md")]
     out: PathBuf,
     /// Grid spacing of the solvability oracle, 1/m.
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = report::SOLVABILITY_GRID)]
     oracle_grid: f64,
     /// Our best configuration (default: the built-in copy of configs/dagger-follow.toml).
     #[arg(long, value_name = "FILE")]
     best_config: Option<PathBuf>,
+    /// Also evaluate the committed policies in this folder on the report's episodes (`S`, `all`,
+    /// `S-body` with `-seed1` and `-seed2`, and `S-moving` where there is one, each
+    /// `.safetensors`): each alone, and the whole-body students with a look-ahead each. The
+    /// look-ahead takes minutes.
+    #[arg(long, value_name = "DIR")]
+    policies: Option<PathBuf>,
+    /// Rollouts of each whole-body student's look-ahead there; several counts give a look-ahead
+    /// with each (`crl eval --lookahead`).
+    #[arg(long, value_name = "ROLLOUTS", num_args = 1.., default_values_t = [LookaheadConfig::default().rollouts], requires = "policies")]
+    policies_lookahead: Vec<usize>,
+}
+
+/// One evaluation per seed: its summary and episodes.
+type SeedEvals = Vec<(Summary, Vec<EpisodeRecord>)>;
+
+/// Each of `files` alone on `scenario`'s episodes of `seeds`.
+fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) -> Result<SeedEvals> {
+    files
+        .iter()
+        .map(|path| {
+            let actor = load_actor(path)?;
+            actor.check_fits(scenario).map_err(anyhow::Error::msg).with_context(|| format!("policy {}", path.display()))?;
+            let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
+            Ok(evaluate(&actor.env, scenario, &mut policy, seeds.clone())?)
+        })
+        .collect()
+}
+
+/// A look-ahead of each of `files` with each of `rollouts`, the episode following the best
+/// (`crl eval --lookahead-each`), and the env steps simulated per episode.
+fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>, rollouts: &[usize]) -> Result<PolicyEval> {
+    let actors = files.iter().map(|p| load_actor(p)).collect::<Result<Vec<_>>>()?;
+    if let Some(i) = actors.iter().position(|a| a.env != actors[0].env) {
+        bail!("{} was trained with another environment configuration than {}", files[i].display(), files[0].display());
+    }
+    let cfgs: Vec<LookaheadConfig> = rollouts.iter().map(|&rollouts| LookaheadConfig { rollouts, ..LookaheadConfig::default() }).collect();
+    let mut sets = (0..cfgs.len())
+        .map(|_| actors.iter().map(|a| ActorPolicy::from_weights(&a.weights)).collect::<Result<Vec<_>, _>>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)?;
+    let acting = sets.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
+    let (summary, records, planned) = evaluate_planned(&actors[0].env, std::slice::from_ref(scenario), acting, &cfgs, seeds.clone())?;
+    let simulated = planned.map(|p| p.counts.simulated_steps as f64 / records.len().max(1) as f64);
+    let counts: Vec<String> = rollouts.iter().map(usize::to_string).collect();
+    Ok(PolicyEval {
+        scenario: scenario.name.clone(),
+        what: format!("the three students, a look-ahead of each ({} rollouts), the best episode", counts.join(" and ")),
+        evals: vec![(summary, records)],
+        judged_by: Some(CollisionMode::Body),
+        simulated_per_episode: simulated,
+    })
+}
+
+/// The committed policies of `dir` on the report's episodes, scenario by scenario.
+fn evaluate_committed(dir: &Path, reg: &ScenarioRegistry, seeds: &Range<u64>, rollouts: &[usize]) -> Result<CommittedPolicies> {
+    let file = |name: &str| dir.join(format!("{name}.safetensors"));
+    let row = |scenario: &str, what: String, evals, judged_by| PolicyEval {
+        scenario: scenario.into(),
+        what,
+        evals,
+        judged_by: Some(judged_by),
+        simulated_per_episode: None,
+    };
+    let mut rows = Vec::new();
+    for name in report::SCENARIOS {
+        let scenario = reg.get(name)?;
+        rows.push(row(
+            name,
+            format!("`{name}.safetensors`, tip collision"),
+            evaluate_files(&[file(name)], scenario, seeds)?,
+            CollisionMode::Tip,
+        ));
+        rows.push(row(
+            name,
+            "`all.safetensors` (one policy for the three scenarios), tip collision".into(),
+            evaluate_files(&[file("all")], scenario, seeds)?,
+            CollisionMode::Tip,
+        ));
+        let students = [file(&format!("{name}-body")), file(&format!("{name}-body-seed1")), file(&format!("{name}-body-seed2"))];
+        rows.push(row(
+            name,
+            format!("`{name}-body.safetensors`, `-seed1`, `-seed2` (whole-body collision), alone"),
+            evaluate_files(&students, scenario, seeds)?,
+            CollisionMode::Body,
+        ));
+        rows.push(evaluate_lookahead_each(&students, scenario, seeds, rollouts)?);
+        let moving = file(&format!("{name}-moving"));
+        if moving.is_file() {
+            let scenario = reg.get(&format!("{name}-moving"))?;
+            let evals = evaluate_files(&[moving], scenario, seeds)?;
+            rows.push(PolicyEval {
+                judged_by: None,
+                ..row(&scenario.name, format!("`{name}-moving.safetensors`, moving obstacles"), evals, CollisionMode::Tip)
+            });
+        }
+    }
+    Ok(CommittedPolicies { dir: dir.display().to_string(), lookahead_rollouts: rollouts.to_vec(), rows })
 }
 
 /// Episodes of each periodic evaluation during a report's run (the final one has `--episodes`).
@@ -224,38 +327,6 @@ fn train_missing(a: &ReportArgs, variants: &[Variant], todo: &[Job], budget: Run
     Ok(())
 }
 
-/// The oracle cache's file name for these episodes, grid and collision rule (`-body` for the
-/// whole backbone).
-fn oracle_file(env: &EnvConfig, scenario: &str, grid: f64, first_seed: u64, episodes: u64) -> String {
-    let rule = if env.collision == CollisionMode::Body { "-body" } else { "" };
-    format!("oracle-{scenario}{rule}-grid{grid}-seed{first_seed}-n{episodes}.json")
-}
-
-/// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
-fn oracle_for(
-    dir: &Path,
-    env: &EnvConfig,
-    scenario: &crl_shared::Scenario,
-    seeds: std::ops::Range<u64>,
-    grid: f64,
-) -> Result<OracleVerdicts> {
-    let n = seeds.end - seeds.start;
-    let cache = dir.join(oracle_file(env, &scenario.name, grid, seeds.start, n));
-    if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
-        return Ok(v);
-    }
-    let t0 = Instant::now();
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let v = report::oracle_verdicts(env, scenario, seeds, grid, threads)?;
-    let rule = if env.collision == CollisionMode::Body { ", whole-body collision" } else { "" };
-    eprintln!("crl report: oracle on {}{rule} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
-    // The cache only saves time; a read-only runs directory must not stop the report.
-    if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&cache, serde_json::to_string(&v).unwrap_or_default())) {
-        eprintln!("crl report: warning: oracle verdicts not cached in {}: {e}", cache.display());
-    }
-    Ok(v)
-}
-
 /// The Figures 4-7 files of a kept run, relative to the Markdown's folder, when all are there.
 fn kept_figures(kept: &Path, run: &RunOutcome, rel: &str) -> Result<Vec<String>> {
     let name = run.dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
@@ -392,8 +463,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let scenario = reg.get(name)?;
         let (summary, _) = evaluate(&env, scenario, &mut JacobianBaseline::new(BaselineConfig::default()), seeds.clone())?;
         baseline.insert(name.to_string(), summary);
-        oracle.insert(name.to_string(), oracle_for(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
-        body_oracle.insert(name.to_string(), oracle_for(&runs_dir, &body_env, scenario, seeds.clone(), a.oracle_grid)?);
+        oracle.insert(name.to_string(), report::cached_oracle_verdicts(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
+        body_oracle.insert(name.to_string(), report::cached_oracle_verdicts(&runs_dir, &body_env, scenario, seeds.clone(), a.oracle_grid)?);
     }
     // What the report read, kept beside the document (no actors or checkpoints), so that
     // `crl report --from-runs <folder>/runs` rebuilds it without training.
@@ -411,7 +482,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         }
         for (env, verdicts) in [(&env, &oracle), (&body_env, &body_oracle)] {
             for (name, v) in verdicts {
-                let path = kept.join(oracle_file(env, name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
+                let path = kept.join(report::oracle_file(env, name, v.grid_step, v.first_seed, v.fewest_steps.len() as u64));
                 std::fs::write(&path, serde_json::to_string(v)?).with_context(|| format!("cannot write {}", path.display()))?;
             }
         }
@@ -450,6 +521,16 @@ pub fn report(a: ReportArgs) -> Result<()> {
         machine: machine(),
         budget: budget_words,
     };
+    let committed = match &a.policies {
+        Some(dir) => {
+            let t0 = Instant::now();
+            eprintln!("crl report: evaluating the committed policies in {} (the look-ahead takes minutes)", dir.display());
+            let c = evaluate_committed(dir, &reg, &seeds, &a.policies_lookahead)?;
+            eprintln!("crl report: committed policies evaluated in {:.0} s", t0.elapsed().as_secs_f64());
+            Some(c)
+        }
+        None => None,
+    };
     let inputs = ReportInputs {
         provenance: &provenance,
         variants: &variants,
@@ -463,6 +544,7 @@ pub fn report(a: ReportArgs) -> Result<()> {
         figures: &figures,
         time_to_success: Some(format!("{stem}/time_to_success.png")),
         periodic_episodes: a.episodes.min(PERIODIC_EPISODES),
+        committed: committed.as_ref(),
     };
     std::fs::write(&a.out, inputs.markdown()).with_context(|| format!("cannot write {}", a.out.display()))?;
     eprintln!("crl report: wrote {} and {}", a.out.display(), fig_dir.display());

@@ -9,17 +9,19 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use crl_learner::checkpoint::LOCAL_STEM;
 use crl_learner::checkpoint_store::CheckpointStore;
+use crl_learner::report;
 use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
 use crl_shared::controller::{Controller, MeanAction};
-use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Summary};
+use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Rate, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
 use crl_shared::lookahead::{Lookahead, LookaheadConfig, LookaheadCounts};
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::shield::Shield;
 use crl_shared::{EnvConfig, Scenario, ScenarioRegistry, Status};
+use serde::Serialize;
 use serde_json::json;
 
 use crate::sim_commands::EnvSource;
@@ -372,10 +374,12 @@ pub struct EvalArgs {
     #[arg(long, value_name = "METRES")]
     shield: Option<f64>,
     /// Plan with this many rollouts of the policy on copies of the env before acting
-    /// (`crl_shared::lookahead`, the policy's own among them); reported as a look-ahead. Not
-    /// with `--shield`: a rollout's detour would step past the shield.
-    #[arg(long, value_name = "ROLLOUTS", conflicts_with = "shield")]
-    lookahead: Option<usize>,
+    /// (`crl_shared::lookahead`, the policy's own among them); reported as a look-ahead. Several
+    /// counts (`--lookahead 32 64`) give a look-ahead with each, every episode planned by each
+    /// on a copy of the env and following the best. Not with `--shield`: a rollout's detour
+    /// would step past the shield.
+    #[arg(long, value_name = "ROLLOUTS", num_args = 1.., conflicts_with = "shield")]
+    lookahead: Vec<usize>,
     /// Largest constant action offset of a look-ahead rollout's detour, per component.
     #[arg(long, default_value_t = LookaheadConfig::default().detour_size, requires = "lookahead")]
     detour_size: f32,
@@ -396,33 +400,100 @@ pub struct EvalArgs {
     /// Plan again from scratch, not against the rest of the plan before (as before session 38).
     #[arg(long, requires = "lookahead")]
     replan_from_scratch: bool,
-    /// With several `--policy`, give each its own look-ahead, not their mean action one: every
-    /// episode is planned by each of them on a copy of the env, and follows the best.
+    /// With several `--policy`, give each its own look-ahead (one per `--lookahead` count), not
+    /// their mean action one: every episode is planned by each of them on a copy of the env, and
+    /// follows the best.
     #[arg(long, requires = "lookahead")]
     lookahead_each: bool,
+    /// Also report success over the episodes the solvability oracle solves within the step cap
+    /// (the grid search of `crl report`, on every core), and the solvable episodes missed.
+    #[arg(long)]
+    solvable: bool,
+    /// Read the oracle's verdicts from this directory when they are there, and keep them there
+    /// (`crl report`'s cache files; `docs/results/runs` holds the first 100 of each scenario).
+    #[arg(long, value_name = "DIR", requires = "solvable")]
+    oracle_cache: Option<PathBuf>,
 }
 
-/// [`evaluate_mix`] of `acting`'s one controller, or, with a look-ahead configuration, of a
-/// look-ahead of each, the episode following the best of them (`Lookahead::best_of_each`); the
-/// look-ahead's configuration, member count and counts (summed over the members) as JSON.
-fn evaluate_planned(
+/// Success over the episodes the solvability oracle solves within the step cap.
+#[derive(Debug, Serialize)]
+struct OverSolvable {
+    /// The oracle's grid spacing, 1/m.
+    grid_step: f64,
+    success: Rate,
+    /// Seeds of the solvable episodes not reached.
+    missed: Vec<u64>,
+}
+
+impl std::fmt::Display for OverSolvable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let missed: Vec<String> = self.missed.iter().map(u64::to_string).collect();
+        write!(f, "{}/{} {} (oracle grid {} 1/m)", self.success.count, self.success.total, self.success, self.grid_step)?;
+        if !missed.is_empty() {
+            write!(f, "; missed seeds {}", missed.join(" "))?;
+        }
+        Ok(())
+    }
+}
+
+/// [`OverSolvable`] of `records`, the episodes of `scenario` from `seeds`, the oracle's verdicts
+/// read from or kept in `cache` where one is given.
+fn over_solvable(
+    env: &EnvConfig,
+    scenario: &Scenario,
+    seeds: Range<u64>,
+    records: &[EpisodeRecord],
+    cache: Option<&Path>,
+) -> Result<OverSolvable> {
+    let grid_step = report::SOLVABILITY_GRID;
+    let verdicts = match cache {
+        Some(dir) => report::cached_oracle_verdicts(dir, env, scenario, seeds, grid_step)?,
+        None => {
+            let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            report::oracle_verdicts(env, scenario, seeds, grid_step, threads)?
+        }
+    };
+    let missed = records
+        .iter()
+        .filter(|e| e.status != Status::Success && verdicts.is_solvable(e.seed, env.max_steps) == Some(true))
+        .map(|e| e.seed)
+        .collect();
+    Ok(OverSolvable { grid_step, success: verdicts.success_over_solvable(records, env.max_steps), missed })
+}
+
+/// What the look-aheads of [`evaluate_planned`] did.
+pub(crate) struct Planned {
+    /// Look-aheads run (controllers times rollout counts).
+    pub members: usize,
+    /// Their counts, summed.
+    pub counts: LookaheadCounts,
+}
+
+/// [`evaluate_mix`] of `acting`'s one controller, or, with look-ahead configurations (one per
+/// set of `acting`), of a look-ahead of each controller of each set, the episode following the
+/// best of them (`Lookahead::best_of_each`); with a look-ahead also its member count and counts
+/// (summed over the members).
+pub(crate) fn evaluate_planned(
     env: &EnvConfig,
     scenarios: &[Scenario],
-    mut acting: Vec<&mut dyn Controller>,
-    lookahead: Option<LookaheadConfig>,
+    acting: Vec<Vec<&mut dyn Controller>>,
+    lookahead: &[LookaheadConfig],
     seeds: Range<u64>,
-) -> Result<(Summary, Vec<EpisodeRecord>, Option<serde_json::Value>)> {
-    let Some(cfg) = lookahead else {
-        debug_assert_eq!(acting.len(), 1, "several controllers act only in a look-ahead");
-        let (summary, records) = evaluate_mix(env, scenarios, &mut *acting[0], seeds)?;
+) -> Result<(Summary, Vec<EpisodeRecord>, Option<Planned>)> {
+    debug_assert_eq!(acting.len(), lookahead.len().max(1), "one set of controllers per look-ahead configuration");
+    if lookahead.is_empty() {
+        let mut one: Vec<&mut dyn Controller> = acting.into_iter().flatten().collect();
+        debug_assert_eq!(one.len(), 1, "several controllers act only in a look-ahead");
+        let (summary, records) = evaluate_mix(env, scenarios, &mut *one[0], seeds)?;
         return Ok((summary, records, None));
-    };
-    let members = acting.len();
+    }
     let mut planners = acting
         .into_iter()
-        .map(|c| Lookahead::new(c, cfg))
+        .zip(lookahead)
+        .flat_map(|(set, &cfg)| set.into_iter().map(move |c| Lookahead::new(c, cfg)))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| anyhow::anyhow!("--lookahead: {e}"))?;
+    let members = planners.len();
     let (summary, records) = match planners.as_mut_slice() {
         [one] => evaluate_mix(env, scenarios, one, seeds)?,
         each => {
@@ -432,7 +503,7 @@ fn evaluate_planned(
         }
     };
     let counts = planners.iter().map(Lookahead::counts).fold(LookaheadCounts::default(), |sum, c| sum + c);
-    Ok((summary, records, Some(json!({ "config": cfg, "members": members, "counts": counts }))))
+    Ok((summary, records, Some(Planned { members, counts })))
 }
 
 /// Loads an exported actor file with a message that names it.
@@ -467,41 +538,63 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             m.check_fits(s).map_err(anyhow::Error::msg).with_context(|| format!("policy {}", path.display()))?;
         }
     }
+    if a.solvable && scenarios.len() > 1 {
+        bail!("--solvable judges one scenario, and {} is a mix of {}; name one with --scenario", actor.scenario, scenarios.len());
+    }
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
-    let mut actors =
-        members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>().map_err(anyhow::Error::msg)?;
-    let lookahead = a.lookahead.map(|rollouts| LookaheadConfig {
-        rollouts,
-        detour_size: a.detour_size,
-        detour_steps: a.detour_steps,
-        detour_legs: a.detour_legs,
-        detour_gain: a.detour_gain,
-        replan_every: a.replan_every,
-        keep_incumbent: !a.replan_from_scratch,
-    });
-    let mut mean: MeanAction;
-    let mut acting: Vec<&mut dyn Controller> = actors.iter_mut().map(|p| p as &mut dyn Controller).collect();
-    // Without `--lookahead-each` the policies act as one, by their mean action.
+    let lookahead: Vec<LookaheadConfig> = a
+        .lookahead
+        .iter()
+        .map(|&rollouts| LookaheadConfig {
+            rollouts,
+            detour_size: a.detour_size,
+            detour_steps: a.detour_steps,
+            detour_legs: a.detour_legs,
+            detour_gain: a.detour_gain,
+            replan_every: a.replan_every,
+            keep_incumbent: !a.replan_from_scratch,
+        })
+        .collect();
+    // One set of actors per look-ahead: each look-ahead borrows the controllers it rolls out.
+    let mut actors = (0..lookahead.len().max(1))
+        .map(|_| members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)?;
+    let mut means: Vec<MeanAction>;
+    let mut acting: Vec<Vec<&mut dyn Controller>> =
+        actors.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
+    // Without `--lookahead-each` the policies of a set act as one, by their mean action.
     if !a.lookahead_each {
-        mean = MeanAction::new(acting).map_err(anyhow::Error::msg)?;
-        acting = vec![&mut mean];
+        means = acting.into_iter().map(MeanAction::new).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
+        acting = means.iter_mut().map(|m| vec![m as &mut dyn Controller]).collect();
     }
     let (summary, records, shield, lookahead) = match a.shield {
         None => {
-            let (summary, records, lookahead) = evaluate_planned(&actor.env, &scenarios, acting, lookahead, seeds)?;
-            (summary, records, None, lookahead)
+            let (summary, records, planned) = evaluate_planned(&actor.env, &scenarios, acting, &lookahead, seeds.clone())?;
+            let rollouts: Vec<usize> = lookahead.iter().map(|c| c.rollouts).collect();
+            let planned =
+                planned.map(|p| json!({ "config": lookahead[0], "rollout_counts": rollouts, "members": p.members, "counts": p.counts }));
+            (summary, records, None, planned)
         }
         Some(margin) => {
-            // `--shield` conflicts with `--lookahead`, which `--lookahead-each` requires: the mean.
-            let [policy] = <[_; 1]>::try_from(acting).map_err(|_| anyhow::anyhow!("--shield guards the policies' mean action"))?;
+            // `--shield` conflicts with `--lookahead`, which `--lookahead-each` requires: one
+            // set, acting by the policies' mean action.
+            let [policy] = <[_; 1]>::try_from(acting.into_iter().flatten().collect::<Vec<_>>())
+                .map_err(|_| anyhow::anyhow!("--shield guards the policies' mean action"))?;
             let mut shield = Shield::new(policy, margin).map_err(|e| anyhow::anyhow!("--shield: {e}"))?;
-            // `--lookahead` conflicts with `--shield`, so here there is none.
-            let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut shield, seeds)?;
+            let (summary, records) = evaluate_mix(&actor.env, &scenarios, &mut shield, seeds.clone())?;
             (summary, records, Some(json!({ "margin": margin, "counts": shield.counts() })), None)
         }
     };
+    let solvable = match a.solvable {
+        true => Some(over_solvable(&actor.env, &scenarios[0], seeds, &records, a.oracle_cache.as_deref())?),
+        false => None,
+    };
     if a.json {
         let mut out = json!({ "summary": summary, "episodes": records, "policy_version": actor.version });
+        if let Some(solvable) = &solvable {
+            out["solvable"] = serde_json::to_value(solvable)?;
+        }
         if let Some(shield) = shield {
             out["shield"] = shield;
         }
@@ -516,6 +609,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         }
         if let Some(lookahead) = lookahead {
             outln!("lookahead: {lookahead}")?;
+        }
+        if let Some(solvable) = solvable {
+            outln!("over solvable: {solvable}")?;
         }
     }
     Ok(())
