@@ -164,7 +164,7 @@ fn the_lookahead_reaches_goals_its_policy_alone_misses() {
 
 /// `crl eval --solvable`: success over the episodes the solvability oracle solves, by the same
 /// verdicts as `crl report`'s kept ones (`docs/results/runs`), with the solvable episodes missed.
-/// A policy of a mix is judged one scenario at a time.
+/// A policy of a mix is judged one scenario at a time, and moving obstacles not at all.
 #[test]
 fn eval_reports_success_over_the_solvable_episodes() {
     let root = format!("{}/..", env!("CARGO_MANIFEST_DIR"));
@@ -186,6 +186,13 @@ fn eval_reports_success_over_the_solvable_episodes() {
     let refused = crl(&["eval", "--episodes", "2", "--solvable", "--policy", &mix]);
     assert_eq!(refused.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&refused.stderr).contains("--solvable judges one scenario"), "{refused:?}");
+    let moving = format!("{root}/policies/medium-moving.safetensors");
+    let refused = crl(&["eval", "--episodes", "2", "--solvable", "--policy", &moving]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("--solvable judges still obstacles, and medium-moving moves them"),
+        "{refused:?}"
+    );
 }
 
 #[test]

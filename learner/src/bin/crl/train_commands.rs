@@ -541,6 +541,9 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if a.solvable && scenarios.len() > 1 {
         bail!("--solvable judges one scenario, and {} is a mix of {}; name one with --scenario", actor.scenario, scenarios.len());
     }
+    if let Some(s) = scenarios.iter().find(|s| a.solvable && s.motion.is_some()) {
+        bail!("--solvable judges still obstacles, and {} moves them", s.name);
+    }
     let seeds = evaluation_seeds(a.seed, a.episodes).map_err(anyhow::Error::msg)?;
     let lookahead: Vec<LookaheadConfig> = a
         .lookahead
