@@ -430,17 +430,20 @@ pub fn oracle_file(env: &EnvConfig, scenario: &str, grid: f64, first_seed: u64, 
     format!("oracle-{scenario}{rule}-grid{grid}-seed{first_seed}-n{episodes}.json")
 }
 
-/// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches.
+/// The oracle's verdicts for `scenario`, from a cache file in `dir` when one matches, else
+/// searched (on every core) and kept there; without a `dir`, searched.
 pub fn cached_oracle_verdicts(
-    dir: &Path,
+    dir: Option<&Path>,
     env: &EnvConfig,
     scenario: &crl_shared::Scenario,
     seeds: std::ops::Range<u64>,
     grid: f64,
 ) -> Result<OracleVerdicts> {
     let n = seeds.end - seeds.start;
-    let cache = dir.join(oracle_file(env, &scenario.name, grid, seeds.start, n));
-    if let Some(v) = std::fs::read_to_string(&cache).ok().and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok()) {
+    let cache = dir.map(|d| d.join(oracle_file(env, &scenario.name, grid, seeds.start, n)));
+    if let Some(v) =
+        cache.as_ref().and_then(|c| std::fs::read_to_string(c).ok()).and_then(|t| serde_json::from_str::<OracleVerdicts>(&t).ok())
+    {
         return Ok(v);
     }
     let t0 = Instant::now();
@@ -449,8 +452,10 @@ pub fn cached_oracle_verdicts(
     let rule = if env.collision == CollisionMode::Body { ", whole-body collision" } else { "" };
     eprintln!("crl: oracle on {}{rule} ({n} episodes) in {:.0} s", scenario.name, t0.elapsed().as_secs_f64());
     // The cache only saves time; a read-only directory must not stop the caller.
-    if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(&cache, serde_json::to_string(&v).unwrap_or_default())) {
-        eprintln!("crl: warning: oracle verdicts not cached in {}: {e}", cache.display());
+    if let (Some(dir), Some(cache)) = (dir, &cache) {
+        if let Err(e) = std::fs::create_dir_all(dir).and_then(|_| std::fs::write(cache, serde_json::to_string(&v).unwrap_or_default())) {
+            eprintln!("crl: warning: oracle verdicts not cached in {}: {e}", cache.display());
+        }
     }
     Ok(v)
 }
@@ -551,12 +556,12 @@ pub fn aggregate_evals(evals: &[(&Summary, &[EpisodeRecord])], oracle: Option<&O
         ((mean - half).max(0.0), (mean + half).min(1.0))
     });
     let all: Vec<&EpisodeRecord> = evals.iter().flat_map(|(_, r)| r.iter()).collect();
-    let successes = all.iter().filter(|r| r.status == Status::Success).count();
+    let pooled = Rate::wilson(all.iter().filter(|r| r.status == Status::Success).count(), all.len());
     Aggregate {
         mean,
         across_seeds,
-        pooled: Rate::wilson(successes, all.len()),
-        solvable: oracle.map_or_else(|| Rate::wilson(successes, all.len()), |o| o.success_over_solvable(all.iter().copied(), max_steps)),
+        pooled,
+        solvable: oracle.map_or(pooled, |o| o.success_over_solvable(all.iter().copied(), max_steps)),
         collision: all.iter().filter(|r| r.status == Status::Collision).count() as f64 / all.len().max(1) as f64,
         effectiveness: evals.iter().map(|(s, _)| s.effectiveness_score).sum::<f64>() / n.max(1) as f64,
         wall_s: 0.0,
@@ -725,17 +730,14 @@ impl ReportInputs<'_> {
     /// The committed policies (trained at full budgets, beyond a report's), evaluated here on
     /// the same episodes: their success against the paper's and the oracle's ceiling.
     fn committed_section(&self, o: &mut String, c: &CommittedPolicies) {
-        o.push_str(
-            "## Beyond the paper: the committed policies
-
-",
-        );
+        let counts: Vec<String> = c.lookahead_rollouts.iter().map(usize::to_string).collect();
+        o.push_str("## Beyond the paper: the committed policies\n\n");
         let _ = writeln!(
             o,
             "The actors under `{}/`, trained at full budgets (`policies/README.md` gives each one's command), evaluated by this report on the same episodes: each file alone, and with whole-body collision also the three seeds' students each planning with {} rollouts (`crl eval --lookahead {} --lookahead-each`: each plays the episode on a copy of the env and it follows the best; `docs/body-collision.md`). With several seeds, success is their mean with its 95% t-interval and \"over solvable\" pools their episodes, judged by the oracle under the row's collision rule (moving obstacles are not judged: a dash). The last column is the env steps the look-ahead simulated per episode.\n",
             c.dir,
-            c.lookahead_rollouts.iter().map(usize::to_string).collect::<Vec<_>>().join(" and "),
-            c.lookahead_rollouts.iter().map(usize::to_string).collect::<Vec<_>>().join(" ")
+            counts.join(" and "),
+            counts.join(" ")
         );
         o.push_str("| scenario | policy | success | per seed | over solvable | collision | effectiveness | simulated steps per episode |\n|---|---|---|---|---|---|---|---|\n");
         for row in &c.rows {

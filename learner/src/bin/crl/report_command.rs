@@ -22,7 +22,7 @@ use crl_shared::lookahead::LookaheadConfig;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{CollisionMode, EnvConfig, Scenario, ScenarioRegistry};
 
-use crate::train_commands::{evaluate_planned, load_actor};
+use crate::train_commands::{actor_sets, evaluate_planned, load_actor, load_alike};
 
 /// Env steps per second of one local training run with one update per env step, measured on the
 /// development machine (2-core Xeon, one run per core): what the plan's time estimate assumes.
@@ -101,15 +101,9 @@ fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) ->
 /// A look-ahead of each of `files` with each of `rollouts`, the episode following the best
 /// (`crl eval --lookahead-each`), and the env steps simulated per episode.
 fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>, rollouts: &[usize]) -> Result<PolicyEval> {
-    let actors = files.iter().map(|p| load_actor(p)).collect::<Result<Vec<_>>>()?;
-    if let Some(i) = actors.iter().position(|a| a.env != actors[0].env) {
-        bail!("{} was trained with another environment configuration than {}", files[i].display(), files[0].display());
-    }
+    let actors = load_alike(files)?;
     let cfgs: Vec<LookaheadConfig> = rollouts.iter().map(|&rollouts| LookaheadConfig { rollouts, ..LookaheadConfig::default() }).collect();
-    let mut sets = (0..cfgs.len())
-        .map(|_| actors.iter().map(|a| ActorPolicy::from_weights(&a.weights)).collect::<Result<Vec<_>, _>>())
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(anyhow::Error::msg)?;
+    let mut sets = actor_sets(&actors, cfgs.len())?;
     let acting = sets.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
     let (summary, records, planned) = evaluate_planned(&actors[0].env, std::slice::from_ref(scenario), acting, &cfgs, seeds.clone())?;
     let simulated = planned.map(|p| p.counts.simulated_steps as f64 / records.len().max(1) as f64);
@@ -130,7 +124,7 @@ fn evaluate_committed(dir: &Path, reg: &ScenarioRegistry, seeds: &Range<u64>, ro
         scenario: scenario.into(),
         what,
         evals,
-        judged_by: Some(judged_by),
+        judged_by,
         simulated_per_episode: None,
     };
     let mut rows = Vec::new();
@@ -140,30 +134,27 @@ fn evaluate_committed(dir: &Path, reg: &ScenarioRegistry, seeds: &Range<u64>, ro
             name,
             format!("`{name}.safetensors`, tip collision"),
             evaluate_files(&[file(name)], scenario, seeds)?,
-            CollisionMode::Tip,
+            Some(CollisionMode::Tip),
         ));
         rows.push(row(
             name,
             "`all.safetensors` (one policy for the three scenarios), tip collision".into(),
             evaluate_files(&[file("all")], scenario, seeds)?,
-            CollisionMode::Tip,
+            Some(CollisionMode::Tip),
         ));
         let students = [file(&format!("{name}-body")), file(&format!("{name}-body-seed1")), file(&format!("{name}-body-seed2"))];
         rows.push(row(
             name,
             format!("`{name}-body.safetensors`, `-seed1`, `-seed2` (whole-body collision), alone"),
             evaluate_files(&students, scenario, seeds)?,
-            CollisionMode::Body,
+            Some(CollisionMode::Body),
         ));
         rows.push(evaluate_lookahead_each(&students, scenario, seeds, rollouts)?);
         let moving = file(&format!("{name}-moving"));
         if moving.is_file() {
             let scenario = reg.get(&format!("{name}-moving"))?;
             let evals = evaluate_files(&[moving], scenario, seeds)?;
-            rows.push(PolicyEval {
-                judged_by: None,
-                ..row(&scenario.name, format!("`{name}-moving.safetensors`, moving obstacles"), evals, CollisionMode::Tip)
-            });
+            rows.push(row(&scenario.name, format!("`{name}-moving.safetensors`, moving obstacles"), evals, None));
         }
     }
     Ok(CommittedPolicies { dir: dir.display().to_string(), lookahead_rollouts: rollouts.to_vec(), rows })
@@ -463,8 +454,9 @@ pub fn report(a: ReportArgs) -> Result<()> {
         let scenario = reg.get(name)?;
         let (summary, _) = evaluate(&env, scenario, &mut JacobianBaseline::new(BaselineConfig::default()), seeds.clone())?;
         baseline.insert(name.to_string(), summary);
-        oracle.insert(name.to_string(), report::cached_oracle_verdicts(&runs_dir, &env, scenario, seeds.clone(), a.oracle_grid)?);
-        body_oracle.insert(name.to_string(), report::cached_oracle_verdicts(&runs_dir, &body_env, scenario, seeds.clone(), a.oracle_grid)?);
+        oracle.insert(name.to_string(), report::cached_oracle_verdicts(Some(&runs_dir), &env, scenario, seeds.clone(), a.oracle_grid)?);
+        body_oracle
+            .insert(name.to_string(), report::cached_oracle_verdicts(Some(&runs_dir), &body_env, scenario, seeds.clone(), a.oracle_grid)?);
     }
     // What the report read, kept beside the document (no actors or checkpoints), so that
     // `crl report --from-runs <folder>/runs` rebuilds it without training.

@@ -446,13 +446,7 @@ fn over_solvable(
     cache: Option<&Path>,
 ) -> Result<OverSolvable> {
     let grid_step = report::SOLVABILITY_GRID;
-    let verdicts = match cache {
-        Some(dir) => report::cached_oracle_verdicts(dir, env, scenario, seeds, grid_step)?,
-        None => {
-            let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-            report::oracle_verdicts(env, scenario, seeds, grid_step, threads)?
-        }
-    };
+    let verdicts = report::cached_oracle_verdicts(cache, env, scenario, seeds, grid_step)?;
     let missed = records
         .iter()
         .filter(|e| e.status != Status::Success && verdicts.is_solvable(e.seed, env.max_steps) == Some(true))
@@ -506,6 +500,29 @@ pub(crate) fn evaluate_planned(
     Ok((summary, records, Some(Planned { members, counts })))
 }
 
+/// Loads the actors of `paths` (one or more), refusing one trained with another environment
+/// configuration than the first: policies evaluated together read the same observations.
+pub(crate) fn load_alike(paths: &[PathBuf]) -> Result<Vec<ExportedActor>> {
+    let members = paths.iter().map(|p| load_actor(p)).collect::<Result<Vec<_>>>()?;
+    if let Some(i) = members.iter().position(|m| m.env != members[0].env) {
+        bail!(
+            "{} was trained with another environment configuration than {}; an ensemble averages policies that read the same observations",
+            paths[i].display(),
+            paths[0].display()
+        );
+    }
+    Ok(members)
+}
+
+/// `copies` sets of controllers of `members`, one per look-ahead: each look-ahead borrows the
+/// controllers it rolls out.
+pub(crate) fn actor_sets(members: &[ExportedActor], copies: usize) -> Result<Vec<Vec<ActorPolicy>>> {
+    (0..copies)
+        .map(|_| members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(anyhow::Error::msg)
+}
+
 /// Loads an exported actor file with a message that names it.
 pub fn load_actor(path: &Path) -> Result<ExportedActor> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read policy {}", path.display()))?;
@@ -518,15 +535,8 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if a.episodes == 0 {
         bail!("--episodes must be at least 1");
     }
-    let members = a.policy.iter().map(|p| load_actor(p)).collect::<Result<Vec<_>>>()?;
+    let members = load_alike(&a.policy)?;
     let actor = &members[0];
-    if let Some(i) = members.iter().position(|m| m.env != actor.env) {
-        bail!(
-            "{} was trained with another environment configuration than {}; an ensemble averages policies that read the same observations",
-            a.policy[i].display(),
-            a.policy[0].display()
-        );
-    }
     let mut reg = ScenarioRegistry::default();
     if let Some(p) = &a.scenarios {
         reg.load_toml_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)?;
@@ -558,11 +568,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
             keep_incumbent: !a.replan_from_scratch,
         })
         .collect();
-    // One set of actors per look-ahead: each look-ahead borrows the controllers it rolls out.
-    let mut actors = (0..lookahead.len().max(1))
-        .map(|_| members.iter().map(|m| ActorPolicy::from_weights(&m.weights)).collect::<Result<Vec<_>, _>>())
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(anyhow::Error::msg)?;
+    let mut actors = actor_sets(&members, lookahead.len().max(1))?;
     let mut means: Vec<MeanAction>;
     let mut acting: Vec<Vec<&mut dyn Controller>> =
         actors.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
