@@ -159,6 +159,8 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
         }
     }
     row("medium-moving", "`medium-moving.safetensors`");
+    row("hard", "`hard.safetensors`, tip collision");
+    row("hard", "`hard-body.safetensors`, `-seed1`, `-seed2` (whole-body collision), alone");
     let body = |name: &str| format!("{policies}/{name}.safetensors");
     let students = [body("hard-body"), body("hard-body-seed1"), body("hard-body-seed2")];
     let per_seed: Vec<String> = students.iter().map(|p| eval(&["--policy", p])).collect();
@@ -167,8 +169,37 @@ fn report_on_a_tiny_budget_writes_every_table_and_figure() {
     each.extend(students.iter().map(String::as_str));
     assert_eq!(row("hard", "the three students, a look-ahead of each (1 rollouts)")[4], eval(&each), "{section}");
 
+    // A row's collision rule is the one its file was trained with, not its name's: a whole-body
+    // student saved as `hard.safetensors` is scored and named as one.
+    let swapped = dir.join("swapped");
+    std::fs::create_dir_all(&swapped).unwrap();
+    for entry in std::fs::read_dir(&policies).unwrap() {
+        let from = entry.unwrap().path();
+        if from.extension().is_some_and(|e| e == "safetensors") {
+            std::fs::copy(&from, swapped.join(from.file_name().unwrap())).unwrap();
+        }
+    }
+    std::fs::copy(body("hard-body"), swapped.join("hard.safetensors")).unwrap();
+    let fourth = dir.join("d/results.md");
+    std::fs::create_dir_all(fourth.parent().unwrap()).unwrap();
+    let mut args: Vec<String> = vec!["report".into()];
+    args.extend(common.map(String::from));
+    args.extend(
+        ["--from-runs", &s(&kept), "--out", &s(&fourth), "--policies", &s(&swapped), "--policies-lookahead", "1"].map(String::from),
+    );
+    ok(&crl(&args.iter().map(String::as_str).collect::<Vec<_>>()));
+    let d = std::fs::read_to_string(&fourth).unwrap();
+    let line = d.lines().find(|l| l.starts_with("| hard | `hard.safetensors`")).expect("the hard row");
+    assert!(line.starts_with("| hard | `hard.safetensors`, whole-body collision |"), "{line}");
+    assert_eq!(line.split('|').map(str::trim).nth(4), Some(eval(&["--policy", &body("hard-body")]).as_str()), "per seed: {line}");
+
     let empty = dir.join("empty");
     std::fs::create_dir_all(&empty).unwrap();
+    // A look-ahead that cannot run is refused by its own flag's name, before anything is read.
+    let out = crl(&["report", "--from-runs", empty.to_str().unwrap(), "--policies", &policies, "--policies-lookahead", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--policies-lookahead: look-ahead rollouts must be 1 to") && !err.contains("no finished run"), "{err}");
     let out = crl(&["report", "--seeds", "1", "--from-runs", empty.to_str().unwrap(), "--out", second.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);

@@ -22,7 +22,7 @@ use crl_shared::lookahead::LookaheadConfig;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{CollisionMode, EnvConfig, Scenario, ScenarioRegistry};
 
-use crate::train_commands::{actor_sets, evaluate_planned, load_actor, load_alike};
+use crate::train_commands::{actor_sets, evaluate_planned, load_alike};
 
 /// Env steps per second of one local training run with one update per env step, measured on the
 /// development machine (2-core Xeon, one run per core): what the plan's time estimate assumes.
@@ -85,15 +85,31 @@ pub struct ReportArgs {
 /// One evaluation per seed: its summary and episodes.
 type SeedEvals = Vec<(Summary, Vec<EpisodeRecord>)>;
 
-/// Each of `files` alone on `scenario`'s episodes of `seeds`.
-fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) -> Result<SeedEvals> {
-    files
+/// Each of `files` alone on `scenario`'s episodes of `seeds`, and the collision rule they were
+/// trained with (the files of one row share their environment, as `load_alike` checks).
+fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) -> Result<(SeedEvals, CollisionMode)> {
+    let actors = load_alike(files)?;
+    let evals = actors
         .iter()
-        .map(|path| {
-            let actor = load_actor(path)?;
+        .zip(files)
+        .map(|(actor, path)| {
             actor.check_fits(scenario).map_err(anyhow::Error::msg).with_context(|| format!("policy {}", path.display()))?;
             let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
             Ok(evaluate(&actor.env, scenario, &mut policy, seeds.clone())?)
+        })
+        .collect::<Result<_>>()?;
+    Ok((evals, actors[0].env.collision))
+}
+
+/// The look-ahead of each `--policies-lookahead` count, refused with that flag's name where it
+/// cannot run.
+fn lookahead_configs(rollouts: &[usize]) -> Result<Vec<LookaheadConfig>> {
+    rollouts
+        .iter()
+        .map(|&rollouts| {
+            let cfg = LookaheadConfig { rollouts, ..LookaheadConfig::default() };
+            cfg.check().map_err(|e| anyhow::anyhow!("--policies-lookahead: {e}"))?;
+            Ok(cfg)
         })
         .collect()
 }
@@ -102,7 +118,7 @@ fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) ->
 /// (`crl eval --lookahead-each`), and the env steps simulated per episode.
 fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>, rollouts: &[usize]) -> Result<PolicyEval> {
     let actors = load_alike(files)?;
-    let cfgs: Vec<LookaheadConfig> = rollouts.iter().map(|&rollouts| LookaheadConfig { rollouts, ..LookaheadConfig::default() }).collect();
+    let cfgs = lookahead_configs(rollouts)?;
     let mut sets = actor_sets(&actors, cfgs.len())?;
     let acting = sets.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
     let (summary, records, planned) = evaluate_planned(&actors[0].env, std::slice::from_ref(scenario), acting, &cfgs, seeds.clone())?;
@@ -112,49 +128,55 @@ fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range
         scenario: scenario.name.clone(),
         what: format!("the three students, a look-ahead of each ({} rollouts), the best episode", counts.join(" and ")),
         evals: vec![(summary, records)],
-        judged_by: Some(CollisionMode::Body),
+        judged_by: Some(actors[0].env.collision),
         simulated_per_episode: simulated,
     })
+}
+
+/// How a row names a collision rule.
+fn rule_words(rule: CollisionMode) -> &'static str {
+    match rule {
+        CollisionMode::Tip => "tip collision",
+        CollisionMode::Body => "whole-body collision",
+    }
 }
 
 /// The committed policies of `dir` on the report's episodes, scenario by scenario.
 fn evaluate_committed(dir: &Path, reg: &ScenarioRegistry, seeds: &Range<u64>, rollouts: &[usize]) -> Result<CommittedPolicies> {
     let file = |name: &str| dir.join(format!("{name}.safetensors"));
-    let row = |scenario: &str, what: String, evals, judged_by| PolicyEval {
+    // Each row says and is judged by the collision rule its files were trained with, read from
+    // them; `{rule}` in its text stands for that rule's name.
+    let row = |scenario: &str, what: &str, (evals, rule): (SeedEvals, CollisionMode)| PolicyEval {
         scenario: scenario.into(),
-        what,
+        what: what.replace("{rule}", rule_words(rule)),
         evals,
-        judged_by,
+        judged_by: Some(rule),
         simulated_per_episode: None,
     };
     let mut rows = Vec::new();
     for name in report::SCENARIOS {
         let scenario = reg.get(name)?;
+        rows.push(row(name, &format!("`{name}.safetensors`, {{rule}}"), evaluate_files(&[file(name)], scenario, seeds)?));
         rows.push(row(
             name,
-            format!("`{name}.safetensors`, tip collision"),
-            evaluate_files(&[file(name)], scenario, seeds)?,
-            Some(CollisionMode::Tip),
-        ));
-        rows.push(row(
-            name,
-            "`all.safetensors` (one policy for the three scenarios), tip collision".into(),
+            "`all.safetensors` (one policy for the three scenarios), {rule}",
             evaluate_files(&[file("all")], scenario, seeds)?,
-            Some(CollisionMode::Tip),
         ));
         let students = [file(&format!("{name}-body")), file(&format!("{name}-body-seed1")), file(&format!("{name}-body-seed2"))];
         rows.push(row(
             name,
-            format!("`{name}-body.safetensors`, `-seed1`, `-seed2` (whole-body collision), alone"),
+            &format!("`{name}-body.safetensors`, `-seed1`, `-seed2` ({{rule}}), alone"),
             evaluate_files(&students, scenario, seeds)?,
-            Some(CollisionMode::Body),
         ));
         rows.push(evaluate_lookahead_each(&students, scenario, seeds, rollouts)?);
         let moving = file(&format!("{name}-moving"));
         if moving.is_file() {
             let scenario = reg.get(&format!("{name}-moving"))?;
-            let evals = evaluate_files(&[moving], scenario, seeds)?;
-            rows.push(row(&scenario.name, format!("`{name}-moving.safetensors`, moving obstacles"), evals, None));
+            let mut moving_row =
+                row(&scenario.name, &format!("`{name}-moving.safetensors`, moving obstacles"), evaluate_files(&[moving], scenario, seeds)?);
+            // The oracle judges still obstacles only.
+            moving_row.judged_by = None;
+            rows.push(moving_row);
         }
     }
     Ok(CommittedPolicies { dir: dir.display().to_string(), lookahead_rollouts: rollouts.to_vec(), rows })
@@ -344,6 +366,8 @@ pub fn report(a: ReportArgs) -> Result<()> {
     if !(a.oracle_grid.is_finite() && a.oracle_grid >= 0.05) {
         bail!("--oracle-grid must be at least 0.05 1/m (finer grids take hours), got {}", a.oracle_grid);
     }
+    // Refused before any training or evaluation, not minutes into the report.
+    lookahead_configs(&a.policies_lookahead)?;
     let best = match &a.best_config {
         Some(p) => crate::train_commands::read_config(p)?,
         None => TrainConfig::from_toml_str(report::BEST_CONFIG).map_err(anyhow::Error::msg)?,
