@@ -20,6 +20,7 @@ pub mod replay;
 pub mod report;
 pub mod run_dir;
 pub mod sac;
+pub mod second_thread;
 pub mod service;
 pub mod sgemm;
 pub mod tensorboard;

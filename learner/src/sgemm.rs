@@ -8,6 +8,8 @@
 //! dimension: 24 fused multiply-adds per 3 loads and 8 broadcasts.
 //! `tests::avx512_kernel_matches_gemm_on_every_shape_and_stride` pins it to `gemm`.
 
+use crate::second_thread::SecondThread;
+
 /// A matrix operand: element `(i, j)` is `data[i * row_stride + j * col_stride]`.
 #[derive(Clone, Copy, Debug)]
 pub struct Operand<'a> {
@@ -123,8 +125,8 @@ impl PackBuffer {
 
 /// A matrix-product engine: kernel, packing buffer and, optionally, a second thread.
 ///
-/// With a pool, a product big enough to pay for the hand-off is split by rows of the result
-/// into two halves computed on two threads, with either kernel. Each element is computed by the
+/// With a second thread, a product big enough to pay for the hand-off is split by rows of the
+/// result into two halves computed on two threads, with either kernel. Each element is computed by the
 /// same code either way, so the split does not change a single bit of the result.
 pub struct Matmul {
     /// The kernel.
@@ -132,22 +134,22 @@ pub struct Matmul {
     pack: PackBuffer,
     /// The second thread's packing buffer.
     pack_second: PackBuffer,
-    pool: Option<rayon::ThreadPool>,
+    second: Option<SecondThread>,
 }
 
 /// Products below this many multiply-adds stay on one thread.
 const SPLIT_MIN_MACS: usize = 100_000;
 
 impl Matmul {
-    /// An engine with `threads` threads (1: no pool).
+    /// An engine on `threads` threads: 1, or 2 and more for a second thread (a split uses two).
     pub fn new(kernel: Kernel, threads: usize) -> Self {
-        let pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().ok()).flatten();
-        Self { kernel, pack: PackBuffer::default(), pack_second: PackBuffer::default(), pool }
+        let second = if threads > 1 { SecondThread::spawn() } else { None };
+        Self { kernel, pack: PackBuffer::default(), pack_second: PackBuffer::default(), second }
     }
 
     /// Whether an `m x k` by `k x n` product runs on two threads.
     pub fn splits(&self, m: usize, n: usize, k: usize) -> bool {
-        m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.pool.is_some()
+        m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.second.is_some()
     }
 
     /// `dst = [dst +] a b`.
@@ -161,13 +163,14 @@ impl Matmul {
             let (top, bottom) = dst[..m * n].split_at_mut(half * n);
             let a_top = Operand { rows: half, ..a };
             let a_bottom = Operand { data: &a.data[half * a.row_stride..], rows: m - half, ..a };
-            let pool = self.pool.as_ref().expect("split implies a pool");
+            let second = self.second.as_mut().expect("a split implies a second thread");
             let (kernel, pack, pack_second) = (self.kernel, &mut self.pack, &mut self.pack_second);
             // Each thread packs its own copy of `b`'s panels. With one packing shared, two
             // threads took 10% less time than one on the update's products; with a packing per
             // thread, 26-31% less (AVX-512 kernel, `examples/gemm_shapes.rs`). Likely each core
             // then reads panels from its own cache.
-            pool.join(|| matmul(kernel, top, a_top, b, accumulate, pack), || matmul(kernel, bottom, a_bottom, b, accumulate, pack_second));
+            second
+                .join(|| matmul(kernel, bottom, a_bottom, b, accumulate, pack_second), || matmul(kernel, top, a_top, b, accumulate, pack));
             return;
         }
         matmul(self.kernel, dst, a, b, accumulate, &mut self.pack);
