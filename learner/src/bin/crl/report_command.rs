@@ -17,6 +17,7 @@ use crl_learner::TrainConfig;
 use crl_shared::controller::Controller;
 use crl_shared::controller::{BaselineConfig, JacobianBaseline};
 use crl_shared::evaluation::{evaluate, EpisodeRecord, Summary};
+use crl_shared::export::ExportedActor;
 use crl_shared::inference::ActorPolicy;
 use crl_shared::lookahead::LookaheadConfig;
 use crl_shared::seeds::evaluation_seeds;
@@ -85,20 +86,36 @@ pub struct ReportArgs {
 /// One evaluation per seed: its summary and episodes.
 type SeedEvals = Vec<(Summary, Vec<EpisodeRecord>)>;
 
-/// Each of `files` alone on `scenario`'s episodes of `seeds`, and the collision rule they were
-/// trained with (the files of one row share their environment, as `load_alike` checks).
-fn evaluate_files(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>) -> Result<(SeedEvals, CollisionMode)> {
-    let actors = load_alike(files)?;
-    let evals = actors
+/// The policy files of one row, read once: their actors, and their paths for the messages.
+struct RowFiles {
+    paths: Vec<PathBuf>,
+    actors: Vec<ExportedActor>,
+}
+
+impl RowFiles {
+    /// Loads `paths`, which must share their environment (`load_alike`).
+    fn load(paths: Vec<PathBuf>) -> Result<Self> {
+        Ok(Self { actors: load_alike(&paths)?, paths })
+    }
+
+    /// The collision rule the files were trained with.
+    fn rule(&self) -> CollisionMode {
+        self.actors[0].env.collision
+    }
+}
+
+/// Each of `files` alone on `scenario`'s episodes of `seeds`.
+fn evaluate_files(files: &RowFiles, scenario: &Scenario, seeds: &Range<u64>) -> Result<SeedEvals> {
+    files
+        .actors
         .iter()
-        .zip(files)
+        .zip(&files.paths)
         .map(|(actor, path)| {
             actor.check_fits(scenario).map_err(anyhow::Error::msg).with_context(|| format!("policy {}", path.display()))?;
             let mut policy = ActorPolicy::from_weights(&actor.weights).map_err(anyhow::Error::msg)?;
             Ok(evaluate(&actor.env, scenario, &mut policy, seeds.clone())?)
         })
-        .collect::<Result<_>>()?;
-    Ok((evals, actors[0].env.collision))
+        .collect()
 }
 
 /// The look-ahead of each `--policies-lookahead` count, refused with that flag's name where it
@@ -116,10 +133,10 @@ fn lookahead_configs(rollouts: &[usize]) -> Result<Vec<LookaheadConfig>> {
 
 /// A look-ahead of each of `files` with each of `rollouts`, the episode following the best
 /// (`crl eval --lookahead-each`), and the env steps simulated per episode.
-fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range<u64>, rollouts: &[usize]) -> Result<PolicyEval> {
-    let actors = load_alike(files)?;
+fn evaluate_lookahead_each(files: &RowFiles, scenario: &Scenario, seeds: &Range<u64>, rollouts: &[usize]) -> Result<PolicyEval> {
+    let actors = &files.actors;
     let cfgs = lookahead_configs(rollouts)?;
-    let mut sets = actor_sets(&actors, cfgs.len())?;
+    let mut sets = actor_sets(actors, cfgs.len())?;
     let acting = sets.iter_mut().map(|set| set.iter_mut().map(|p| p as &mut dyn Controller).collect()).collect();
     let (summary, records, planned) = evaluate_planned(&actors[0].env, std::slice::from_ref(scenario), acting, &cfgs, seeds.clone())?;
     let simulated = planned.map(|p| p.counts.simulated_steps as f64 / records.len().max(1) as f64);
@@ -128,7 +145,7 @@ fn evaluate_lookahead_each(files: &[PathBuf], scenario: &Scenario, seeds: &Range
         scenario: scenario.name.clone(),
         what: format!("the three students, a look-ahead of each ({} rollouts), the best episode", counts.join(" and ")),
         evals: vec![(summary, records)],
-        judged_by: Some(actors[0].env.collision),
+        judged_by: Some(files.rule()),
         simulated_per_episode: simulated,
     })
 }
@@ -144,39 +161,33 @@ fn rule_words(rule: CollisionMode) -> &'static str {
 /// The committed policies of `dir` on the report's episodes, scenario by scenario.
 fn evaluate_committed(dir: &Path, reg: &ScenarioRegistry, seeds: &Range<u64>, rollouts: &[usize]) -> Result<CommittedPolicies> {
     let file = |name: &str| dir.join(format!("{name}.safetensors"));
-    // Each row says and is judged by the collision rule its files were trained with, read from
-    // them; `{rule}` in its text stands for that rule's name.
-    let row = |scenario: &str, what: &str, (evals, rule): (SeedEvals, CollisionMode)| PolicyEval {
-        scenario: scenario.into(),
-        what: what.replace("{rule}", rule_words(rule)),
-        evals,
-        judged_by: Some(rule),
-        simulated_per_episode: None,
+    // Each row says the collision rule its files were trained with, read from them (`{rule}` in
+    // its text stands for that rule's name), and is judged by the oracle of that rule where
+    // `judged` (the oracle judges still obstacles only).
+    let row = |scenario: &Scenario, what: &str, files: &RowFiles, judged: bool| -> Result<PolicyEval> {
+        Ok(PolicyEval {
+            scenario: scenario.name.clone(),
+            what: what.replace("{rule}", rule_words(files.rule())),
+            evals: evaluate_files(files, scenario, seeds)?,
+            judged_by: judged.then(|| files.rule()),
+            simulated_per_episode: None,
+        })
     };
+    let all = RowFiles::load(vec![file("all")])?;
     let mut rows = Vec::new();
     for name in report::SCENARIOS {
         let scenario = reg.get(name)?;
-        rows.push(row(name, &format!("`{name}.safetensors`, {{rule}}"), evaluate_files(&[file(name)], scenario, seeds)?));
-        rows.push(row(
-            name,
-            "`all.safetensors` (one policy for the three scenarios), {rule}",
-            evaluate_files(&[file("all")], scenario, seeds)?,
-        ));
-        let students = [file(&format!("{name}-body")), file(&format!("{name}-body-seed1")), file(&format!("{name}-body-seed2"))];
-        rows.push(row(
-            name,
-            &format!("`{name}-body.safetensors`, `-seed1`, `-seed2` ({{rule}}), alone"),
-            evaluate_files(&students, scenario, seeds)?,
-        ));
+        rows.push(row(scenario, &format!("`{name}.safetensors`, {{rule}}"), &RowFiles::load(vec![file(name)])?, true)?);
+        rows.push(row(scenario, "`all.safetensors` (one policy for the three scenarios), {rule}", &all, true)?);
+        // The students are read once for both their rows.
+        let students =
+            RowFiles::load(vec![file(&format!("{name}-body")), file(&format!("{name}-body-seed1")), file(&format!("{name}-body-seed2"))])?;
+        rows.push(row(scenario, &format!("`{name}-body.safetensors`, `-seed1`, `-seed2` ({{rule}}), alone"), &students, true)?);
         rows.push(evaluate_lookahead_each(&students, scenario, seeds, rollouts)?);
         let moving = file(&format!("{name}-moving"));
         if moving.is_file() {
             let scenario = reg.get(&format!("{name}-moving"))?;
-            let mut moving_row =
-                row(&scenario.name, &format!("`{name}-moving.safetensors`, moving obstacles"), evaluate_files(&[moving], scenario, seeds)?);
-            // The oracle judges still obstacles only.
-            moving_row.judged_by = None;
-            rows.push(moving_row);
+            rows.push(row(scenario, &format!("`{name}-moving.safetensors`, moving obstacles"), &RowFiles::load(vec![moving])?, false)?);
         }
     }
     Ok(CommittedPolicies { dir: dir.display().to_string(), lookahead_rollouts: rollouts.to_vec(), rows })
