@@ -1014,7 +1014,7 @@ Some runs take 25-45 minutes each on this machine, too long for a report's budge
 Their measured results, each with the command that reproduces it, are in: \
 `policies/README.md` (the committed per-scenario policies), \
 `docs/one-policy.md` (one policy trained across easy, medium and hard, three seeds, against the per-scenario ones), \
-`docs/body-collision.md` (whole-body collision: policies for all three scenarios at 300k env steps, against the oracle's ceiling) and \
+`docs/body-collision.md` (whole-body collision: policies for all three scenarios at 300k env steps, against the oracle's ceiling, and the students' look-ahead portfolios on all 500 held-out episodes of each scenario against the oracle's verdicts, where the 98% target is measured) and \
 `docs/moving-obstacles.md` (moving obstacles: the still policies on them, and policies trained on them).\n\n";
 
 /// The deviations from the paper (`environment.md`, last section), each with its reason.
