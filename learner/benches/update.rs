@@ -7,7 +7,7 @@
 //! Prints medians and p90 over timed repetitions.
 //!
 //! Run: `cargo bench -p crl-learner --bench update` (add `-- --quick` for a short run, or
-//! `-- --fused-only` for the default update's line alone).
+//! `-- --fused-only [--threads N]` for the fused update's line alone).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -179,14 +179,23 @@ fn main() {
         discount: (0..n).map(|i| if i % 50 == 0 { 0.0 } else { 0.99 }).collect(),
         ..Batch::default()
     };
-    // `--fused-only`: the default update alone, one line in a few seconds, for timing two builds
-    // run alternately many times (docs/learner.md, session 22).
+    // `--fused-only [--threads N]`: the fused update alone, one line in a few seconds, for
+    // timing two builds run alternately many times (docs/learner.md, session 22).
     if std::env::args().any(|a| a == "--fused-only") {
-        let mut agent = Ddpg::new(DdpgConfig::default(), obs_dim, act_dim, 0).unwrap();
+        let args: Vec<String> = std::env::args().collect();
+        let threads = match args.iter().position(|a| a == "--threads").map(|i| args.get(i + 1).and_then(|v| v.parse::<usize>().ok())) {
+            None => 1,
+            Some(Some(t)) if t >= 1 => t,
+            Some(_) => {
+                eprintln!("--threads takes a whole number of threads, 1 or more");
+                std::process::exit(2);
+            }
+        };
+        let mut agent = Ddpg::new(DdpgConfig { threads, ..DdpgConfig::default() }, obs_dim, act_dim, 0).unwrap();
         let (med, p90) = percentiles(time_each(200, || {
             black_box(agent.step(&batch).unwrap());
         }));
-        println!("update Fused, 1 thread(s) (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms", med * 1e3, p90 * 1e3);
+        println!("update Fused, {threads} thread(s) (paper nets, b=128)  median {:.2} ms  p90 {:.2} ms", med * 1e3, p90 * 1e3);
         return;
     }
     // The three updates take turns, a tenth of the repetitions at a time, so a noisy neighbour

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::optim::{soft_update, Adam, AdamConfig, AdamState};
 use crate::replay::Batch;
+use crate::second_thread::SecondThread;
 
 /// DDPG's hyperparameters; `Default` is the paper's Table 4.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -363,7 +364,7 @@ impl Ddpg {
             let grads = loss.backward()?;
             self.actor_opt.step(&grads)?;
             actor_loss = loss.to_scalar::<f32>()?;
-            self.soft_update_targets()?;
+            self.soft_update_targets(None)?;
         }
         self.updates += 1;
         Ok(UpdateStats { critic_loss: critic_loss.to_scalar::<f32>()?, actor_loss, q_mean: q.mean_all()?.to_scalar::<f32>()? })
@@ -373,14 +374,15 @@ impl Ddpg {
     /// Moves the target actor `tau` of the way to the actor (DAgger's policy average; DAgger has
     /// no other use for it).
     pub(crate) fn average_actor(&self, tau: f64) -> Result<()> {
-        soft_update(&self.actor_target.vars(), &self.actor.vars(), tau)
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), tau, None)
     }
 
-    pub(crate) fn soft_update_targets(&self) -> Result<()> {
-        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau)?;
-        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau)?;
+    /// Long parameters are split over `second` when it is given (the fused update's engine).
+    pub(crate) fn soft_update_targets(&self, mut second: Option<&mut SecondThread>) -> Result<()> {
+        soft_update(&self.actor_target.vars(), &self.actor.vars(), self.cfg.tau, second.as_deref_mut())?;
+        soft_update(&self.critic_target.vars(), &self.critic.vars(), self.cfg.tau, second.as_deref_mut())?;
         if let Some(t) = &self.twin {
-            soft_update(&t.target.vars(), &t.critic.vars(), self.cfg.tau)?;
+            soft_update(&t.target.vars(), &t.critic.vars(), self.cfg.tau, second)?;
         }
         Ok(())
     }

@@ -18,7 +18,7 @@ use crate::ddpg::{BcLoss, Ddpg, UpdateStats};
 use crate::label_loss::{label_regression, Regression};
 use crate::optim::Adam;
 use crate::replay::Batch;
-use crate::sgemm::{Matmul as Mm, Operand};
+use crate::sgemm::{Matmul as Mm, Operand, Product};
 
 /// Sets flush-to-zero and denormals-are-zero for this thread's SSE/AVX arithmetic.
 ///
@@ -161,23 +161,46 @@ fn backward(
     for l in (0..dims.len()).rev() {
         let (inp, out) = dims[l];
         let input = if l == 0 { x } else { &acts.layers[l - 1][..] };
-        if let Some(g) = grads.as_deref_mut() {
+        let need_input_grad = l > 0 || d_input.is_some();
+        if need_input_grad {
+            s.d_prev.resize(n * inp, 0.0);
+        }
+        // The input's gradient `d W` and the weight's `d^T x` are independent products of equal
+        // size: with a second thread each runs whole on one (`Matmul::run_pair`).
+        let input_grad = need_input_grad.then(|| Product {
+            dst: &mut s.d_prev[..],
+            a: Operand::row_major(&s.d_cur, n, out),
+            b: Operand::row_major(p.weight(l), out, inp),
+            accumulate: false,
+        });
+        let mut bias_grad = None;
+        let weight_grad = grads.as_deref_mut().map(|g| {
             let (gw, gb) = g.split_at_mut(2 * l + 1);
-            let (gw, gb) = (&mut gw[2 * l], &mut gb[0]);
+            let gw = &mut gw[2 * l];
             gw.resize(out * inp, 0.0);
-            mm.run(gw, Operand::row_major(&s.d_cur, n, out).t(), Operand::row_major(input, n, inp), false);
+            bias_grad = Some(&mut gb[0]);
+            Product {
+                dst: &mut gw[..],
+                a: Operand::row_major(&s.d_cur, n, out).t(),
+                b: Operand::row_major(input, n, inp),
+                accumulate: false,
+            }
+        });
+        match (input_grad, weight_grad) {
+            (Some(here), Some(helper)) => mm.run_pair(here, helper),
+            (Some(one), None) | (None, Some(one)) => mm.run(one.dst, one.a, one.b, one.accumulate),
+            (None, None) => {}
+        }
+        if let Some(gb) = bias_grad {
             gb.clear();
             gb.resize(out, 0.0);
             for row in s.d_cur.chunks_exact(out) {
                 gb.iter_mut().zip(row).for_each(|(b, d)| *b += d);
             }
         }
-        let need_input_grad = l > 0 || d_input.is_some();
         if !need_input_grad {
             break;
         }
-        s.d_prev.resize(n * inp, 0.0);
-        mm.run(&mut s.d_prev, Operand::row_major(&s.d_cur, n, out), Operand::row_major(p.weight(l), out, inp), false);
         if l > 0 {
             activation_backward(Some(net.spec().activation), &acts.layers[l - 1], &mut s.d_prev);
             std::mem::swap(&mut s.d_cur, &mut s.d_prev);
@@ -231,7 +254,7 @@ fn critic_step(critic: &Mlp, opt: &mut Adam, b: &Batch, s: &mut FusedScratch, mm
         backward(critic, &c, &s.sa, n, &s.critic_acts, &s.d_q, Some(&mut s.critic_grads), None, &mut s.back, mm);
         (loss, q_mean)
     };
-    opt.step_with_grads(&s.critic_grads)?;
+    opt.step_with_grads(&s.critic_grads, mm.second_thread())?;
     Ok(out)
 }
 
@@ -277,7 +300,7 @@ impl Ddpg {
             if self.updates >= self.actor_frozen_until {
                 actor_loss = self.fused_actor_step(b, demos.filter(|_| self.cfg.bc_weight > 0.0), s, mm)?;
             }
-            self.soft_update_targets()?;
+            self.soft_update_targets(mm.second_thread())?;
         }
         self.updates += 1;
         Ok(UpdateStats { critic_loss, actor_loss, q_mean })
@@ -350,7 +373,7 @@ impl Ddpg {
             }
             loss
         };
-        self.actor_opt.step_with_grads(&s.actor_grads)?;
+        self.actor_opt.step_with_grads(&s.actor_grads, mm.second_thread())?;
         Ok(loss)
     }
 
@@ -391,7 +414,7 @@ impl Ddpg {
             let ap = Params::lock(&a_vars)?;
             self.clone_gradients(&ap, b, 1.0, s, &mut grads, mm)
         };
-        self.actor_opt.step_with_grads(&grads)?;
+        self.actor_opt.step_with_grads(&grads, mm.second_thread())?;
         s.actor_grads = grads;
         Ok(loss)
     }

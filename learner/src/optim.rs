@@ -8,12 +8,27 @@
 //!
 //! Update (Kingma & Ba; `torch.optim.Adam` with no weight decay):
 //! `m = b1 m + (1-b1) g`, `v = b2 v + (1-b2) g^2`, `p -= lr (m / (1-b1^t)) / (sqrt(v / (1-b2^t)) + eps)`.
+//!
+//! Given a [`SecondThread`], both passes split a long parameter in two halves, one per thread.
+//! Every element is computed by the same code either way, so the split changes no bit.
 
 use std::cell::RefCell;
 
 use candle_core::backprop::GradStore;
 use candle_core::{bail, CpuStorage, InplaceOp2, Layout, Result, Var};
 use serde::{Deserialize, Serialize};
+
+use crate::second_thread::SecondThread;
+
+/// Parameters at least this long are split over a second thread where one is lent: the paper
+/// nets' 400x300 and 300x200 weights are, their biases and the thin first and last layers not.
+const SPLIT_MIN_LEN: usize = 16 * 1024;
+
+/// Where a split pass cuts `len` elements: near the middle, on a 64-byte (16-float) boundary, so
+/// both halves start their vector loops aligned alike.
+fn split_point(len: usize) -> usize {
+    (len / 2) & !15
+}
 
 /// Adam's hyperparameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,14 +96,25 @@ impl Adam {
         for (i, p) in self.params.iter().enumerate() {
             let Some(g) = grads.get(p.as_tensor()) else { continue };
             let (lr, b1, b2, eps, bc1, bc2) = kernel_base;
-            let op = AdamKernel { m: RefCell::new(&mut self.m[i]), v: RefCell::new(&mut self.v[i]), lr, b1, b2, eps, bc1, bc2 };
+            let op = AdamKernel {
+                m: RefCell::new(&mut self.m[i]),
+                v: RefCell::new(&mut self.v[i]),
+                second: RefCell::new(None),
+                lr,
+                b1,
+                b2,
+                eps,
+                bc1,
+                bc2,
+            };
             p.as_tensor().inplace_op2(g, &op)?;
         }
         Ok(())
     }
 
-    /// One step with gradients given as plain buffers, one per parameter in order.
-    pub fn step_with_grads(&mut self, grads: &[Vec<f32>]) -> Result<()> {
+    /// One step with gradients given as plain buffers, one per parameter in order; long
+    /// parameters are split over `second` when it is given.
+    pub fn step_with_grads(&mut self, grads: &[Vec<f32>], mut second: Option<&mut SecondThread>) -> Result<()> {
         if grads.len() != self.params.len() {
             bail!("adam: {} gradients for {} parameters", grads.len(), self.params.len());
         }
@@ -99,6 +125,7 @@ impl Adam {
             let adam = AdamKernel {
                 m: RefCell::new(&mut self.m[i]),
                 v: RefCell::new(&mut self.v[i]),
+                second: RefCell::new(second.as_deref_mut()),
                 lr: c.lr as f32,
                 b1: c.beta1 as f32,
                 b2: c.beta2 as f32,
@@ -155,6 +182,7 @@ fn contiguous_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&
 struct AdamKernel<'a> {
     m: RefCell<&'a mut [f32]>,
     v: RefCell<&'a mut [f32]>,
+    second: RefCell<Option<&'a mut SecondThread>>,
     lr: f32,
     b1: f32,
     b2: f32,
@@ -183,15 +211,30 @@ impl AdamKernel<'_> {
             bail!("adam: parameter, gradient and moment sizes differ");
         }
         let c = AdamConsts { b1: self.b1, b2: self.b2, lr: self.lr, eps: self.eps, inv_bc1: 1.0 / self.bc1, inv_bc2: 1.0 / self.bc2 };
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was detected just above.
-            unsafe { adam_loop_avx512(p, g, &mut m, &mut v, &c) };
-            return Ok(());
-        }
-        adam_loop(p, g, &mut m, &mut v, &c);
+        adam_pass(p, g, &mut m, &mut v, &c, self.second.borrow_mut().as_deref_mut());
         Ok(())
     }
+}
+
+/// The Adam step over one parameter, its two halves on two threads where `second` is given and
+/// the parameter is long enough.
+fn adam_pass(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: &AdamConsts, second: Option<&mut SecondThread>) {
+    if let Some(helper) = second.filter(|_| p.len() >= SPLIT_MIN_LEN) {
+        let mid = split_point(p.len());
+        let (p0, p1) = p.split_at_mut(mid);
+        let (g0, g1) = g.split_at(mid);
+        let (m0, m1) = m.split_at_mut(mid);
+        let (v0, v1) = v.split_at_mut(mid);
+        helper.join(|| adam_pass(p1, g1, m1, v1, c, None), || adam_pass(p0, g0, m0, v0, c, None));
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the feature was detected just above.
+        unsafe { adam_loop_avx512(p, g, m, v, c) };
+        return;
+    }
+    adam_loop(p, g, m, v, c);
 }
 
 #[derive(Clone, Copy)]
@@ -240,11 +283,12 @@ impl candle_core::InplaceOp1 for AdamBufferKernel<'_, '_> {
     }
 }
 
-struct SoftUpdateKernel {
+struct SoftUpdateKernel<'a> {
     tau: f32,
+    second: RefCell<Option<&'a mut SecondThread>>,
 }
 
-impl InplaceOp2 for SoftUpdateKernel {
+impl InplaceOp2 for SoftUpdateKernel<'_> {
     fn name(&self) -> &'static str {
         "soft-update"
     }
@@ -255,15 +299,27 @@ impl InplaceOp2 for SoftUpdateKernel {
         if target.len() != online.len() {
             bail!("soft update: target and online sizes differ");
         }
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the feature was detected just above.
-            unsafe { soft_update_avx512(target, online, self.tau) };
-            return Ok(());
-        }
-        soft_update_loop(target, online, self.tau);
+        soft_update_pass(target, online, self.tau, self.second.borrow_mut().as_deref_mut());
         Ok(())
     }
+}
+
+/// The soft update of one parameter, split as [`adam_pass`] splits.
+fn soft_update_pass(target: &mut [f32], online: &[f32], tau: f32, second: Option<&mut SecondThread>) {
+    if let Some(helper) = second.filter(|_| target.len() >= SPLIT_MIN_LEN) {
+        let mid = split_point(target.len());
+        let (t0, t1) = target.split_at_mut(mid);
+        let (o0, o1) = online.split_at(mid);
+        helper.join(|| soft_update_pass(t1, o1, tau, None), || soft_update_pass(t0, o0, tau, None));
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the feature was detected just above.
+        unsafe { soft_update_avx512(target, online, tau) };
+        return;
+    }
+    soft_update_loop(target, online, tau);
 }
 
 #[inline(always)]
@@ -279,9 +335,10 @@ unsafe fn soft_update_avx512(target: &mut [f32], online: &[f32], tau: f32) {
     soft_update_loop(target, online, tau)
 }
 
-/// `target <- tau online + (1 - tau) target` for each pair of parameters (paper eq. 22).
-pub fn soft_update(target: &[Var], online: &[Var], tau: f64) -> Result<()> {
-    let op = SoftUpdateKernel { tau: tau as f32 };
+/// `target <- tau online + (1 - tau) target` for each pair of parameters (paper eq. 22); long
+/// parameters are split over `second` when it is given.
+pub fn soft_update(target: &[Var], online: &[Var], tau: f64, second: Option<&mut SecondThread>) -> Result<()> {
+    let op = SoftUpdateKernel { tau: tau as f32, second: RefCell::new(second) };
     for (t, o) in target.iter().zip(online) {
         t.as_tensor().inplace_op2(o.as_tensor(), &op)?;
     }
@@ -345,13 +402,47 @@ mod tests {
                 ((o.as_tensor() * 0.01).unwrap() + (t.as_tensor() * 0.99).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap()
             })
             .collect();
-        soft_update(&target, &online, 0.01).unwrap();
+        soft_update(&target, &online, 0.01, None).unwrap();
         for (t, e) in target.iter().zip(&expected) {
             let got: Vec<f32> = t.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
             for (g, w) in got.iter().zip(e) {
                 assert!((g - w).abs() < 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn adam_and_the_soft_update_split_over_a_second_thread_have_the_bits_of_one_thread() {
+        // One parameter long enough to split (odd, so the halves' tails differ), one too short.
+        let make = |salt: f32| -> Vec<Var> {
+            [40_003usize, 300]
+                .iter()
+                .map(|&len| {
+                    let values: Vec<f32> = (0..len).map(|i| (i as f32 * 0.013 + salt).sin()).collect();
+                    Var::from_tensor(&Tensor::from_vec(values, len, &Device::Cpu).unwrap()).unwrap()
+                })
+                .collect()
+        };
+        let bits = |vars: &[Var]| -> Vec<Vec<u32>> {
+            vars.iter().map(|v| v.as_tensor().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()).collect()
+        };
+        let (one, two) = (make(0.0), make(0.0));
+        let (target_one, target_two) = (make(1.0), make(1.0));
+        let mut helper = SecondThread::spawn().expect("a second thread");
+        let (mut adam_one, mut adam_two) = (Adam::new(one.clone(), AdamConfig::default()), Adam::new(two.clone(), AdamConfig::default()));
+        for step in 0..3 {
+            let grads: Vec<Vec<f32>> =
+                [40_003usize, 300].iter().map(|&len| (0..len).map(|i| ((i * 7 + step) as f32 * 0.1).cos()).collect()).collect();
+            adam_one.step_with_grads(&grads, None).unwrap();
+            adam_two.step_with_grads(&grads, Some(&mut helper)).unwrap();
+            soft_update(&target_one, &one, 0.01, None).unwrap();
+            soft_update(&target_two, &two, 0.01, Some(&mut helper)).unwrap();
+        }
+        assert_ne!(bits(&one), bits(&make(0.0)), "the steps moved the parameters");
+        assert_eq!(bits(&one), bits(&two));
+        assert_eq!(bits(&target_one), bits(&target_two));
+        assert_eq!(adam_one.state().m, adam_two.state().m);
+        assert_eq!(adam_one.state().v, adam_two.state().v);
     }
 
     #[test]

@@ -269,7 +269,7 @@ impl Ddpg {
                 sac.alpha_opt.step(&loss.backward()?)?;
             }
         }
-        self.soft_update_targets()?;
+        self.soft_update_targets(None)?;
         self.updates += 1;
         let q_mean = q1.mean_all()?.to_scalar::<f32>()?;
         Ok(UpdateStats { critic_loss: critic_loss.to_scalar::<f32>()?, actor_loss, q_mean })

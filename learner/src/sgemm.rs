@@ -140,6 +140,24 @@ pub struct Matmul {
 /// Products below this many multiply-adds stay on one thread.
 const SPLIT_MIN_MACS: usize = 100_000;
 
+/// One product for [`Matmul::run_pair`]: `dst = [dst +] a b`.
+pub struct Product<'d, 'a> {
+    /// The result, `a.rows x b.cols` row-major.
+    pub dst: &'d mut [f32],
+    /// Left operand.
+    pub a: Operand<'a>,
+    /// Right operand.
+    pub b: Operand<'a>,
+    /// Add to `dst` instead of overwriting it.
+    pub accumulate: bool,
+}
+
+impl Product<'_, '_> {
+    fn macs(&self) -> usize {
+        self.a.rows * self.b.cols * self.a.cols
+    }
+}
+
 impl Matmul {
     /// An engine on `threads` threads: 1, or 2 and more for a second thread (a split uses two).
     pub fn new(kernel: Kernel, threads: usize) -> Self {
@@ -150,6 +168,32 @@ impl Matmul {
     /// Whether an `m x k` by `k x n` product runs on two threads.
     pub fn splits(&self, m: usize, n: usize, k: usize) -> bool {
         m >= 2 * MR && m * n * k >= SPLIT_MIN_MACS && self.second.is_some()
+    }
+
+    /// The second thread, lent to the update's elementwise passes (Adam, the soft update).
+    pub fn second_thread(&mut self) -> Option<&mut SecondThread> {
+        self.second.as_mut()
+    }
+
+    /// Two independent products. With a second thread and both big enough to be split, each
+    /// runs whole on its own thread: one hand-off in place of two, and each right operand packed
+    /// once in place of once per half. Otherwise they run one after the other, as [`Self::run`]
+    /// runs each. Either way each product has the bits it has alone.
+    pub fn run_pair(&mut self, here: Product<'_, '_>, helper: Product<'_, '_>) {
+        let pairs = here.macs() >= SPLIT_MIN_MACS && helper.macs() >= SPLIT_MIN_MACS;
+        match self.second.as_mut().filter(|_| pairs) {
+            Some(second) => {
+                let (kernel, pack, pack_second) = (self.kernel, &mut self.pack, &mut self.pack_second);
+                second.join(
+                    || matmul(kernel, helper.dst, helper.a, helper.b, helper.accumulate, pack_second),
+                    || matmul(kernel, here.dst, here.a, here.b, here.accumulate, pack),
+                );
+            }
+            None => {
+                self.run(here.dst, here.a, here.b, here.accumulate);
+                self.run(helper.dst, helper.a, helper.b, helper.accumulate);
+            }
+        }
     }
 
     /// `dst = [dst +] a b`.
