@@ -54,8 +54,9 @@ pub struct DdpgConfig {
     pub label_proximity_gain: f64,
     /// Clearance beyond `d_col`, metres, inside which a label weighs more (2 cm).
     pub label_proximity_radius: f64,
-    /// Threads of the fused update's matrix products (the result is bit-identical for any count).
-    /// 1 by default: two threads took 0.67-1.25x the one-thread time in the bench on the machines
+    /// Threads of the fused update: its matrix products, Adam and the soft update (the result is
+    /// bit-identical for any count).
+    /// 1 by default: two threads took 0.58-1.25x the one-thread time in the bench on the machines
     /// measured, and a training run's second core is already busy with the rollout worker
     /// (`docs/learner.md`).
     pub threads: usize,

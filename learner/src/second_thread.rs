@@ -4,9 +4,10 @@
 //! the pool and puts the caller to sleep on a lock, so every product paid two wake-ups. On the
 //! Zen 5 machine of session 41 that cost about 18 us per product (128x400x13: 10.2 us on one
 //! thread, 28.6 us split), more than the split saves on most of the update's products. Here the
-//! caller runs its own half and the helper, spinning, picks its half up within a few hundred
-//! nanoseconds. After [`SPIN`] without work the helper sleeps, so an idle engine leaves the
-//! core to others (a training run's rollout worker, for one).
+//! caller runs its own half and the helper, spinning, picks its half up without a wake-up: on a
+//! Zen 3 machine the split 128x400x13 product went from 33.4-43.8 us with rayon to 21.0-29.0 us
+//! (docs/learner.md, session 42). After [`SPIN`] without work the helper sleeps, so an idle
+//! engine leaves the core to others (a training run's rollout worker, for one).
 
 use std::any::Any;
 use std::cell::UnsafeCell;
@@ -16,8 +17,10 @@ use std::sync::Arc;
 use std::thread::{self, JoinHandle};
 use std::time::{Duration, Instant};
 
-/// How long the helper spins for its next job before it sleeps. The update's split products
-/// come well within this of each other; between updates the helper sleeps.
+/// How long the helper spins for its next job before it sleeps: long enough to stay awake
+/// between the joins of one update, whose single-thread stretches are elementwise passes and
+/// small products, short enough to sleep soon after the update ends. A longer gap costs one
+/// wake-up, never a wrong result.
 const SPIN: Duration = Duration::from_micros(500);
 
 const IDLE: u8 = 0;

@@ -126,8 +126,8 @@ impl PackBuffer {
 /// A matrix-product engine: kernel, packing buffer and, optionally, a second thread.
 ///
 /// With a second thread, a product big enough to pay for the hand-off is split by rows of the
-/// result into two halves computed on two threads, with either kernel. Each element is computed by the
-/// same code either way, so the split does not change a single bit of the result.
+/// result into two halves computed on two threads, with either kernel. Each element is computed
+/// by the same code either way, so the split does not change a single bit of the result.
 pub struct Matmul {
     /// The kernel.
     pub kernel: Kernel,
