@@ -98,6 +98,20 @@ fn core_parts(
             meta.insert(format!("{prefix}_t"), st.t.to_string());
         }
     }
+    // The other DAgger students: their actors, policies and actor optimisers (their critics
+    // never train, so the fresh core's stand).
+    for (k, student) in core.students.iter().enumerate() {
+        let p = format!("student{}.", k + 1);
+        let (opt, _) = student.optimiser_states();
+        tensors.extend(net_tensors(&format!("{p}actor"), student.actor())?);
+        tensors.extend(net_tensors(&format!("{p}actor_target"), student.targets().0)?);
+        tensors.extend(adam_tensors(&format!("{p}actor_opt"), student.actor(), &opt));
+        meta.insert(format!("{p}actor_opt_t"), opt.t.to_string());
+        meta.insert(format!("{p}updates"), student.updates().to_string());
+    }
+    if !core.students.is_empty() {
+        meta.insert("student_turn".into(), core.turn.to_string());
+    }
     let (replay, inserts) = core.replay.snapshot();
     tensors.extend(replay);
     let demo_inserts = match &core.demos {
@@ -285,6 +299,20 @@ impl Parts {
         }
         agent.actor_frozen_until = self.u64("actor_frozen_until")?;
         core.agent = agent;
+        for (k, slot) in core.students.iter_mut().enumerate() {
+            let p = format!("student{}.", k + 1);
+            let actor = self.net(&format!("{p}actor"), &actor_spec)?;
+            let target = self.net(&format!("{p}actor_target"), &actor_spec)?;
+            let opt = self.adam(&format!("{p}actor_opt"), &actor)?;
+            let (critic, critic_target) = (slot.critic().deep_clone()?, slot.targets().1.deep_clone()?);
+            let (_, critic_opt) = slot.optimiser_states();
+            let mut student = Ddpg::from_networks(cfg.ddpg.clone(), actor, critic, Some((target, critic_target)))?;
+            student.restore_optimisers(opt, critic_opt, self.u64(&format!("{p}updates"))?).map_err(|e| anyhow!("checkpoint: {e}"))?;
+            *slot = student;
+        }
+        if !core.students.is_empty() {
+            core.turn = self.u64("student_turn")?;
+        }
         core.replay.restore(self.u64("replay_inserts")?, |n| self.lookup(n)).map_err(|e| anyhow!("checkpoint: {e}"))?;
         let rng: RngState = self.json("sample_rng")?;
         core.sample_rng = rng.restore().map_err(|e| anyhow!("checkpoint: {e}"))?;
@@ -517,6 +545,24 @@ mod tests {
         assert!(err.contains("env.obstacle_slots"), "{err}");
     }
 
+    /// A DAgger run of three students keeps each student's actor, policy and optimiser and
+    /// whose turn is next.
+    #[test]
+    fn a_dagger_run_of_three_students_resumes_bit_for_bit() {
+        let mut cfg = tiny_config();
+        cfg.learner = crate::config::LearnerKind::Dagger;
+        cfg.ddpg.bc_weight = 0.0;
+        cfg.schedule.bc_updates = 0;
+        cfg.schedule.critic_warmup_updates = 0;
+        cfg.worker.demonstrator = crl_rollout_worker::Demonstrator::Oracle;
+        cfg.worker.label_actions = true;
+        cfg.worker.oracle.grid_step = 0.5;
+        cfg.schedule.policy_average_tau = 0.25;
+        cfg.schedule.students = 3;
+        cfg.validate().unwrap();
+        resumes_bit_for_bit(cfg);
+    }
+
     fn resumes_bit_for_bit(cfg: TrainConfig) {
         let (twin, sac) = (cfg.learner.has_twin_critic(), cfg.learner == crate::config::LearnerKind::Sac);
         let mut a = trained_with(cfg, 45);
@@ -532,6 +578,13 @@ mod tests {
         }
         assert_eq!(a.progress, b.progress);
         assert_eq!(actor_values(&a), actor_values(&b), "bit-identical actors after resuming");
+        let policies = |t: &Trainer| t.core.policies().into_iter().map(|m| m.to_weights().unwrap()).collect::<Vec<_>>();
+        assert_eq!(policies(&a).len(), a.cfg.schedule.students);
+        assert_eq!(policies(&a), policies(&b), "every student's policy");
+        for (sa, sb) in a.core.students.iter().zip(&b.core.students) {
+            assert_eq!(sa.actor().to_weights().unwrap(), sb.actor().to_weights().unwrap());
+            assert_eq!(sa.optimiser_states().0, sb.optimiser_states().0);
+        }
         let (ca, cb) = (a.core.agent.critic().to_weights().unwrap(), b.core.agent.critic().to_weights().unwrap());
         assert_eq!(ca, cb);
         if let (Some(ta), Some(tb)) = (a.core.agent.twin(), b.core.agent.twin()) {

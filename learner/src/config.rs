@@ -52,6 +52,9 @@ fn overlay(into: &mut toml::Table, over: toml::Table) {
     }
 }
 
+/// Most DAgger students one run may train side by side (`schedule.students`).
+pub const MAX_STUDENTS: usize = 8;
+
 /// How training interleaves acting and learning.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -103,6 +106,14 @@ pub struct ScheduleConfig {
     /// policy: the workers act with it, and the evaluations, the exported actor and the policy
     /// service use it. 0: off, the actor is the policy.
     pub policy_average_tau: f64,
+    /// DAgger: this many students, each from its own initial weights, learn side by side from
+    /// the one label buffer, one update each in turn (so the updates are shared, not
+    /// multiplied). The evaluations act with the mean of their policies (an ensemble over
+    /// initialisations, `crl_shared::controller::MeanAction`); the workers act with the first,
+    /// and the run exports the first as `actor.safetensors` and student `k` as
+    /// `actor-student{k}.safetensors` (`crl eval --policy` of all of them is the ensemble).
+    /// Checkpoints hold every student. 1: one student.
+    pub students: usize,
 }
 
 impl ScheduleConfig {
@@ -134,6 +145,7 @@ impl Default for ScheduleConfig {
             label_capacity: 1_000_000,
             final_lr_fraction: 1.0,
             policy_average_tau: 0.0,
+            students: 1,
         }
     }
 }
@@ -358,6 +370,15 @@ impl TrainConfig {
             return bad(
                 "schedule.policy_average_tau",
                 format!("averages DAgger's actor; {:?} keeps its target actor for its own targets (set it to 0)", self.learner),
+            );
+        }
+        if !(1..=MAX_STUDENTS).contains(&s.students) {
+            return bad("schedule.students", format!("must be 1 to {MAX_STUDENTS}, got {}", s.students));
+        }
+        if s.students > 1 && self.learner != LearnerKind::Dagger {
+            return bad(
+                "schedule.students",
+                format!("trains DAgger students side by side; {:?} has one actor (set it to 1)", self.learner),
             );
         }
         if self.worker.label_actions && s.label_capacity == 0 {

@@ -4,11 +4,16 @@
 //! streams. Neither the interleaving of acting and learning nor any transport lives here.
 
 use std::collections::BTreeMap;
+use std::ops::Range;
 
 use anyhow::{Context, Result};
 use crl_rollout_worker::TransitionBlock;
+use crl_shared::controller::{Controller, MeanAction};
+use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Summary};
+use crl_shared::inference::ActorPolicy;
 use crl_shared::kinematics::SECTIONS;
 use crl_shared::network::Mlp;
+use crl_shared::{EnvConfig, Scenario};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -65,6 +70,11 @@ pub struct LearnerCore {
     demo_batch: Batch,
     /// DAgger's labels weighted by proximity to the obstacles, when configured.
     proximity: Option<ProximityWeights>,
+    /// The other DAgger students (`schedule.students - 1`), each from its own initial weights;
+    /// `agent` is the first.
+    pub students: Vec<Ddpg>,
+    /// DAgger updates so far: update `n` steps student `n % schedule.students`.
+    pub(crate) turn: u64,
 }
 
 impl LearnerCore {
@@ -76,8 +86,15 @@ impl LearnerCore {
             LearnerKind::Sac => agent = agent.with_sac(cfg.sac, cfg.seed)?,
             LearnerKind::Ddpg | LearnerKind::Dagger => {}
         }
+        let mut students = Vec::with_capacity(cfg.schedule.students.saturating_sub(1));
+        for k in 1..cfg.schedule.students as u64 {
+            students.push(Ddpg::new(cfg.ddpg.clone(), obs_dim, SECTIONS, crl_shared::seeds::mix(cfg.seed ^ (k << 48)))?);
+        }
         if let Some(path) = &cfg.init_actor {
-            agent.load_actor(&initial_actor(path, cfg)?)?;
+            let weights = initial_actor(path, cfg)?;
+            for a in std::iter::once(&mut agent).chain(students.iter_mut()) {
+                a.load_actor(&weights)?;
+            }
         }
         // Prioritised replay applies to the buffer the learner's own loss samples.
         let p = &cfg.prioritized_replay;
@@ -106,6 +123,8 @@ impl LearnerCore {
             batch: Batch::default(),
             demo_batch: Batch::default(),
             proximity: ProximityWeights::new(&cfg.env, obs_dim, cfg.ddpg.label_proximity_gain, cfg.ddpg.label_proximity_radius)?,
+            students,
+            turn: 0,
             cfg: cfg.clone(),
         })
     }
@@ -168,29 +187,56 @@ impl LearnerCore {
             // No cloning phase; an actor that starts trained (`init_actor`) still waits for a
             // critic that has evaluated it.
             self.cloned = true;
-            self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
+            for agent in std::iter::once(&mut self.agent).chain(self.students.iter_mut()) {
+                agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
+            }
             return Ok(false);
         }
         self.cloned = true;
         // Clean expert labels when there are any; else the demonstrations as executed.
         let source = self.demos.as_ref().filter(|_| self.cfg.worker.label_actions).unwrap_or(&self.replay);
-        for _ in 0..self.cfg.schedule.bc_updates {
-            source.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
-            self.agent.behaviour_clone(&self.batch)?;
+        for agent in std::iter::once(&mut self.agent).chain(self.students.iter_mut()) {
+            for _ in 0..self.cfg.schedule.bc_updates {
+                source.sample(&mut self.sample_rng, self.cfg.ddpg.batch_size, &mut self.batch);
+                agent.behaviour_clone(&self.batch)?;
+            }
+            agent.sync_targets()?;
+            agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
         }
-        self.agent.sync_targets()?;
-        self.agent.freeze_actor_for(self.cfg.schedule.critic_warmup_updates);
         Ok(true)
     }
 
     /// The policy: what the workers act with and the evaluations, the exported file and the
     /// policy service use. The actor, or its Polyak average with `schedule.policy_average_tau`.
     pub fn policy(&self) -> &Mlp {
+        self.policy_of(&self.agent)
+    }
+
+    /// Every student's policy, the first (what [`LearnerCore::policy`] is) first.
+    pub fn policies(&self) -> Vec<&Mlp> {
+        std::iter::once(&self.agent).chain(&self.students).map(|a| self.policy_of(a)).collect()
+    }
+
+    fn policy_of<'a>(&self, agent: &'a Ddpg) -> &'a Mlp {
         if self.cfg.schedule.policy_average_tau > 0.0 {
-            self.agent.targets().0
+            agent.targets().0
         } else {
-            self.agent.actor()
+            agent.actor()
         }
+    }
+
+    /// Evaluates the deterministic policy on `seeds` of each scenario of `mix`: with several
+    /// students, the mean of their actions.
+    pub fn evaluate(&self, env: &EnvConfig, mix: &[Scenario], seeds: Range<u64>) -> Result<(Summary, Vec<EpisodeRecord>)> {
+        let mut members = self.policies().into_iter().map(ActorPolicy::from_mlp).collect::<candle_core::Result<Vec<_>>>()?;
+        let out = match members.as_mut_slice() {
+            [one] => evaluate_mix(env, mix, one, seeds),
+            all => {
+                let mut mean = MeanAction::new(all.iter_mut().map(|m| m as &mut dyn Controller).collect()).map_err(anyhow::Error::msg)?;
+                evaluate_mix(env, mix, &mut mean, seeds)
+            }
+        };
+        out.context("evaluation")
     }
 
     /// One gradient update of the configured learner, `env_steps` into the run (for the
@@ -222,10 +268,13 @@ impl LearnerCore {
         if let Some(p) = self.proximity.as_mut() {
             p.apply(&mut self.demo_batch);
         }
-        let bc_loss = self.agent.behaviour_clone(&self.demo_batch)?;
-        labels.update_priorities(&self.demo_batch, self.agent.label_errors());
+        let k = (self.turn % (self.students.len() as u64 + 1)) as usize;
+        self.turn += 1;
+        let agent = if k == 0 { &mut self.agent } else { &mut self.students[k - 1] };
+        let bc_loss = agent.behaviour_clone(&self.demo_batch)?;
+        labels.update_priorities(&self.demo_batch, agent.label_errors());
         if self.cfg.schedule.policy_average_tau > 0.0 {
-            self.agent.average_actor(self.cfg.schedule.policy_average_tau)?;
+            agent.average_actor(self.cfg.schedule.policy_average_tau)?;
         }
         Ok(UpdateStats { actor_loss: bc_loss, ..UpdateStats::default() })
     }
@@ -400,5 +449,67 @@ mod tests {
         cfg.learner = LearnerKind::Dagger;
         cfg.schedule.policy_average_tau = 1.5;
         assert!(cfg.validate().unwrap_err().contains("[0, 1]"));
+    }
+
+    /// With `schedule.students = 3`, update `n` steps student `n % 3` alone; the first student
+    /// starts and takes its first step as a one-student run's does; the others start from weights of
+    /// their own; and the evaluation acts with the mean of the three policies. DDPG and counts
+    /// outside 1..=8 are refused.
+    #[test]
+    fn students_learn_in_turn_from_one_buffer_and_are_evaluated_as_their_mean() {
+        let values = |m: &Mlp| -> Vec<f32> { m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect() };
+        let d = 5;
+        let block = labelled_block(d, 3);
+        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
+        cfg.worker.label_actions = true;
+        cfg.ddpg.batch_size = 4;
+        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        cfg.schedule.policy_average_tau = 0.25;
+        let mut one = LearnerCore::new(&cfg, d).unwrap();
+        cfg.schedule.students = 3;
+        cfg.validate().unwrap();
+        let mut three = LearnerCore::new(&cfg, d).unwrap();
+        for core in [&mut one, &mut three] {
+            core.ingest(0, &block, false);
+        }
+        let all = |c: &LearnerCore| c.policies().into_iter().map(values).collect::<Vec<_>>();
+        let start = all(&three);
+        assert_eq!(start.len(), 3);
+        assert_eq!(start[0], values(one.policy()), "the first student is the one-student run's");
+        assert!(start[0] != start[1] && start[1] != start[2] && start[0] != start[2], "each student starts from its own weights");
+        let mut last = start;
+        for n in 0..6 {
+            three.update(0).unwrap();
+            let now = all(&three);
+            for (k, (now, last)) in now.iter().zip(&last).enumerate() {
+                assert_eq!(now != last, k == n % 3, "update {n}: only student {} moves", n % 3);
+            }
+            if n == 0 {
+                one.update(0).unwrap();
+                assert_eq!(now[0], values(one.policy()), "the first update is the one-student run's, batch and all");
+            }
+            last = now;
+        }
+
+        let easy = crl_shared::Scenario::builtins().into_iter().find(|s| s.name == "easy").unwrap();
+        let mix = std::slice::from_ref(&easy);
+        let seeds = 1_000_000..1_000_003;
+        let (summary, records) = three.evaluate(&cfg.env, mix, seeds.clone()).unwrap();
+        let mut members = three.policies().into_iter().map(|m| ActorPolicy::from_mlp(m).unwrap()).collect::<Vec<_>>();
+        let mut mean = MeanAction::new(members.iter_mut().map(|m| m as &mut dyn Controller).collect()).unwrap();
+        let (expected, expected_records) = evaluate_mix(&cfg.env, mix, &mut mean, seeds.clone()).unwrap();
+        assert_eq!((summary, &records), (expected, &expected_records), "the evaluation is the students' mean");
+        let (_, first_alone) = evaluate_mix(&cfg.env, mix, &mut members[0], seeds).unwrap();
+        assert_ne!(records, first_alone, "not the first student alone");
+
+        cfg.schedule.students = 0;
+        assert!(cfg.validate().unwrap_err().contains("schedule.students"));
+        cfg.schedule.students = 9;
+        assert!(cfg.validate().unwrap_err().contains("1 to 8"));
+        cfg.schedule.students = 2;
+        cfg.schedule.policy_average_tau = 0.0;
+        cfg.learner = LearnerKind::Ddpg;
+        let err = cfg.validate().unwrap_err();
+        assert!(err.contains("schedule.students") && err.contains("Ddpg"), "{err}");
     }
 }

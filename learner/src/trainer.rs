@@ -8,8 +8,8 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use crl_rollout_worker::{EpisodeSummary, RolloutWorker, TransitionBlock};
-use crl_shared::evaluation::{evaluate_mix, Summary};
-use crl_shared::inference::{ActorPolicy, MlpInference};
+use crl_shared::evaluation::Summary;
+use crl_shared::inference::MlpInference;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::{Scenario, Status};
 
@@ -87,7 +87,7 @@ impl Trainer {
     }
 
     /// A fresh run across several scenarios: the worker's instance `i` runs `scenarios[i % len]`,
-    /// and evaluations cover each of them on the same seeds ([`evaluate_mix`]). Their observations
+    /// and evaluations cover each of them on the same seeds ([`crl_shared::evaluation::evaluate_mix`]). Their observations
     /// must have one size (`env.obstacle_slots`).
     pub fn mixed(cfg: TrainConfig, scenarios: Vec<Scenario>) -> Result<Self> {
         cfg.validate().map_err(anyhow::Error::msg)?;
@@ -195,9 +195,7 @@ impl Trainer {
     /// scenario of a mix).
     pub fn evaluate(&self, episodes: u64) -> Result<Summary> {
         let seeds = evaluation_seeds(self.cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-        let mut policy = ActorPolicy::from_mlp(self.core.policy())?;
-        let (summary, _) = evaluate_mix(&self.cfg.env, &self.scenarios, &mut policy, seeds).context("evaluation")?;
-        Ok(summary)
+        Ok(self.core.evaluate(&self.cfg.env, &self.scenarios, seeds)?.0)
     }
 
     /// Trains until the step or time budget, evaluating periodically and at the end. Returns the

@@ -8,7 +8,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Result;
-use crl_shared::inference::ActorPolicy;
 use crl_shared::seeds::evaluation_seeds;
 use crl_shared::Status;
 use tokio::sync::mpsc::error::TryRecvError;
@@ -220,8 +219,7 @@ fn evaluate(
     obs: &mut dyn TrainObserver,
 ) -> Result<()> {
     let seeds = evaluation_seeds(cfg.schedule.eval_seed, episodes).map_err(anyhow::Error::msg)?;
-    let mut policy = ActorPolicy::from_mlp(core.policy())?;
-    let (summary, _) = crl_shared::evaluation::evaluate_mix(&cfg.env, &shared.mix, &mut policy, seeds)?;
+    let (summary, _) = core.evaluate(&cfg.env, &shared.mix, seeds)?;
     obs.evaluation(p, &summary);
     shared.counters.lock().unwrap().last_evaluation = Some((p.env_steps, summary));
     Ok(())

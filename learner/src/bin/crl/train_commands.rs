@@ -233,6 +233,10 @@ pub fn train(a: TrainArgs) -> Result<()> {
     };
     let bytes = actor.to_bytes().map_err(anyhow::Error::msg)?;
     std::fs::write(run_path.join("actor.safetensors"), &bytes)?;
+    for (k, weights) in trainer.core.policies().into_iter().enumerate().skip(1) {
+        let student = ExportedActor { weights: weights.to_weights()?, ..actor.clone() };
+        std::fs::write(run_path.join(format!("actor-student{k}.safetensors")), student.to_bytes().map_err(anyhow::Error::msg)?)?;
+    }
     if let Some(p) = &a.export {
         std::fs::write(p, &bytes).with_context(|| format!("cannot write {}", p.display()))?;
     }
