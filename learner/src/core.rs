@@ -333,6 +333,20 @@ mod tests {
     }
 
     /// `n` transitions of one episode with `d`-wide observations, each with an expert label.
+    /// A DAgger run on labels, with the small A1 actor and batches of 4.
+    fn small_dagger_config() -> TrainConfig {
+        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
+        cfg.worker.label_actions = true;
+        cfg.ddpg.batch_size = 4;
+        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        cfg
+    }
+
+    /// Every parameter of `m`, flattened in order.
+    fn values(m: &Mlp) -> Vec<f32> {
+        m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
+    }
+
     fn labelled_block(d: usize, n: usize) -> TransitionBlock {
         TransitionBlock {
             obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
@@ -412,13 +426,9 @@ mod tests {
     /// the actor. DDPG, which needs its target actor for its targets, refuses the option.
     #[test]
     fn the_policy_is_the_actor_or_its_polyak_average() {
-        let values = |m: &Mlp| -> Vec<f32> { m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect() };
         let d = 5;
         let block = labelled_block(d, 3);
-        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
-        cfg.worker.label_actions = true;
-        cfg.ddpg.batch_size = 4;
-        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        let mut cfg = small_dagger_config();
         let mut plain = LearnerCore::new(&cfg, d).unwrap();
         cfg.schedule.policy_average_tau = 0.25;
         cfg.validate().unwrap();
@@ -457,13 +467,9 @@ mod tests {
     /// outside 1..=8 are refused.
     #[test]
     fn students_learn_in_turn_from_one_buffer_and_are_evaluated_as_their_mean() {
-        let values = |m: &Mlp| -> Vec<f32> { m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect() };
         let d = 5;
         let block = labelled_block(d, 3);
-        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
-        cfg.worker.label_actions = true;
-        cfg.ddpg.batch_size = 4;
-        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
+        let mut cfg = small_dagger_config();
         cfg.schedule.policy_average_tau = 0.25;
         let mut one = LearnerCore::new(&cfg, d).unwrap();
         cfg.schedule.students = 3;
