@@ -332,7 +332,6 @@ mod tests {
         std::fs::remove_file(&file).unwrap();
     }
 
-    /// `n` transitions of one episode with `d`-wide observations, each with an expert label.
     /// A DAgger run on labels, with the small A1 actor and batches of 4.
     fn small_dagger_config() -> TrainConfig {
         let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
@@ -347,6 +346,7 @@ mod tests {
         m.to_weights().unwrap().tensors.into_iter().flat_map(|(_, _, v)| v).collect()
     }
 
+    /// `n` transitions of one episode with `d`-wide observations, each with an expert label.
     fn labelled_block(d: usize, n: usize) -> TransitionBlock {
         TransitionBlock {
             obs: (0..n * d).map(|i| (i as f32 * 0.3).sin()).collect(),
@@ -400,10 +400,8 @@ mod tests {
     #[test]
     fn dagger_labels_near_an_obstacle_weigh_more() {
         let d = 5;
-        let mut cfg = TrainConfig { learner: LearnerKind::Dagger, ..TrainConfig::default() };
-        cfg.worker.label_actions = true;
+        let mut cfg = small_dagger_config();
         cfg.ddpg.batch_size = 6;
-        cfg.ddpg.actor_architecture = crl_shared::network::Architecture::A1;
         cfg.ddpg.label_proximity_gain = 3.0;
         cfg.validate().unwrap();
         let mut core = LearnerCore::new(&cfg, d).unwrap();
