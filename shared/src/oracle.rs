@@ -75,6 +75,14 @@ pub struct OracleConfig {
     /// takes its first move; where the lattice holds none, the one-step finisher acts (0: always
     /// the one-step finisher). See [`crate::oracle_finish`].
     pub finish_search: u16,
+    /// Where the node margin leaves the start no way that fits the episode (none at all, or one
+    /// longer than the step cap less [`FINISH_ALLOWANCE`]), solve again with the near-goal
+    /// margin on the same grid, then on the finest grid at [`LAST_RESORT_MARGIN`], and keep the
+    /// first way that fits, else the shortest ([`fallbacks`]). Off: solve again only where the
+    /// start has no way at all, with the near-goal margin and then the finest grid at it, as
+    /// before session 47. On easy the teacher with it succeeds on 98.4% of 500 held-out episodes
+    /// against 98.0%, its students in 5 minutes no better (docs/learner.md, session 47).
+    pub fit_fallbacks: bool,
 }
 
 impl Default for OracleConfig {
@@ -91,6 +99,7 @@ impl Default for OracleConfig {
             sweep_time: 0.0,
             make_room: false,
             finish_search: 0,
+            fit_fallbacks: false,
         }
     }
 }
@@ -180,6 +189,37 @@ const NEAR_GOAL_MARGIN: f64 = 0.003;
 /// The grid the oracle falls back to when a coarser one finds no way (1/m).
 const FINEST_GRID: f64 = 0.1;
 
+/// Env steps an episode keeps beyond the grid's way for the final approach: with
+/// [`OracleConfig::fit_fallbacks`], a solve whose way from the start is longer than the step cap
+/// less this does not fit ([`GridOracle::solve`]).
+const FINISH_ALLOWANCE: u32 = 40;
+
+/// The settings [`GridOracle::solve`] tries, in order: `cfg`, then where its margin is wider
+/// than [`NEAR_GOAL_MARGIN`] that margin on the same grid. Then, with
+/// [`OracleConfig::fit_fallbacks`], where the margin is wider than [`LAST_RESORT_MARGIN`], the
+/// finest grid with that; without, on a grid coarser than [`FINEST_GRID`], the finest grid at
+/// the near-goal margin. (On 500 held-out episodes each of easy and hard, the finest grid at the
+/// near-goal margin fitted in none of the episodes that came to it, so with `fit_fallbacks` the
+/// last resort takes its place rather than adding a second solve of 8.1M nodes.)
+fn fallbacks(cfg: OracleConfig) -> Vec<OracleConfig> {
+    let mut settings = vec![cfg];
+    if cfg.node_margin > NEAR_GOAL_MARGIN {
+        settings.push(OracleConfig { node_margin: NEAR_GOAL_MARGIN, ..cfg });
+    }
+    if cfg.fit_fallbacks && cfg.node_margin > LAST_RESORT_MARGIN {
+        settings.push(OracleConfig { grid_step: cfg.grid_step.min(FINEST_GRID), node_margin: LAST_RESORT_MARGIN, ..cfg });
+    } else if !cfg.fit_fallbacks && cfg.node_margin > NEAR_GOAL_MARGIN && cfg.grid_step > FINEST_GRID {
+        settings.push(OracleConfig { grid_step: FINEST_GRID, node_margin: NEAR_GOAL_MARGIN, ..cfg });
+    }
+    settings
+}
+
+/// The node margin of the oracle's last solve, metres: 1 mm beyond the clearance its moves keep
+/// between nodes ([`FINISH_CLEARANCE`]). Of easy's 100 held-out episodes (seed 1000000), 1000039
+/// starts cut off from the goal at [`NEAR_GOAL_MARGIN`] on the finest grid but not at this
+/// margin; without it the teacher went back and forth at the start for the whole episode.
+const LAST_RESORT_MARGIN: f64 = 0.002;
+
 /// Move counts to the goal over the curvature grid of one episode.
 ///
 /// The grid is stored with a one-node border on every side that is never free, so the 26
@@ -195,16 +235,13 @@ pub struct GridOracle {
 }
 
 impl GridOracle {
-    /// Searches the grid of `episode` (one backward BFS from every goal node). When the node
-    /// margin leaves the start cut off from every goal (a narrow gap), it searches again with the
-    /// near-goal margin, so a wide margin never makes a solvable episode unsolvable.
+    /// Searches the grid of `episode` (one backward BFS from every goal node). Where the node
+    /// margin leaves the start cut off from every goal (a narrow gap), or with
+    /// [`OracleConfig::fit_fallbacks`] its way is too long for the episode, it searches again
+    /// with looser settings ([`fallbacks`]). The first whose way fits serves, else the one with
+    /// the shortest way, so a wide margin never makes a solvable episode unsolvable.
     pub fn solve(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
-        let coarse = Self::solve_on_grid(env, episode, cfg);
-        if coarse.steps_from(&episode.q0).is_some() || cfg.node_margin <= NEAR_GOAL_MARGIN || cfg.grid_step <= FINEST_GRID {
-            return coarse;
-        }
-        // Still cut off with the narrow margin: a coarse grid can miss a way a finer one finds.
-        Self::solve_with_margin(env, episode, OracleConfig { grid_step: FINEST_GRID, node_margin: NEAR_GOAL_MARGIN, ..cfg })
+        Self::solve_first_fitting(env, episode, fallbacks(cfg))
     }
 
     /// [`GridOracle::solve`] for obstacles that move at `episode.velocities`: keeping clear of
@@ -214,19 +251,38 @@ impl GridOracle {
     /// heading for it), the obstacles as they stand decide, and the finer grid is the dear solve.
     pub fn solve_moving(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
         let swept = swept_obstacles(&episode.obstacles, &episode.velocities, cfg.sweep_time);
+        // The caller's margin and the near-goal one, on the caller's grid.
+        let narrowest = cfg.node_margin.min(NEAR_GOAL_MARGIN);
+        let on_this_grid = fallbacks(cfg).into_iter().take_while(|c| c.grid_step == cfg.grid_step && c.node_margin >= narrowest);
         let ahead = (swept.len() > episode.obstacles.len())
-            .then(|| Self::solve_on_grid(env, &Episode { obstacles: swept, ..episode.clone() }, cfg))
+            .then(|| Self::solve_first_fitting(env, &Episode { obstacles: swept, ..episode.clone() }, on_this_grid))
             .filter(|grid| grid.steps_from(&episode.q0).is_some());
         ahead.unwrap_or_else(|| Self::solve(env, episode, cfg))
     }
 
-    /// [`GridOracle::solve`] without the finer grid: the wide margin, then the narrow one.
-    fn solve_on_grid(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
-        let wide = Self::solve_with_margin(env, episode, cfg);
-        if wide.steps_from(&episode.q0).is_some() || cfg.node_margin <= NEAR_GOAL_MARGIN {
-            return wide;
+    /// The first solve of `settings` whose way from the start fits the episode (with
+    /// `fit_fallbacks`, at most the step cap less [`FINISH_ALLOWANCE`] env steps; without, any
+    /// way), else the one with the shortest way, the last when none has one. Each solve runs
+    /// only when the ones before it do not fit.
+    fn solve_first_fitting(env: &EnvConfig, episode: &Episode, settings: impl IntoIterator<Item = OracleConfig>) -> Self {
+        let mut best: Option<(Option<u32>, Self)> = None;
+        for cfg in settings {
+            let fits = if cfg.fit_fallbacks { env.max_steps.saturating_sub(FINISH_ALLOWANCE) } else { u32::MAX };
+            let grid = Self::solve_with_margin(env, episode, cfg);
+            let steps = grid.steps_from(&episode.q0);
+            if steps.is_some_and(|s| s <= fits) {
+                return grid;
+            }
+            let shorter = |b: &Option<u32>| match (steps, b) {
+                (Some(s), Some(b)) => s < *b,
+                (Some(_), None) => true,
+                (None, b) => b.is_none(),
+            };
+            if best.as_ref().is_none_or(|(b, _)| shorter(b)) {
+                best = Some((steps, grid));
+            }
         }
-        Self::solve_with_margin(env, episode, OracleConfig { node_margin: NEAR_GOAL_MARGIN, ..cfg })
+        best.expect("the settings start with the caller's own").1
     }
 
     fn solve_with_margin(env: &EnvConfig, episode: &Episode, cfg: OracleConfig) -> Self {
@@ -1148,6 +1204,61 @@ mod tests {
         let grid = GridOracle::solve(&cfg, &episode, oc);
         assert!(wide_only.steps_from(&episode.q0).is_none(), "the test needs a start the wide margin cuts off");
         assert!(grid.steps_from(&episode.q0).is_some(), "the fallback finds a way");
+    }
+
+    #[test]
+    fn the_fallbacks_loosen_the_margin_then_the_grid_and_never_tighten() {
+        let settings = |cfg: OracleConfig| -> Vec<(f64, f64)> { fallbacks(cfg).iter().map(|c| (c.grid_step, c.node_margin)).collect() };
+        let plain = OracleConfig { grid_step: 0.2, node_margin: 0.01, ..OracleConfig::default() };
+        let fit = OracleConfig { fit_fallbacks: true, ..plain };
+        assert_eq!(settings(plain), [(0.2, 0.01), (0.2, NEAR_GOAL_MARGIN), (FINEST_GRID, NEAR_GOAL_MARGIN)]);
+        assert_eq!(settings(fit), [(0.2, 0.01), (0.2, NEAR_GOAL_MARGIN), (FINEST_GRID, LAST_RESORT_MARGIN)]);
+        // The default grid and margin: nothing looser without `fit_fallbacks`, the last resort with.
+        assert_eq!(settings(OracleConfig::default()), [(FINEST_GRID, NEAR_GOAL_MARGIN)]);
+        let default_fit = OracleConfig { fit_fallbacks: true, ..OracleConfig::default() };
+        assert_eq!(settings(default_fit), [(FINEST_GRID, NEAR_GOAL_MARGIN), (FINEST_GRID, LAST_RESORT_MARGIN)]);
+        let tight = OracleConfig { node_margin: 0.001, fit_fallbacks: true, ..OracleConfig::default() };
+        assert_eq!(fallbacks(tight), [tight], "a margin at or below the last resort's is never widened");
+    }
+
+    /// Two of easy's held-out episodes (docs/learner.md, session 47) where the 1 cm teacher
+    /// timed out: 1000039 starts cut off from the goal on every grid at the near-goal margin,
+    /// and 1000081's way at the teacher's own margin takes the whole episode. With
+    /// `fit_fallbacks` the solve falls back to a way that fits, and the teacher follows it into
+    /// the goal; without, both still time out.
+    #[test]
+    fn a_start_cut_off_or_too_far_at_the_usual_margins_gets_a_way_that_fits() {
+        let cfg = EnvConfig::default();
+        let easy = ScenarioRegistry::default().get("easy").unwrap().clone();
+        let plain = OracleConfig { grid_step: 0.2, goal_radius: 0.01, node_margin: 0.01, ..OracleConfig::default() };
+        let teacher = OracleConfig { fit_fallbacks: true, ..plain };
+        let fits = cfg.max_steps - FINISH_ALLOWANCE;
+        let usual = fallbacks(plain);
+        for seed in [1_000_039, 1_000_081] {
+            let mut env = Env::new(cfg.clone(), easy.clone(), seed).unwrap();
+            let q0 = env.episode().q0;
+            let steps_with = |c: &OracleConfig| GridOracle::solve_with_margin(&cfg, env.episode(), *c).steps_from(&q0);
+            if seed == 1_000_039 {
+                let cut_off: Vec<_> = usual.iter().map(steps_with).collect();
+                assert_eq!(cut_off, [None, None, None], "seed {seed}: the test needs a start every plain setting cuts off");
+            } else {
+                let own = steps_with(&teacher);
+                assert!(own.is_some_and(|s| s > fits), "seed {seed}: the test needs a way too long to fit, got {own:?}");
+            }
+            let grid = GridOracle::solve(&cfg, env.episode(), teacher);
+            let steps = grid.steps_from(&q0);
+            assert!(steps.is_some_and(|s| s <= fits), "seed {seed}: the solve's way takes {steps:?} steps, more than {fits}");
+            let follow = |grid: &GridOracle, env: &mut Env| loop {
+                let out = env.step(&grid.action(env)).unwrap();
+                if out.status.done() {
+                    break out.status;
+                }
+            };
+            let plain_env = &mut env.clone();
+            assert_eq!(follow(&grid, &mut env), crate::env::Status::Success, "seed {seed}: the teacher after {} steps", env.steps());
+            let plain_grid = GridOracle::solve(&cfg, plain_env.episode(), plain);
+            assert_eq!(follow(&plain_grid, plain_env), crate::env::Status::Truncated, "seed {seed}: without fit_fallbacks");
+        }
     }
 
     #[test]

@@ -167,6 +167,10 @@ pub struct SimulateArgs {
     /// round the robot (`--policy oracle`; `[worker.oracle] finish_search`; 0: off).
     #[arg(long, default_value_t = 0)]
     finish_search: u16,
+    /// Where the oracle's margin leaves the start no way that fits the episode's step cap, it
+    /// solves again with narrower margins (`--policy oracle`; `[worker.oracle] fit_fallbacks`).
+    #[arg(long)]
+    fit_fallbacks: bool,
     #[command(flatten)]
     env: EnvSource,
 }
@@ -187,6 +191,7 @@ pub fn simulate(a: SimulateArgs) -> Result<()> {
         sweep_time: a.sweep_time,
         make_room: a.make_room,
         finish_search: a.finish_search,
+        fit_fallbacks: a.fit_fallbacks,
         ..Default::default()
     };
     if let Err((field, why)) = oracle_cfg.validate() {
