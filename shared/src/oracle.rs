@@ -931,12 +931,7 @@ mod tests {
                 let scenario = if seed % 2 == 0 { "easy" } else { "hard" };
                 let mut env = Env::new(cfg.clone(), ScenarioRegistry::default().get(scenario).unwrap().clone(), 5_000 + seed).unwrap();
                 let grid = GridOracle::solve(&cfg, env.episode(), oc);
-                let status = loop {
-                    let out = env.step(&grid.action(&env)).unwrap();
-                    if out.status.done() {
-                        break out.status;
-                    }
-                };
+                let status = follow_grid(&grid, &mut env);
                 assert_ne!(status, crate::env::Status::Collision, "{scenario} seed {}", 5_000 + seed);
                 successes += (status == crate::env::Status::Success) as usize;
             }
@@ -1040,6 +1035,16 @@ mod tests {
 
     /// Runs the oracle controller over `seeds` of `scenario`: (successes, collisions, solves,
     /// steps of each episode).
+    /// Steps `env` with `grid`'s action until the episode ends; its end status.
+    fn follow_grid(grid: &GridOracle, env: &mut Env) -> crate::env::Status {
+        loop {
+            let out = env.step(&grid.action(env)).unwrap();
+            if out.status.done() {
+                return out.status;
+            }
+        }
+    }
+
     fn control(scenario: &crate::Scenario, oc: OracleConfig, seeds: std::ops::Range<u64>) -> (usize, usize, usize, Vec<u32>) {
         let cfg = EnvConfig::default();
         let mut ctrl = OracleController::new(oc);
@@ -1248,16 +1253,10 @@ mod tests {
             let grid = GridOracle::solve(&cfg, env.episode(), teacher);
             let steps = grid.steps_from(&q0);
             assert!(steps.is_some_and(|s| s <= fits), "seed {seed}: the solve's way takes {steps:?} steps, more than {fits}");
-            let follow = |grid: &GridOracle, env: &mut Env| loop {
-                let out = env.step(&grid.action(env)).unwrap();
-                if out.status.done() {
-                    break out.status;
-                }
-            };
             let plain_env = &mut env.clone();
-            assert_eq!(follow(&grid, &mut env), crate::env::Status::Success, "seed {seed}: the teacher after {} steps", env.steps());
+            assert_eq!(follow_grid(&grid, &mut env), crate::env::Status::Success, "seed {seed}: the teacher after {} steps", env.steps());
             let plain_grid = GridOracle::solve(&cfg, plain_env.episode(), plain);
-            assert_eq!(follow(&plain_grid, plain_env), crate::env::Status::Truncated, "seed {seed}: without fit_fallbacks");
+            assert_eq!(follow_grid(&plain_grid, plain_env), crate::env::Status::Truncated, "seed {seed}: without fit_fallbacks");
         }
     }
 
