@@ -328,10 +328,24 @@ impl Parts {
     }
 }
 
+/// The tensor prefix of the worker's `k`-th acting network (0: the actor).
+fn worker_member_prefix(k: usize) -> String {
+    match k {
+        0 => "worker_actor".into(),
+        k => format!("worker_actor{k}"),
+    }
+}
+
 /// Serialises the trainer's whole state.
 pub fn to_bytes(t: &Trainer) -> Result<Vec<u8>> {
     let (mut tensors, mut meta) = core_parts(CHECKPOINT_FORMAT, &t.cfg, t.scenarios(), &t.core, &t.progress)?;
-    tensors.extend(weight_tensors("worker_actor", t.worker.actor().to_weights()));
+    // The acting ensemble's rest (`schedule.workers_act_with_mean`) after the actor, so a
+    // checkpoint without it reads as the actor alone.
+    let members: Vec<_> = t.worker.members().collect();
+    for (k, member) in members.iter().enumerate() {
+        tensors.extend(weight_tensors(&worker_member_prefix(k), member.to_weights()));
+    }
+    meta.insert("worker_members".into(), members.len().to_string());
     meta.insert("update_credit".into(), serde_json::to_string(&t.update_credit)?);
     meta.insert("worker_state".into(), serde_json::to_string(&t.worker.state())?);
     meta.insert("nstep_pending".into(), t.core.nstep.get(&WORKER_ID).map(|n| n.state_json()).unwrap_or_else(|| "[]".into()));
@@ -346,10 +360,15 @@ pub fn from_bytes(bytes: &[u8]) -> Result<Trainer> {
     let mut trainer = Trainer::mixed(cfg.clone(), scenarios)?;
     trainer.progress = parts.restore_core(&cfg, &mut trainer.core)?;
     let (actor_spec, _) = network_specs(&cfg.ddpg, trainer.core.replay.obs_dim(), trainer.core.replay.act_dim());
-    let worker_actor = parts.net("worker_actor", &actor_spec)?;
+    let member_count = if parts.meta.contains_key("worker_members") { parts.u64("worker_members")? } else { 1 };
+    if member_count == 0 || member_count > 1 + trainer.core.students.len() as u64 {
+        return Err(anyhow!("checkpoint `worker_members` is {member_count}; this run has {} students", 1 + trainer.core.students.len()));
+    }
+    let members = (0..member_count as usize)
+        .map(|k| Ok(MlpInference::from_mlp(&parts.net(&worker_member_prefix(k), &actor_spec)?)?))
+        .collect::<Result<Vec<_>>>()?;
     let ws: WorkerState = parts.json("worker_state")?;
-    let worker_actor = MlpInference::from_mlp(&worker_actor)?;
-    trainer.worker.restore(ws, worker_actor).map_err(|e| anyhow!("checkpoint: {e}"))?;
+    trainer.worker.restore(ws, members).map_err(|e| anyhow!("checkpoint: {e}"))?;
     trainer.update_credit = parts.json("update_credit")?;
     trainer
         .core
@@ -549,6 +568,25 @@ mod tests {
     /// whose turn is next.
     #[test]
     fn a_dagger_run_of_three_students_resumes_bit_for_bit() {
+        resumes_bit_for_bit(three_students_config());
+    }
+
+    /// The same with the worker acting as the students' mean: the checkpoint keeps the three
+    /// networks the worker acts with (published every third update, so not always the
+    /// students' current policies).
+    #[test]
+    fn a_dagger_run_acting_with_the_students_mean_resumes_bit_for_bit() {
+        let mut cfg = three_students_config();
+        cfg.schedule.workers_act_with_mean = true;
+        assert_eq!(trained_with(cfg.clone(), 45).worker.members().count(), 3);
+        // The gRPC learner's workers receive one actor: it refuses the setting, not drops it.
+        let mix = ScenarioRegistry::default().get_mix(&cfg.scenario).unwrap();
+        let err = crate::service::fresh(cfg.clone(), mix).err().unwrap().to_string();
+        assert!(err.contains("workers_act_with_mean") && err.contains("local mode"), "{err}");
+        resumes_bit_for_bit(cfg);
+    }
+
+    fn three_students_config() -> TrainConfig {
         let mut cfg = tiny_config();
         cfg.learner = crate::config::LearnerKind::Dagger;
         cfg.ddpg.bc_weight = 0.0;
@@ -560,7 +598,7 @@ mod tests {
         cfg.schedule.policy_average_tau = 0.25;
         cfg.schedule.students = 3;
         cfg.validate().unwrap();
-        resumes_bit_for_bit(cfg);
+        cfg
     }
 
     fn resumes_bit_for_bit(cfg: TrainConfig) {
@@ -572,11 +610,14 @@ mod tests {
         let bytes = to_bytes(&a).unwrap();
         let mut b = from_bytes(&bytes).unwrap();
         assert_eq!(actor_values(&a), actor_values(&b));
+        let acting = |t: &Trainer| t.worker.members().map(MlpInference::to_weights).collect::<Vec<_>>();
+        assert_eq!(acting(&a), acting(&b), "the networks the worker acts with");
         for _ in 0..5 {
             a.step(&mut Quiet).unwrap();
             b.step(&mut Quiet).unwrap();
         }
         assert_eq!(a.progress, b.progress);
+        assert_eq!(acting(&a), acting(&b));
         assert_eq!(actor_values(&a), actor_values(&b), "bit-identical actors after resuming");
         let policies = |t: &Trainer| t.core.policies().into_iter().map(|m| m.to_weights().unwrap()).collect::<Vec<_>>();
         assert_eq!(policies(&a).len(), a.cfg.schedule.students);
@@ -612,6 +653,15 @@ mod tests {
         meta.insert("format".into(), "something-else".into());
         assert!(from_bytes(&to_safetensors(&tensors, meta.clone()).unwrap()).err().unwrap().to_string().contains("format"));
         meta.insert("format".into(), CHECKPOINT_FORMAT.into());
+        // One student, so one acting network at most; a checkpoint from before the ensemble
+        // (no count) reads as the actor alone.
+        for bad in ["0", "2"] {
+            meta.insert("worker_members".into(), bad.into());
+            let err = from_bytes(&to_safetensors(&tensors, meta.clone()).unwrap()).err().unwrap().to_string();
+            assert!(err.contains("worker_members") && err.contains(bad), "{err}");
+        }
+        meta.remove("worker_members");
+        assert!(from_bytes(&to_safetensors(&tensors, meta.clone()).unwrap()).is_ok());
         tensors.retain(|t| t.0 != "critic.l1.bias");
         let err = from_bytes(&to_safetensors(&tensors, meta).unwrap()).err().unwrap().to_string();
         assert!(err.contains("critic.l1.bias"), "{err}");

@@ -114,6 +114,12 @@ pub struct ScheduleConfig {
     /// `actor-student{k}.safetensors` (`crl eval --policy` of all of them is the ensemble).
     /// Checkpoints hold every student. 1: one student.
     pub students: usize,
+    /// DAgger with several students, local mode: the worker acts with the mean of every
+    /// student's policy, the ensemble the evaluations run, so the labels come from the states
+    /// that policy visits (Ross et al.'s DAgger asks for the learned policy's own states). Off:
+    /// the workers act with the first student alone. The learner service refuses it (its
+    /// workers receive one actor).
+    pub workers_act_with_mean: bool,
 }
 
 impl ScheduleConfig {
@@ -146,6 +152,7 @@ impl Default for ScheduleConfig {
             final_lr_fraction: 1.0,
             policy_average_tau: 0.0,
             students: 1,
+            workers_act_with_mean: false,
         }
     }
 }

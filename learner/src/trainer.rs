@@ -128,7 +128,7 @@ impl Trainer {
             return Ok(());
         }
         if self.core.clone_once()? {
-            self.worker.set_actor(MlpInference::from_mlp(self.core.policy())?, self.progress.updates + 1);
+            self.worker.set_ensemble(acting_members(&self.core, &self.cfg.schedule)?, self.progress.updates + 1);
         }
         self.update_credit += n as f64 * self.cfg.schedule.updates_per_env_step;
         let due = self.take_due_updates();
@@ -142,7 +142,7 @@ impl Trainer {
     /// which the next step runs.
     fn step_overlapped(&mut self, obs: &mut dyn TrainObserver) -> Result<()> {
         if self.core.ready() && !self.worker.is_demonstrating() && self.core.clone_once()? {
-            self.worker.set_actor(MlpInference::from_mlp(self.core.policy())?, self.progress.updates + 1);
+            self.worker.set_ensemble(acting_members(&self.core, &self.cfg.schedule)?, self.progress.updates + 1);
         }
         let demonstrating = self.worker.is_demonstrating();
         let due = self.take_due_updates();
@@ -169,10 +169,10 @@ impl Trainer {
         due as u64
     }
 
-    /// Hands the worker the actor [`run_updates`] published, if any.
-    fn publish(&mut self, published: Option<(MlpInference, u64)>) {
-        if let Some((actor, version)) = published {
-            self.worker.set_actor(actor, version);
+    /// Hands the worker the policy [`run_updates`] published, if any.
+    fn publish(&mut self, published: Option<(Vec<MlpInference>, u64)>) {
+        if let Some((members, version)) = published {
+            self.worker.set_ensemble(members, version);
             self.progress.policy_version = version;
         }
     }
@@ -232,23 +232,32 @@ impl Trainer {
     }
 }
 
-/// Runs `due` updates and returns the actor as of the last publishing point among them
-/// (`publish_every`), with its version. The worker does not act in between, so that is the only
-/// one it would ever see; the actor is copied out once, not at every publishing point.
+/// The networks the worker acts with: the policy, or with `schedule.workers_act_with_mean`
+/// every student's (the ensemble that is evaluated).
+fn acting_members(core: &LearnerCore, schedule: &crate::config::ScheduleConfig) -> Result<Vec<MlpInference>> {
+    match schedule.workers_act_with_mean {
+        true => core.policies().into_iter().map(|p| Ok(MlpInference::from_mlp(p)?)).collect(),
+        false => Ok(vec![MlpInference::from_mlp(core.policy())?]),
+    }
+}
+
+/// Runs `due` updates and returns the acting networks as of the last publishing point among them
+/// (`publish_every`), with their version. The worker does not act in between, so that is the only
+/// one it would ever see; the networks are copied out once, not at every publishing point.
 fn run_updates(
     core: &mut LearnerCore,
     progress: &mut Progress,
     schedule: &crate::config::ScheduleConfig,
     due: u64,
     obs: &mut dyn TrainObserver,
-) -> Result<Option<(MlpInference, u64)>> {
+) -> Result<Option<(Vec<MlpInference>, u64)>> {
     let last_publish = (progress.updates + due) / schedule.publish_every * schedule.publish_every;
     let mut published = None;
     for _ in 0..due {
         let stats = core.update(progress.env_steps)?;
         progress.updates += 1;
         if progress.updates == last_publish {
-            published = Some((MlpInference::from_mlp(core.policy())?, progress.updates));
+            published = Some((acting_members(core, schedule)?, progress.updates));
         }
         if progress.updates.is_multiple_of(LOG_EVERY) {
             obs.update(progress, &stats);

@@ -190,6 +190,9 @@ pub struct RolloutWorker {
     kernel: DenseKernel,
     envs: VecEnv,
     actor: MlpInference,
+    /// The rest of an ensemble whose mean action the worker takes ([`Self::set_ensemble`]);
+    /// empty: the actor alone.
+    ensemble_rest: Vec<MlpInference>,
     version: u64,
     noise: Vec<ActionNoise>,
     rng: ChaCha8Rng,
@@ -239,6 +242,7 @@ impl RolloutWorker {
             cfg,
             envs,
             actor,
+            ensemble_rest: Vec::new(),
             version: 0,
             noise,
             rng,
@@ -287,6 +291,7 @@ impl RolloutWorker {
             return Err(format!("policy version {version} has a different network shape than this worker's actor"));
         }
         self.actor = MlpInference::from_weights(weights)?;
+        self.ensemble_rest.clear();
         self.version = version;
         Ok(true)
     }
@@ -296,8 +301,37 @@ impl RolloutWorker {
     pub fn set_actor(&mut self, actor: MlpInference, version: u64) {
         if version > self.version && actor.spec() == self.actor.spec() {
             self.actor = actor;
+            self.ensemble_rest.clear();
             self.version = version;
         }
+    }
+
+    /// Switches to a newer ensemble handed over in-process: the worker acts with the mean of
+    /// `members`' actions, summed in their order as [`crl_shared::controller::MeanAction`] sums
+    /// them, so it takes the action an evaluation of the same members takes. The first member
+    /// is [`Self::actor`]. An older or equal version, or a member of another shape, is ignored.
+    pub fn set_ensemble(&mut self, mut members: Vec<MlpInference>, version: u64) {
+        if version <= self.version || members.is_empty() || members.iter().any(|m| m.spec() != self.actor.spec()) {
+            return;
+        }
+        self.ensemble_rest = members.split_off(1);
+        self.actor = members.pop().expect("one member left");
+        self.version = version;
+    }
+
+    /// The actions of the `n` observations `obs`: the actor's, or the ensemble's mean.
+    fn act(&self, obs: &[f32], n: usize) -> std::result::Result<Vec<f32>, String> {
+        let mut actions = self.actor.act_with(self.kernel, obs, n)?;
+        if self.ensemble_rest.is_empty() {
+            return Ok(actions);
+        }
+        for member in &self.ensemble_rest {
+            let theirs = member.act_with(self.kernel, obs, n)?;
+            actions.iter_mut().zip(&theirs).for_each(|(a, t)| *a += t);
+        }
+        let count = (self.ensemble_rest.len() + 1) as f32;
+        actions.iter_mut().for_each(|a| *a /= count);
+        Ok(actions)
     }
 
     /// The state to checkpoint (the actor is saved separately, as tensors).
@@ -315,15 +349,21 @@ impl RolloutWorker {
         }
     }
 
-    /// Resumes from a checkpoint with the actor that was acting then.
-    pub fn restore(&mut self, s: WorkerState, actor: MlpInference) -> std::result::Result<(), String> {
+    /// Resumes from a checkpoint with the actor that was acting then, or the ensemble
+    /// ([`Self::members`]: the actor first).
+    pub fn restore(&mut self, s: WorkerState, mut members: Vec<MlpInference>) -> std::result::Result<(), String> {
         let n = self.envs.len();
         if s.noise.len() != n || s.episode_ids.len() != n || s.returns.len() != n || s.lengths.len() != n {
             return Err(format!("checkpointed worker state is for a different number of instances than {n}"));
         }
-        if actor.spec() != self.actor.spec() {
+        if members.is_empty() {
+            return Err("checkpoint holds no worker actor".into());
+        }
+        if members.iter().any(|m| m.spec() != self.actor.spec()) {
             return Err("checkpointed worker actor has a different network shape".into());
         }
+        let rest = members.split_off(1);
+        let actor = members.pop().expect("one member left");
         self.envs.restore(s.envs).map_err(|e| e.to_string())?;
         for (noise, st) in self.noise.iter_mut().zip(&s.noise) {
             noise.set_state(st)?;
@@ -336,6 +376,7 @@ impl RolloutWorker {
         self.lengths = s.lengths;
         self.version = s.version;
         self.actor = actor;
+        self.ensemble_rest = rest;
         // The instances are mid-episode now: what was solving ahead was for other episodes.
         self.oracle.forget_ahead();
         self.solve_every_instance_ahead(false).map_err(|e| e.to_string())
@@ -349,6 +390,11 @@ impl RolloutWorker {
     /// The actor acting now.
     pub fn actor(&self) -> &MlpInference {
         &self.actor
+    }
+
+    /// Every network acting now: the actor, then the rest of the ensemble, if any.
+    pub fn members(&self) -> impl Iterator<Item = &MlpInference> {
+        std::iter::once(&self.actor).chain(&self.ensemble_rest)
     }
 
     /// Episodes whose oracle grid was solved ahead ([`WorkerConfig::solve_ahead`]).
@@ -387,7 +433,7 @@ impl RolloutWorker {
         let demonstrating = self.is_demonstrating();
         let learner_acts = !random && !demonstrating;
         if learner_acts {
-            self.actions = self.actor.act_with(self.kernel, self.envs.obs(), n).map_err(candle_core::Error::msg)?;
+            self.actions = self.act(self.envs.obs(), n).map_err(candle_core::Error::msg)?;
         }
         if demonstrating || self.cfg.label_actions {
             let envs: Vec<&crl_shared::Env> = self.envs.envs().iter().collect();
@@ -529,6 +575,46 @@ mod tests {
         assert_eq!(collisions(Some(0.0003)), 0);
     }
 
+    /// Given an ensemble, a noise-free worker takes the action an evaluation of the same members
+    /// takes (`MeanAction` over `ActorPolicy`s), not its first member's; an older version or a
+    /// member of another shape is ignored, and a single actor set later replaces the ensemble.
+    #[test]
+    fn a_worker_given_an_ensemble_acts_with_the_mean_an_evaluation_takes() {
+        use crl_shared::controller::{Controller, MeanAction};
+        use crl_shared::inference::ActorPolicy;
+        let env = EnvConfig::default();
+        let scenario = ScenarioRegistry::default().get("hard").unwrap().clone();
+        let in_dim = crl_shared::observation::ObservationLayout::new(&env, 3).dim();
+        let spec = |hidden| MlpSpec {
+            in_dim,
+            hidden: vec![hidden],
+            out_dim: SECTIONS,
+            activation: Activation::Relu,
+            output: OutputActivation::Tanh,
+        };
+        let net = |seed| MlpInference::from_mlp(&Mlp::new(spec(16), 0.5, seed, &Device::Cpu).unwrap()).unwrap();
+        let members = [net(1), net(2), net(3)];
+        let cfg = WorkerConfig { num_envs: 4, noise: NoiseConfig::Gaussian { sigma: 0.0 }, ..WorkerConfig::default() };
+        let mut w = RolloutWorker::new(0, &env, &scenario, cfg, members[0].clone(), 5).unwrap();
+        w.set_ensemble(members.to_vec(), 1);
+        assert_eq!(w.members().count(), 3);
+        let mut policies: Vec<ActorPolicy> = members.iter().cloned().map(ActorPolicy::new).collect();
+        let mut mean = MeanAction::new(policies.iter_mut().map(|p| p as &mut dyn Controller).collect()).unwrap();
+        for (block, _) in steps(&mut w, 5) {
+            // `ActorPolicy` reads only the observations; the envs give the batch its size.
+            let envs: Vec<crl_shared::Env> = (0..4).map(|i| crl_shared::Env::new(env.clone(), scenario.clone(), i).unwrap()).collect();
+            let mut want = vec![0.0; block.actions.len()];
+            mean.act_batch(&envs.iter().collect::<Vec<_>>(), &block.obs, &mut want);
+            assert_eq!(block.actions, want);
+            assert_ne!(block.actions, members[0].act(&block.obs, 4).unwrap(), "not the first member alone");
+        }
+        w.set_ensemble(vec![net(4), net(5)], 1);
+        w.set_ensemble(vec![net(4), MlpInference::from_mlp(&Mlp::new(spec(8), 0.5, 6, &Device::Cpu).unwrap()).unwrap()], 2);
+        assert_eq!(w.members().count(), 3, "an old version and a foreign shape change nothing");
+        w.set_actor(net(4), 3);
+        assert_eq!(w.members().count(), 1);
+    }
+
     #[test]
     fn half_weights_pick_the_f16_kernel_only_where_the_processor_runs_it() {
         assert_eq!(WorkerConfig::default().inference_kernel(), DenseKernel::best());
@@ -552,7 +638,7 @@ mod tests {
 
         // Restored mid-episode, a worker queues only the next episodes and goes on as before.
         let mut restored = labelling_worker(true);
-        restored.restore(ahead.state(), ahead.actor().clone()).unwrap();
+        restored.restore(ahead.state(), vec![ahead.actor().clone()]).unwrap();
         assert_eq!(steps(&mut restored, 20), steps(&mut ahead, 20));
         assert!(restored.oracle_grids_solved_ahead() > 0);
     }

@@ -75,6 +75,30 @@ impl Controller for MeanAction<'_> {
     }
 }
 
+/// Another controller's actions times a gain, clamped to the action range (`crl eval
+/// --action-gain`): a probe of how much of a policy's failure is its pace.
+pub struct ActionGain<'a> {
+    inner: &'a mut dyn Controller,
+    gain: f32,
+}
+
+impl<'a> ActionGain<'a> {
+    /// `inner`'s actions times `gain` (finite, above 0).
+    pub fn new(inner: &'a mut dyn Controller, gain: f64) -> Result<Self, String> {
+        match gain.is_finite() && gain > 0.0 {
+            true => Ok(Self { inner, gain: gain as f32 }),
+            false => Err(format!("an action gain must be finite and above 0, got {gain}")),
+        }
+    }
+}
+
+impl Controller for ActionGain<'_> {
+    fn act_batch(&mut self, envs: &[&Env], obs: &[f32], actions: &mut [f32]) {
+        self.inner.act_batch(envs, obs, actions);
+        actions.iter_mut().for_each(|a| *a = (*a * self.gain).clamp(-1.0, 1.0));
+    }
+}
+
 /// Parameters of [`JacobianBaseline`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -181,6 +205,20 @@ mod tests {
         MeanAction::new(vec![&mut c]).unwrap().act_batch(&envs, &obs, &mut actions);
         assert_eq!(actions, [-0.4, 0.2, 0.6, -0.4, 0.2, 0.6]);
         assert!(MeanAction::new(vec![]).is_err());
+    }
+
+    /// The gain scales every component and clamps it to the action range; a gain that is not a
+    /// positive number is refused.
+    #[test]
+    fn an_action_gain_scales_and_clamps() {
+        let env = Env::new(EnvConfig::default(), ScenarioRegistry::default().get("easy").unwrap().clone(), 3).unwrap();
+        let mut c = Constant([0.6, -0.3, 0.1]);
+        let mut actions = [9.0; SECTIONS];
+        ActionGain::new(&mut c, 2.0).unwrap().act_batch(&[&env], &env.observation(), &mut actions);
+        assert_eq!(actions, [1.0, -0.6, 0.2]);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(ActionGain::new(&mut c, bad).err().unwrap().contains("action gain"), "{bad}");
+        }
     }
 
     /// The worker uses the baseline's actions as labels without a clamp of its own.

@@ -156,9 +156,18 @@ pub struct ServeOptions {
 /// observations must have one size (`env.obstacle_slots`).
 pub fn fresh(cfg: TrainConfig, scenarios: Vec<Scenario>) -> Result<LearnerSnapshot> {
     cfg.validate().map_err(anyhow::Error::msg)?;
+    refuse_local_only(&cfg)?;
     let obs_dim = check_mix(&cfg, &scenarios)?;
     let core = LearnerCore::new(&cfg, obs_dim)?;
     Ok(LearnerSnapshot { cfg, scenarios, core, progress: Default::default() })
+}
+
+/// Settings only the local trainer carries out, refused here rather than dropped.
+fn refuse_local_only(cfg: &TrainConfig) -> Result<()> {
+    if cfg.schedule.workers_act_with_mean {
+        anyhow::bail!("schedule.workers_act_with_mean is local mode only (`crl train`): remote workers receive one actor; set it to false");
+    }
+    Ok(())
 }
 
 /// The observation size every scenario of `scenarios` shares, or why there is none.
@@ -191,6 +200,7 @@ async fn shutdown_signal() {
 /// directory) sees the run. Returns the shared state (the final policy) and how the run ended.
 pub fn train(snap: LearnerSnapshot, opts: ServeOptions, mut obs: Box<dyn TrainObserver + Send>) -> Result<(Arc<Shared>, Ended)> {
     snap.cfg.validate().map_err(anyhow::Error::msg)?;
+    refuse_local_only(&snap.cfg)?;
     let version = snap.progress.updates;
     check_mix(&snap.cfg, &snap.scenarios)?;
     let first = Published::new(snap.core.policy().to_weights()?, version, &snap.cfg.env, &crl_shared::scenario::mix_name(&snap.scenarios))?;

@@ -13,7 +13,7 @@ use crl_learner::report;
 use crl_learner::run_dir::{utc_stamp, RunDir};
 use crl_learner::{Progress, TrainConfig, TrainObserver, Trainer};
 use crl_rollout_worker::EpisodeSummary;
-use crl_shared::controller::{Controller, MeanAction};
+use crl_shared::controller::{ActionGain, Controller, MeanAction};
 use crl_shared::evaluation::{evaluate_mix, EpisodeRecord, Rate, Summary};
 use crl_shared::export::ExportedActor;
 use crl_shared::inference::{ActorPolicy, MlpInference};
@@ -377,6 +377,11 @@ pub struct EvalArgs {
     /// the collision distance (`crl_shared::shield`); reported as a shielded policy.
     #[arg(long, value_name = "METRES")]
     shield: Option<f64>,
+    /// Multiply the policies' (mean) action by this gain and clamp it to the action range
+    /// (`crl_shared::controller::ActionGain`): a probe of how much of a failure is pace. Not
+    /// with `--shield`, `--lookahead` or `--lookahead-each`.
+    #[arg(long, value_name = "GAIN", default_value_t = 1.0, conflicts_with_all = ["shield", "lookahead", "lookahead_each"])]
+    action_gain: f64,
     /// Plan with this many rollouts of the policy on copies of the env before acting
     /// (`crl_shared::lookahead`, the policy's own among them); reported as a look-ahead. Several
     /// counts (`--lookahead 32 64`) give a look-ahead with each, every episode planned by each
@@ -580,6 +585,16 @@ pub fn eval(a: EvalArgs) -> Result<()> {
     if !a.lookahead_each {
         means = acting.into_iter().map(MeanAction::new).collect::<Result<_, _>>().map_err(anyhow::Error::msg)?;
         acting = means.iter_mut().map(|m| vec![m as &mut dyn Controller]).collect();
+    }
+    let mut gains: Vec<ActionGain>;
+    if a.action_gain != 1.0 {
+        gains = acting
+            .into_iter()
+            .flatten()
+            .map(|c| ActionGain::new(c, a.action_gain))
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("--action-gain: {e}"))?;
+        acting = gains.iter_mut().map(|g| vec![g as &mut dyn Controller]).collect();
     }
     let (summary, records, shield, lookahead) = match a.shield {
         None => {
