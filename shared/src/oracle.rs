@@ -1033,8 +1033,6 @@ mod tests {
         assert!(differing > 0, "following the learner never changed a label");
     }
 
-    /// Runs the oracle controller over `seeds` of `scenario`: (successes, collisions, solves,
-    /// steps of each episode).
     /// Steps `env` with `grid`'s action until the episode ends; its end status.
     fn follow_grid(grid: &GridOracle, env: &mut Env) -> crate::env::Status {
         loop {
@@ -1045,6 +1043,8 @@ mod tests {
         }
     }
 
+    /// Runs the oracle controller over `seeds` of `scenario`: (successes, collisions, solves,
+    /// steps of each episode).
     fn control(scenario: &crate::Scenario, oc: OracleConfig, seeds: std::ops::Range<u64>) -> (usize, usize, usize, Vec<u32>) {
         let cfg = EnvConfig::default();
         let mut ctrl = OracleController::new(oc);
