@@ -299,24 +299,25 @@ impl RolloutWorker {
     /// Switches to a newer actor network handed over in-process (local mode); an older or equal
     /// version is ignored.
     pub fn set_actor(&mut self, actor: MlpInference, version: u64) {
-        if version > self.version && actor.spec() == self.actor.spec() {
-            self.actor = actor;
-            self.ensemble_rest.clear();
-            self.version = version;
-        }
+        self.set_ensemble(vec![actor], version);
     }
 
     /// Switches to a newer ensemble handed over in-process: the worker acts with the mean of
     /// `members`' actions, summed in their order as [`crl_shared::controller::MeanAction`] sums
     /// them, so it takes the action an evaluation of the same members takes. The first member
     /// is [`Self::actor`]. An older or equal version, or a member of another shape, is ignored.
-    pub fn set_ensemble(&mut self, mut members: Vec<MlpInference>, version: u64) {
+    pub fn set_ensemble(&mut self, members: Vec<MlpInference>, version: u64) {
         if version <= self.version || members.is_empty() || members.iter().any(|m| m.spec() != self.actor.spec()) {
             return;
         }
+        self.adopt(members);
+        self.version = version;
+    }
+
+    /// Acts with `members` from now on, the first as the actor; at least one, of the actor's shape.
+    fn adopt(&mut self, mut members: Vec<MlpInference>) {
         self.ensemble_rest = members.split_off(1);
         self.actor = members.pop().expect("one member left");
-        self.version = version;
     }
 
     /// The actions of the `n` observations `obs`: the actor's, or the ensemble's mean.
@@ -351,7 +352,7 @@ impl RolloutWorker {
 
     /// Resumes from a checkpoint with the actor that was acting then, or the ensemble
     /// ([`Self::members`]: the actor first).
-    pub fn restore(&mut self, s: WorkerState, mut members: Vec<MlpInference>) -> std::result::Result<(), String> {
+    pub fn restore(&mut self, s: WorkerState, members: Vec<MlpInference>) -> std::result::Result<(), String> {
         let n = self.envs.len();
         if s.noise.len() != n || s.episode_ids.len() != n || s.returns.len() != n || s.lengths.len() != n {
             return Err(format!("checkpointed worker state is for a different number of instances than {n}"));
@@ -362,8 +363,6 @@ impl RolloutWorker {
         if members.iter().any(|m| m.spec() != self.actor.spec()) {
             return Err("checkpointed worker actor has a different network shape".into());
         }
-        let rest = members.split_off(1);
-        let actor = members.pop().expect("one member left");
         self.envs.restore(s.envs).map_err(|e| e.to_string())?;
         for (noise, st) in self.noise.iter_mut().zip(&s.noise) {
             noise.set_state(st)?;
@@ -375,8 +374,7 @@ impl RolloutWorker {
         self.returns = s.returns;
         self.lengths = s.lengths;
         self.version = s.version;
-        self.actor = actor;
-        self.ensemble_rest = rest;
+        self.adopt(members);
         // The instances are mid-episode now: what was solving ahead was for other episodes.
         self.oracle.forget_ahead();
         self.solve_every_instance_ahead(false).map_err(|e| e.to_string())
